@@ -1,0 +1,56 @@
+"""koopfast: Koopman EDMDc models with noise sensitivity, on a Rust core.
+
+>>> import koopfast as kf
+>>> model = kf.EDMDc(dictionary=kf.Polynomial(degree=3)).fit(X, U)       # doctest: +SKIP
+>>> sens = kf.NoiseSensitivity(model, kf.UniformNoise(0, 0.1), order=2)  # doctest: +SKIP
+>>> pred, err, std = sens.online().step(x, u)                            # doctest: +SKIP
+"""
+
+from ._core import (
+    KoopfastError,
+    NearRepeatedEigenvaluesError,
+    NonFiniteError,
+    NotEnoughDataError,
+    NumericalError,
+    ShapeError,
+)
+from .dictionary import Concat, CustomDictionary, Dictionary, Polynomial, RadialBasis, Trigonometric
+from .edmd import EDMDc, GramAccumulator, RankWarning
+from .noise import GaussianNoise, SampledNoise, UniformNoise, add_noise, paper_uniform
+from .sensitivity import (
+    ModalFallbackWarning,
+    NoiseSensitivity,
+    OnlineEstimator,
+    RankChangeWarning,
+    delta_koopman,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Concat",
+    "CustomDictionary",
+    "Dictionary",
+    "EDMDc",
+    "GaussianNoise",
+    "GramAccumulator",
+    "KoopfastError",
+    "ModalFallbackWarning",
+    "NearRepeatedEigenvaluesError",
+    "NoiseSensitivity",
+    "NonFiniteError",
+    "NotEnoughDataError",
+    "NumericalError",
+    "OnlineEstimator",
+    "Polynomial",
+    "RadialBasis",
+    "RankChangeWarning",
+    "RankWarning",
+    "SampledNoise",
+    "ShapeError",
+    "Trigonometric",
+    "UniformNoise",
+    "add_noise",
+    "delta_koopman",
+    "paper_uniform",
+]

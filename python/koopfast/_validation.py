@@ -1,0 +1,83 @@
+"""Array coercion and validation at the Python boundary (shapes, dtypes, NaN)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from ._core import NonFiniteError, ShapeError
+
+
+def as_matrix(a, name: str, *, ncols: int | None = None) -> np.ndarray:
+    """A C-contiguous float64 2-D array; a 1-D array becomes one column when ``ncols`` is 1."""
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.ndim == 1 and ncols == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2:
+        raise ShapeError(f"{name} must be a 2-D array (snapshots as rows), got shape {arr.shape}")
+    if ncols is not None and arr.shape[1] != ncols:
+        raise ShapeError(f"{name} must have {ncols} columns, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise NonFiniteError(f"{name} has NaN or infinite values")
+    return np.ascontiguousarray(arr)
+
+
+def _is_list(a) -> bool:
+    return isinstance(a, Sequence) and not isinstance(a, (str, bytes)) and (
+        len(a) == 0 or np.ndim(a[0]) == 2
+    )
+
+
+def trajectories(X, U) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """``X`` (T, nx) and ``U`` (T, nu), or lists of them (one per trajectory).
+
+    ``U`` may be None (an autonomous system, nu = 0). Returns lists of C-contiguous float64 arrays.
+    """
+    xs = list(X) if _is_list(X) else [X]
+    if U is None:
+        us = [None] * len(xs)
+    else:
+        us = list(U) if _is_list(U) else [U]
+    if len(xs) == 0:
+        raise ShapeError("no trajectory given")
+    if len(us) != len(xs):
+        raise ShapeError(f"{len(xs)} state trajectories but {len(us)} input trajectories")
+    xs = [as_matrix(x, f"X[{k}]" if len(xs) > 1 else "X") for k, x in enumerate(xs)]
+    nx = xs[0].shape[1]
+    out_u = []
+    for k, (x, u) in enumerate(zip(xs, us)):
+        name = f"[{k}]" if len(xs) > 1 else ""
+        if x.shape[1] != nx:
+            raise ShapeError(f"X{name} has {x.shape[1]} states, X[0] has {nx}")
+        if u is None:
+            u = np.zeros((x.shape[0], 0))
+        u = as_matrix(u, f"U{name}", ncols=1 if np.ndim(u) == 1 else None)
+        if u.shape[0] != x.shape[0]:
+            raise ShapeError(
+                f"X{name} has {x.shape[0]} snapshots but U{name} has {u.shape[0]}: "
+                "give one input row per state row"
+            )
+        if out_u and u.shape[1] != out_u[0].shape[1]:
+            raise ShapeError(f"U{name} has {u.shape[1]} inputs, U[0] has {out_u[0].shape[1]}")
+        out_u.append(u)
+    return xs, out_u
+
+
+def points(x, u, nx: int, nu: int) -> tuple[np.ndarray, bool]:
+    """Stacks query points into ``Z`` (n, nx + nu); returns whether a single point was given."""
+    xa = np.asarray(x, dtype=np.float64)
+    ua = np.zeros(xa.shape[:-1] + (0,)) if u is None else np.asarray(u, dtype=np.float64)
+    single = xa.ndim == 1
+    if single:
+        xa, ua = xa[None, :], np.atleast_1d(ua)[None, :]
+    elif ua.ndim == 1 and nu == 1 and ua.shape[0] == xa.shape[0]:
+        ua = ua[:, None]
+    if xa.ndim != 2 or xa.shape[1] != nx:
+        raise ShapeError(f"x must be ({nx},) or (n, {nx}), got shape {np.shape(x)}")
+    if ua.ndim != 2 or ua.shape[1] != nu or ua.shape[0] != xa.shape[0]:
+        raise ShapeError(f"u must be ({nu},) or (n, {nu}) matching x, got shape {np.shape(u)}")
+    z = np.ascontiguousarray(np.hstack([xa, ua]))
+    if not np.all(np.isfinite(z)):
+        raise NonFiniteError("x or u has NaN or infinite values")
+    return z, single

@@ -1,0 +1,20 @@
+//! koopfast core: EDMD with control (EDMDc) on faer, and the first/second-order sensitivity of the
+//! Koopman operator, its spectrum and its predictions to noise in the training data.
+//!
+//! Conventions (see method.md): snapshots are rows, `z = [x, u]`, `Psi(z)` is a row of length `Q`,
+//! `G = PsiX^T PsiX / M`, `A = PsiX^T PsiY / M`, `K = pinv(G) A`, prediction `Psi(z) K B`.
+
+pub mod control;
+pub mod data;
+pub mod dictionary;
+pub mod edmd;
+pub mod eigen_sensitivity;
+pub mod error;
+pub mod features;
+pub mod linalg;
+pub mod noise;
+pub mod online;
+pub mod sensitivity;
+pub mod spectrum;
+
+pub use error::{KoopError, Result};

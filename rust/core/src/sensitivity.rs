@@ -1,0 +1,360 @@
+//! First-order sensitivity of `G`, `A` and `K` to perturbations of the training states, its
+//! second-order noise mean, and an ensemble of first-order responses to noise draws.
+//!
+//! Every routine is one streaming pass over the snapshot pairs (`O(M Q^2)`), with no Q x Q
+//! matrix per snapshot; `x_m` enters both row m of `PsiX` and row m-1 of `PsiY`.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par};
+
+use crate::data::{Block, Data};
+use crate::edmd::{add_at_b, check_features, map_tasks, select_columns, EdmdFit, Scratch};
+use crate::error::{KoopError, Result};
+use crate::features::FeatureMap;
+use crate::linalg::GramInverse;
+use crate::noise::{psd_sqrt, row_block_stream, NoiseModel};
+
+/// `dG` and `dA` (both normalized by `M`).
+#[derive(Clone, Debug)]
+pub struct DeltaGram {
+    pub dg: Mat<f64>,
+    pub da: Mat<f64>,
+}
+
+/// `dK` with what a user needs to trust it.
+#[derive(Clone, Debug)]
+pub struct DeltaKoopman {
+    pub dk: Mat<f64>,
+    pub dg: Mat<f64>,
+    pub da: Mat<f64>,
+    /// Rank of `G + dG` under the fit's truncation rule; differs from the fit's rank when the
+    /// perturbation changes the numerical rank (the first-order formula then does not hold).
+    pub perturbed_rank: usize,
+}
+
+/// Which noise-mean estimate of `dK`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Order {
+    /// `E[dPsi] = J mu` (the paper's practical form).
+    First,
+    /// Adds `1/2 S : d2Psi` to `E[dPsi]` and `sum_m J_m S J_m^T` to `E[dG]` (method.md).
+    Second,
+}
+
+/// The streaming pass shared by every `dG`, `dA` estimate: `dpsi(block, row, jac_row, hess_row, out)`
+/// gives `dPsi` of one row; `jsj_root` (`C` with `C C^T = S`) adds `sum_m J_m S J_m^T` to `dG`.
+fn delta_gram_pass<F>(
+    fm: &dyn FeatureMap,
+    data: &Data,
+    need_hess: bool,
+    jsj_root: Option<&Mat<f64>>,
+    dpsi: F,
+) -> Result<DeltaGram>
+where
+    F: Fn(&Block, usize, &[f64], &[f64], &mut [f64]) + Sync,
+{
+    check_features(fm, data)?;
+    let (q, nz, nx) = (fm.n_features(), data.nz(), data.nx);
+    struct Acc {
+        dg: Mat<f64>,
+        da: Mat<f64>,
+        s: Scratch,
+        dp: Vec<f64>,
+        l: Vec<f64>,
+    }
+    let init = || Acc {
+        dg: Mat::zeros(q, q),
+        da: Mat::zeros(q, q),
+        s: Scratch::new(nz, q, true, need_hess),
+        dp: vec![0.0; (crate::data::BLOCK_PAIRS + 1) * q],
+        l: vec![0.0; crate::data::BLOCK_PAIRS * nx * q],
+    };
+    let total = map_tasks(
+        data,
+        init,
+        |acc, b| {
+            acc.s.eval(fm, data, b, true, need_hess);
+            let rows = b.pairs + 1;
+            let (wj, wh) = (q * nz, q * nz * nz);
+            for r in 0..rows {
+                let h = if need_hess { &acc.s.hess[r * wh..(r + 1) * wh] } else { &[][..] };
+                dpsi(b, r, &acc.s.jac[r * wj..(r + 1) * wj], h, &mut acc.dp[r * q..(r + 1) * q]);
+            }
+            let p = b.pairs;
+            add_at_b(&mut acc.dg, &acc.dp, &acc.s.psi, p, q, q);
+            add_at_b(&mut acc.da, &acc.dp, &acc.s.psi[q..], p, q, q);
+            add_at_b(&mut acc.da, &acc.s.psi, &acc.dp[q..], p, q, q);
+            if let Some(c) = jsj_root {
+                // Rows (m, k) of L hold column k of J_m[:, :nx] C; sum_m J_m S J_m^T = L^T L.
+                for r in 0..p {
+                    let j = &acc.s.jac[r * wj..(r + 1) * wj];
+                    for k in 0..nx {
+                        let row = &mut acc.l[(r * nx + k) * q..(r * nx + k + 1) * q];
+                        for (qq, out) in row.iter_mut().enumerate() {
+                            let mut v = 0.0;
+                            for i in 0..nx {
+                                v += j[qq * nz + i] * c[(i, k)];
+                            }
+                            *out = v;
+                        }
+                    }
+                }
+                // Half of it, as dG is symmetrized (dg + dg^T) at the end.
+                let lm = MatRef::from_row_major_slice(&acc.l[..p * nx * q], p * nx, q);
+                matmul(acc.dg.as_mut(), Accum::Add, lm.transpose(), lm, 0.5, Par::Seq);
+            }
+        },
+        |a, b| {
+            a.dg += &b.dg;
+            a.da += &b.da;
+        },
+    )
+    .ok_or_else(|| KoopError::NotEnoughData("no snapshot pair".into()))?;
+    let inv = 1.0 / data.n_pairs() as f64;
+    let dg = (&total.dg + total.dg.transpose()) * faer::Scale(inv);
+    let da = &total.da * faer::Scale(inv);
+    Ok(DeltaGram { dg, da })
+}
+
+/// `dK = d(pinv G)[dG] A + pinv(G) dA`.
+pub fn delta_koopman_from_gram(fit: &EdmdFit, d: DeltaGram) -> Result<DeltaKoopman> {
+    let dk = fit.inverse.derivative(d.dg.as_ref()) * &fit.a + &fit.inverse.h * &d.da;
+    let perturbed = &fit.g + &d.dg;
+    let perturbed_rank = GramInverse::rank_of(perturbed.as_ref(), fit.inverse.regularization)?;
+    Ok(DeltaKoopman { dk, dg: d.dg, da: d.da, perturbed_rank })
+}
+
+/// First-order `dK` for an explicit perturbation of the training states: `dx[k]` is
+/// `len_k x nx` (row-major) for trajectory `k`. Inputs are taken as exact.
+pub fn delta_koopman(fm: &dyn FeatureMap, data: &Data, fit: &EdmdFit, dx: &[&[f64]]) -> Result<DeltaKoopman> {
+    if dx.len() != data.trajectories.len() {
+        return Err(KoopError::Shape(format!(
+            "dX needs one array per trajectory: got {}, the model has {}",
+            dx.len(),
+            data.trajectories.len()
+        )));
+    }
+    let nx = data.nx;
+    for (k, (d, t)) in dx.iter().zip(&data.trajectories).enumerate() {
+        if d.len() != t.len * nx {
+            return Err(KoopError::Shape(format!(
+                "dX of trajectory {k} must be ({}, {nx}) like its states, got {} values",
+                t.len,
+                d.len()
+            )));
+        }
+        crate::error::check_finite(&format!("dX of trajectory {k}"), d.iter().copied())?;
+    }
+    let nz = data.nz();
+    let q = fm.n_features();
+    let d = delta_gram_pass(fm, data, false, None, |b, r, jac, _, out| {
+        let row = b.start + r;
+        let x = &dx[b.trajectory][row * nx..(row + 1) * nx];
+        for qq in 0..q {
+            let mut v = 0.0;
+            for i in 0..nx {
+                v += jac[qq * nz + i] * x[i];
+            }
+            out[qq] = v;
+        }
+    })?;
+    delta_koopman_from_gram(fit, d)
+}
+
+/// The expected `dK` under `noise` (per-snapshot mean `mu`, covariance `S`), to first or second
+/// order, evaluated on the (noisy) training data.
+pub fn noise_mean_delta_koopman(
+    fm: &dyn FeatureMap,
+    data: &Data,
+    fit: &EdmdFit,
+    noise: &NoiseModel,
+    order: Order,
+) -> Result<DeltaKoopman> {
+    let nx = data.nx;
+    noise.validate(nx)?;
+    if order == Order::Second && !fm.has_hessian() {
+        return Err(KoopError::InvalidArgument(
+            "order=2 needs second derivatives of the dictionary, which this user dictionary does not give".into(),
+        ));
+    }
+    let (mu, s) = (noise.mean(), noise.covariance());
+    let nz = data.nz();
+    let q = fm.n_features();
+    let second = order == Order::Second;
+    let root = if second { Some(psd_sqrt(&s)?) } else { None };
+    let d = delta_gram_pass(fm, data, second, root.as_ref(), |_, _, jac, hess, out| {
+        for qq in 0..q {
+            let mut v = 0.0;
+            for i in 0..nx {
+                v += jac[qq * nz + i] * mu[i];
+            }
+            if second {
+                let h = &hess[qq * nz * nz..(qq + 1) * nz * nz];
+                let mut t = 0.0;
+                for i in 0..nx {
+                    for j in 0..nx {
+                        t += s[(i, j)] * h[i * nz + j];
+                    }
+                }
+                v += 0.5 * t;
+            }
+            out[qq] = v;
+        }
+    })?;
+    delta_koopman_from_gram(fit, d)
+}
+
+/// First-order responses `D_s = dK_s B` (Q x nz each) to `n_samples` zero-mean noise draws
+/// (draws of `noise` minus its mean), in one pass, without forming any `dK_s`.
+///
+/// With `F = K B` and residuals `r_m = z_m+1 - Psi_m F`,
+/// `M (dA_s B - dG_s F) = sum_m dPsi_m r_m^T + Psi_m (dz_m+1 - F^T dPsi_m)^T`, which is linear in the
+/// draws: each block contributes `T += DX Phi` with `Phi` (rows nx x Q nz) fixed and `DX`
+/// (S x rows nx) the draws, one GEMM per block, `O(M nx Q nz S)` in all. A rank-deficient `G` adds
+/// the null-space terms `H H dG P + N dG R` (`P = N A B`, `R = H F`).
+pub fn noise_ensemble(
+    fm: &dyn FeatureMap,
+    data: &Data,
+    fit: &EdmdFit,
+    noise: &NoiseModel,
+    n_samples: usize,
+    seed: u64,
+) -> Result<Vec<Mat<f64>>> {
+    check_features(fm, data)?;
+    let (nx, nz, q) = (data.nx, data.nz(), fm.n_features());
+    noise.validate(nx)?;
+    if n_samples == 0 {
+        return Ok(Vec::new());
+    }
+    let mu = noise.mean();
+    let sel = fm.selection();
+    let h = fit.inverse.h.as_ref();
+    let f = select_columns(fit.k.as_ref(), &sel);
+    // Extra right factors of dG for the null-space terms (empty when G is inverted in full).
+    let vx: Option<Mat<f64>> = fit.inverse.null_projector.as_ref().map(|n| {
+        let p = n * select_columns(fit.a.as_ref(), &sel);
+        let r = h * &f;
+        let mut v = Mat::zeros(q, 2 * nz);
+        v.as_mut().subcols_mut(0, nz).copy_from(&p);
+        v.as_mut().subcols_mut(nz, nz).copy_from(&r);
+        v
+    });
+    let nvx = vx.as_ref().map_or(0, |v| v.ncols());
+    let width = nz + nvx;
+    let ncol = q * width;
+    let bp = crate::data::BLOCK_PAIRS;
+    struct Acc {
+        t: Mat<f64>,
+        s: Scratch,
+        phi: Vec<f64>,
+        dx: Vec<f64>,
+        resid: Vec<f64>,
+        g: Vec<f64>,
+        pv: Vec<f64>,
+        jv: Vec<f64>,
+    }
+    let init = || Acc {
+        t: Mat::zeros(n_samples, ncol),
+        s: Scratch::new(nz, q, true, false),
+        phi: vec![0.0; (bp + 1) * nx * ncol],
+        dx: vec![0.0; n_samples * (bp + 1) * nx],
+        resid: vec![0.0; nz],
+        g: vec![0.0; nz],
+        pv: vec![0.0; nvx],
+        jv: vec![0.0; nvx],
+    };
+    let total = map_tasks(
+        data,
+        init,
+        |acc, b| {
+            acc.s.eval(fm, data, b, true, false);
+            let (rows, p) = (b.pairs + 1, b.pairs);
+            let kdim = rows * nx;
+            let (psi, jac, z) = (&acc.s.psi, &acc.s.jac, &acc.s.z);
+            let phi = &mut acc.phi[..kdim * ncol];
+            phi.fill(0.0);
+            let wj = q * nz;
+            for k in 0..rows {
+                let pk = &psi[k * q..(k + 1) * q];
+                let jk = &jac[k * wj..(k + 1) * wj];
+                if k < p {
+                    // X role of snapshot k in pair k.
+                    for c in 0..nz {
+                        let mut pred = 0.0;
+                        for a in 0..q {
+                            pred += pk[a] * f[(a, c)];
+                        }
+                        acc.resid[c] = z[(k + 1) * nz + c] - pred;
+                    }
+                    if let Some(v) = &vx {
+                        for c in 0..nvx {
+                            acc.pv[c] = (0..q).map(|a| pk[a] * v[(a, c)]).sum();
+                        }
+                    }
+                    for i in 0..nx {
+                        for c in 0..nz {
+                            acc.g[c] = (0..q).map(|a| f[(a, c)] * jk[a * nz + i]).sum();
+                        }
+                        if let Some(v) = &vx {
+                            for c in 0..nvx {
+                                acc.jv[c] = (0..q).map(|a| v[(a, c)] * jk[a * nz + i]).sum();
+                            }
+                        }
+                        let row = &mut phi[(k * nx + i) * ncol..(k * nx + i + 1) * ncol];
+                        for a in 0..q {
+                            let (ja, pa) = (jk[a * nz + i], pk[a]);
+                            let cell = &mut row[a * width..(a + 1) * width];
+                            for c in 0..nz {
+                                cell[c] += ja * acc.resid[c] - pa * acc.g[c];
+                            }
+                            for c in 0..nvx {
+                                cell[nz + c] += ja * acc.pv[c] + pa * acc.jv[c];
+                            }
+                        }
+                    }
+                }
+                if k >= 1 {
+                    // Y role of snapshot k in pair k-1: Psi_k-1 dz_k^T, dz = [dx, 0].
+                    let prev = &psi[(k - 1) * q..k * q];
+                    for i in 0..nx {
+                        let row = &mut phi[(k * nx + i) * ncol..(k * nx + i + 1) * ncol];
+                        for a in 0..q {
+                            row[a * width + i] += prev[a];
+                        }
+                    }
+                }
+            }
+            // Draws: rows start .. start + min(p, bp - 1) from this block's stream; a full
+            // block's last row is the first row of the next block's stream.
+            let rb = b.start / bp;
+            let own = rows.min(bp);
+            for s in 0..n_samples {
+                let d = &mut acc.dx[s * kdim..(s + 1) * kdim];
+                let mut st = row_block_stream(seed, s, b.trajectory, rb);
+                for k in 0..own {
+                    noise.centered_draw(&mut st, &mu, &mut d[k * nx..(k + 1) * nx]);
+                }
+                if rows > own {
+                    let mut st = row_block_stream(seed, s, b.trajectory, rb + 1);
+                    noise.centered_draw(&mut st, &mu, &mut d[own * nx..(own + 1) * nx]);
+                }
+            }
+            let dxm = MatRef::from_row_major_slice(&acc.dx[..n_samples * kdim], n_samples, kdim);
+            let phim = MatRef::from_row_major_slice(&acc.phi[..kdim * ncol], kdim, ncol);
+            matmul(acc.t.as_mut(), Accum::Add, dxm, phim, 1.0, Par::Seq);
+        },
+        |a, b| a.t += &b.t,
+    )
+    .ok_or_else(|| KoopError::NotEnoughData("no snapshot pair".into()))?;
+    let inv = 1.0 / data.n_pairs() as f64;
+    let mut out = Vec::with_capacity(n_samples);
+    for s in 0..n_samples {
+        let ts = Mat::from_fn(q, width, |a, c| total.t[(s, a * width + c)] * inv);
+        let mut d = h * ts.as_ref().subcols(0, nz);
+        if let Some(n) = &fit.inverse.null_projector {
+            d += h * h * ts.as_ref().subcols(nz, nz) + n * ts.as_ref().subcols(2 * nz, nz);
+        }
+        out.push(d);
+    }
+    Ok(out)
+}

@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Installs koopfast with its test extras and runs every test: the Rust core's tests, lints, and
+# the Python suite. One release build of the Rust code serves the wheel and `cargo test`.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+python3 -m pip install --quiet --upgrade pip
+python3 -m pip install --quiet ".[test]"
+cargo fmt --all -- --check
+cargo clippy --release --workspace --all-targets -- -D warnings
+cargo test --release -p koopfast
+ruff check python tests benches
+# Run from tests/ so that `import koopfast` is the installed wheel, not the source tree.
+python3 -m pytest -q -p no:cacheprovider tests

@@ -1,0 +1,180 @@
+"""Tests of koopfast.noise: noise models, their moments and add_noise."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def _load(name: str):
+    """Import ``koopfast.<name>`` even if the package's compiled core is not built."""
+    try:
+        return importlib.import_module(f"koopfast.{name}")
+    except ImportError:
+        src = Path(__file__).resolve().parents[1] / "python"
+        if str(src) not in sys.path:
+            sys.path.insert(0, str(src))
+        if "koopfast" not in sys.modules:
+            pkg = types.ModuleType("koopfast")
+            pkg.__path__ = [str(src / "koopfast")]
+            sys.modules["koopfast"] = pkg
+        return importlib.import_module(f"koopfast.{name}")
+
+
+N = _load("noise")
+N_DRAWS = 200_000
+
+
+def _check_moments(noise, rng, n=N_DRAWS, tol_sigma=5.0):
+    x = noise.sample(n, rng)
+    assert x.shape == (n, noise.nx)
+    sd = np.sqrt(np.diag(noise.covariance))
+    # sample mean within tol_sigma standard errors
+    assert np.all(np.abs(x.mean(0) - noise.mean) <= tol_sigma * sd / np.sqrt(n) + 1e-15)
+    emp_cov = np.cov(x, rowvar=False, bias=True).reshape(noise.nx, noise.nx)
+    scale = np.outer(sd, sd)
+    np.testing.assert_allclose(emp_cov, noise.covariance, atol=0.02 * scale.max() + 1e-15)
+    return x
+
+
+def test_uniform_moments_formula_and_sampling():
+    u = N.UniformNoise([0.0, -1.0, 2.0], [0.5, 3.0, 2.0])
+    assert u.nx == 3
+    np.testing.assert_allclose(u.mean, [0.25, 1.0, 2.0])
+    np.testing.assert_allclose(u.covariance, np.diag([0.25 / 12, 16 / 12, 0.0]))
+    x = _check_moments(u, np.random.default_rng(0))
+    assert np.all(x >= u.low) and np.all(x <= u.high)
+    np.testing.assert_array_equal(x[:, 2], 2.0)  # degenerate interval = constant offset
+
+
+def test_uniform_broadcasting_and_batch_shape():
+    u = N.UniformNoise(0.0, [1.0, 2.0])
+    np.testing.assert_array_equal(u.low, [0.0, 0.0])
+    assert u.sample((4, 5), 1).shape == (4, 5, 2)
+    s = N.UniformNoise(0.0, 1.0)
+    assert s.nx == 1 and s.mean.shape == (1,) and s.covariance.shape == (1, 1)
+    e = s.expand(3)
+    assert e.nx == 3
+    np.testing.assert_allclose(e.covariance, np.eye(3) / 12)
+    with pytest.raises(ValueError, match="expand"):
+        u.expand(3)
+
+
+def test_gaussian_moments():
+    g = N.GaussianNoise([1.0, -2.0], [0.5, 2.0])
+    np.testing.assert_allclose(g.mean, [1.0, -2.0])
+    np.testing.assert_allclose(g.covariance, np.diag([0.25, 4.0]))
+    x = _check_moments(g, np.random.default_rng(1))
+    # Gaussian, not uniform: kurtosis near 3
+    z = (x[:, 0] - 1.0) / 0.5
+    assert abs(np.mean(z**4) - 3.0) < 0.1
+    zero = N.GaussianNoise(0.0, 0.0)
+    np.testing.assert_array_equal(zero.sample(10, 0), 0.0)
+
+
+def test_sampled_noise_moments_and_resampling():
+    rng = np.random.default_rng(2)
+    base = rng.normal(size=(500, 2)) @ np.array([[1.0, 0.5], [0.0, 0.3]]) + [0.2, -0.1]
+    s = N.SampledNoise(base)
+    assert s.nx == 2
+    np.testing.assert_allclose(s.mean, base.mean(0))
+    np.testing.assert_allclose(s.covariance, np.cov(base, rowvar=False, bias=True))
+    assert abs(s.covariance[0, 1]) > 0.1  # keeps correlations
+    draws = s.sample(N_DRAWS, rng)
+    # every draw is one of the rows
+    rows = {tuple(r) for r in base}
+    assert all(tuple(r) in rows for r in draws[:1000])
+    np.testing.assert_allclose(draws.mean(0), s.mean, atol=5 * 1.2 / np.sqrt(N_DRAWS))
+    np.testing.assert_allclose(np.cov(draws, rowvar=False), s.covariance, atol=0.02)
+    assert s.sample((3, 4), 0).shape == (3, 4, 2)
+    one = N.SampledNoise(np.array([1.0, 2.0, 3.0]))
+    assert one.nx == 1 and one.mean[0] == pytest.approx(2.0)
+    assert one.covariance[0, 0] == pytest.approx(2 / 3)
+
+
+def test_paper_uniform():
+    x0 = np.array([0.5, -0.8])
+    n = N.paper_uniform(0.2, np.abs(x0))
+    assert isinstance(n, N.UniformNoise)
+    np.testing.assert_allclose(n.low, 0.0)
+    np.testing.assert_allclose(n.high, [0.1, 0.16])
+    np.testing.assert_allclose(n.mean, [0.05, 0.08])
+    np.testing.assert_allclose(np.diag(n.covariance), np.array([0.1, 0.16]) ** 2 / 12)
+    robot = N.paper_uniform(0.5, [2.0, 2.0, 0.0])
+    x = robot.sample(1000, 0)
+    np.testing.assert_array_equal(x[:, 2], 0.0)
+    assert x[:, :2].min() >= 0 and x[:, :2].max() <= 1.0
+    with pytest.raises(ValueError, match="scale"):
+        N.paper_uniform(0.2, [-1.0, 1.0])
+    with pytest.raises(ValueError, match="c must"):
+        N.paper_uniform(-0.1, [1.0])
+
+
+def test_add_noise_array_and_list():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(1000, 3))
+    noise = N.GaussianNoise([0.0, 1.0, 0.0], [0.1, 0.1, 0.0])
+    Xn = N.add_noise(X, noise, 4)
+    assert isinstance(Xn, np.ndarray) and Xn.shape == X.shape
+    np.testing.assert_array_equal(Xn[:, 2], X[:, 2])
+    assert abs((Xn - X)[:, 1].mean() - 1.0) < 0.02
+    # reproducible, and the input is not modified
+    X_copy = X.copy()
+    np.testing.assert_array_equal(N.add_noise(X, noise, 4), Xn)
+    np.testing.assert_array_equal(X, X_copy)
+    # list in, list out; return_noise gives the realization
+    trajs = [X[:400], X[400:]]
+    out, dX = N.add_noise(trajs, noise, 5, return_noise=True)
+    assert isinstance(out, list) and [o.shape for o in out] == [(400, 3), (600, 3)]
+    for o, x, d in zip(out, trajs, dX, strict=True):
+        np.testing.assert_allclose(o - x, d)
+    # a single-state model is broadcast independently over the columns
+    one = N.UniformNoise(0.0, 1.0)
+    _, d = N.add_noise(X, one, 6, return_noise=True)
+    assert d.shape == X.shape
+    assert not np.allclose(d[:, 0], d[:, 1])
+    assert d.min() >= 0 and d.max() <= 1
+
+
+def test_add_noise_shape_errors():
+    with pytest.raises(ValueError, match="columns"):
+        N.add_noise(np.zeros((5, 3)), N.GaussianNoise([0, 0], [1, 1]), 0)
+    with pytest.raises(ValueError, match=r"\(T, nx\)"):
+        N.add_noise(np.zeros(5), N.GaussianNoise(0, 1), 0)
+    with pytest.raises(ValueError, match="noise model"):
+        N.add_noise(np.zeros((5, 2)), "gaussian", 0)
+
+
+@pytest.mark.parametrize(
+    ("factory", "match"),
+    [
+        (lambda: N.UniformNoise([0.0, 1.0], [1.0, 0.5]), "high >= low"),
+        (lambda: N.UniformNoise([0.0, np.nan], 1.0), "finite"),
+        (lambda: N.UniformNoise([0.0, 0.0], [1.0, 1.0, 1.0]), "broadcast"),
+        (lambda: N.GaussianNoise(0.0, -1.0), "std >= 0"),
+        (lambda: N.GaussianNoise(np.inf, 1.0), "finite"),
+        (lambda: N.GaussianNoise(np.zeros((2, 2)), 1.0), "1-D"),
+        (lambda: N.SampledNoise(np.zeros((0, 2))), "shape"),
+        (lambda: N.SampledNoise(np.zeros((2, 2, 2))), "shape"),
+        (lambda: N.SampledNoise(np.array([[0.0, np.nan]])), "finite"),
+    ],
+)
+def test_validation(factory, match):
+    with pytest.raises(ValueError, match=match):
+        factory()
+
+
+def test_models_are_frozen():
+    u = N.UniformNoise(0.0, [1.0, 2.0])
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        u.low = np.zeros(2)
+    with pytest.raises(ValueError):
+        u.high[0] = 5.0  # read-only array
+    with pytest.raises(ValueError, match="non-negative"):
+        u.sample(-1, 0)
