@@ -20,7 +20,10 @@ struct Lcg(u64);
 
 impl Lcg {
     fn next_f64(&mut self) -> f64 {
-        self.0 = self.0.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
         (self.0 >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
     }
     fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
@@ -30,7 +33,10 @@ impl Lcg {
 
 /// Van der Pol vector field `x1' = 2 x2`, `x2' = -0.8 x1 + 2 x2 - 10 x1^2 x2 + u`.
 fn vdp(x: [f64; 2], u: f64) -> [f64; 2] {
-    [2.0 * x[1], -0.8 * x[0] + 2.0 * x[1] - 10.0 * x[0] * x[0] * x[1] + u]
+    [
+        2.0 * x[1],
+        -0.8 * x[0] + 2.0 * x[1] - 10.0 * x[0] * x[0] * x[1] + u,
+    ]
 }
 
 /// One RK4 step of length `h`, input held.
@@ -88,12 +94,15 @@ fn bench_dictionary(c: &mut Criterion) {
                 black_box((&psi, &jac));
             })
         });
-        group.bench_function(format!("values+jacobian+hessian/nz{nz}_deg{degree}_Q{q}"), |b| {
-            b.iter(|| {
-                d.eval(black_box(&z), &mut psi, Some(&mut jac), Some(&mut hess));
-                black_box((&psi, &jac, &hess));
-            })
-        });
+        group.bench_function(
+            format!("values+jacobian+hessian/nz{nz}_deg{degree}_Q{q}"),
+            |b| {
+                b.iter(|| {
+                    d.eval(black_box(&z), &mut psi, Some(&mut jac), Some(&mut hess));
+                    black_box((&psi, &jac, &hess));
+                })
+            },
+        );
     }
     group.finish();
 }
@@ -103,13 +112,27 @@ fn bench_fit(c: &mut Criterion) {
     let (xs, us) = vanderpol(m, 0.2, 42);
     let d: AnyDictionary = Polynomial::new(3, 3).unwrap().into();
     let q = d.n_features();
-    let data = Data::new(2, 1, vec![Trajectory { x: &xs, u: &us, len: m + 1 }]).unwrap();
+    let data = Data::new(
+        2,
+        1,
+        vec![Trajectory {
+            x: &xs,
+            u: &us,
+            len: m + 1,
+        }],
+    )
+    .unwrap();
     let reg = Regularization::Pinv { rcond: 1e-12 };
     let fit = edmd::fit(&d, &data, reg).unwrap();
-    assert_eq!(fit.inverse.rank, q, "the Van der Pol Gram matrix should have full rank");
+    assert_eq!(
+        fit.inverse.rank, q,
+        "the Van der Pol Gram matrix should have full rank"
+    );
 
     let mut group = c.benchmark_group("fit");
-    group.sample_size(10).measurement_time(Duration::from_secs(3));
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(3));
     group.bench_function(format!("vanderpol_M{m}_Q{q}"), |b| {
         b.iter(|| black_box(edmd::fit(&d, black_box(&data), reg).unwrap()))
     });

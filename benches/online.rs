@@ -30,7 +30,10 @@ struct Lcg(u64);
 
 impl Lcg {
     fn next_f64(&mut self) -> f64 {
-        self.0 = self.0.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
         (self.0 >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
     }
     fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
@@ -40,7 +43,10 @@ impl Lcg {
 
 /// Van der Pol vector field `x1' = 2 x2`, `x2' = -0.8 x1 + 2 x2 - 10 x1^2 x2 + u`.
 fn vdp(x: [f64; 2], u: f64) -> [f64; 2] {
-    [2.0 * x[1], -0.8 * x[0] + 2.0 * x[1] - 10.0 * x[0] * x[0] * x[1] + u]
+    [
+        2.0 * x[1],
+        -0.8 * x[0] + 2.0 * x[1] - 10.0 * x[0] * x[0] * x[1] + u,
+    ]
 }
 
 /// One RK4 step of length `h`, input held.
@@ -110,11 +116,26 @@ struct Setup {
     z_test: Vec<Vec<f64>>,
 }
 
-fn prepare(dict: AnyDictionary, nx: usize, nu: usize, trajs: &[(Vec<f64>, Vec<f64>)], noise: &NoiseModel) -> Setup {
-    let ts = trajs.iter().map(|(x, u)| Trajectory { x, u, len: x.len() / nx }).collect();
+fn prepare(
+    dict: AnyDictionary,
+    nx: usize,
+    nu: usize,
+    trajs: &[(Vec<f64>, Vec<f64>)],
+    noise: &NoiseModel,
+) -> Setup {
+    let ts = trajs
+        .iter()
+        .map(|(x, u)| Trajectory {
+            x,
+            u,
+            len: x.len() / nx,
+        })
+        .collect();
     let data = Data::new(nx, nu, ts).unwrap();
     let fit = edmd::fit(&dict, &data, Regularization::Pinv { rcond: 1e-12 }).unwrap();
-    let dk = noise_mean_delta_koopman(&dict, &data, &fit, noise, Order::Second).unwrap().dk;
+    let dk = noise_mean_delta_koopman(&dict, &data, &fit, noise, Order::Second)
+        .unwrap()
+        .dk;
     let ensemble = noise_ensemble(&dict, &data, &fit, noise, 32, 11).unwrap();
     let nz = nx + nu;
     let (x, u) = &trajs[0];
@@ -127,7 +148,13 @@ fn prepare(dict: AnyDictionary, nx: usize, nu: usize, trajs: &[(Vec<f64>, Vec<f6
             z
         })
         .collect();
-    Setup { dict, fit, dk, ensemble, z_test }
+    Setup {
+        dict,
+        fit,
+        dk,
+        ensemble,
+        z_test,
+    }
 }
 
 fn vanderpol_setup() -> Setup {
@@ -135,21 +162,36 @@ fn vanderpol_setup() -> Setup {
     let (xs, us) = vanderpol(m, level, seed);
     let mut rng = Lcg(seed);
     let x0 = [rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0)];
-    let noise = NoiseModel::Uniform { low: vec![0.0; 2], high: vec![level * x0[0].abs(), level * x0[1].abs()] };
-    prepare(Polynomial::new(3, 3).unwrap().into(), 2, 1, &[(xs, us)], &noise)
+    let noise = NoiseModel::Uniform {
+        low: vec![0.0; 2],
+        high: vec![level * x0[0].abs(), level * x0[1].abs()],
+    };
+    prepare(
+        Polynomial::new(3, 3).unwrap().into(),
+        2,
+        1,
+        &[(xs, us)],
+        &noise,
+    )
 }
 
 fn unicycle_setup() -> Setup {
     let level = 0.25;
     let trajs = unicycle(400, 50, level, 5);
-    let noise = NoiseModel::Uniform { low: vec![0.0; 3], high: vec![level, level, 0.0] };
+    let noise = NoiseModel::Uniform {
+        low: vec![0.0; 3],
+        high: vec![level, level, 0.0],
+    };
     prepare(Polynomial::new(5, 3).unwrap().into(), 3, 2, &trajs, &noise)
 }
 
 fn bench_step(c: &mut Criterion) {
     let mut group = c.benchmark_group("online_step");
     group.measurement_time(Duration::from_secs(2));
-    for (name, s) in [("vanderpol", vanderpol_setup()), ("unicycle", unicycle_setup())] {
+    for (name, s) in [
+        ("vanderpol", vanderpol_setup()),
+        ("unicycle", unicycle_setup()),
+    ] {
         let sel = s.dict.selection();
         let (q, nz) = (s.dict.n_features(), sel.len());
         let f = select_columns(s.fit.k.as_ref(), &sel);
@@ -197,7 +239,17 @@ impl PaperReference {
             wb.extend(sel.iter().map(|&s| spec.w[(m, s)]));
         }
         let dk = (0..q * q).map(|ab| dk[(ab / q, ab % q)]).collect();
-        PaperReference { q, lambda: spec.eigenvalues.clone(), xi: spec.xi.clone(), wb, sel: sel.to_vec(), dk, cl, cxi, cw }
+        PaperReference {
+            q,
+            lambda: spec.eigenvalues.clone(),
+            xi: spec.xi.clone(),
+            wb,
+            sel: sel.to_vec(),
+            dk,
+            cl,
+            cxi,
+            cw,
+        }
     }
 
     fn step(&self, psi: &[f64], out: &mut [f64]) {
@@ -233,8 +285,14 @@ impl PaperReference {
 }
 
 fn max_rel(a: &[f64], b: &[f64]) -> f64 {
-    let scale = b.iter().fold(0.0f64, |s, v| s.max(v.abs())).max(f64::MIN_POSITIVE);
-    a.iter().zip(b).fold(0.0f64, |s, (x, y)| s.max((x - y).abs())) / scale
+    let scale = b
+        .iter()
+        .fold(0.0f64, |s, v| s.max(v.abs()))
+        .max(f64::MIN_POSITIVE);
+    a.iter()
+        .zip(b)
+        .fold(0.0f64, |s, (x, y)| s.max((x - y).abs()))
+        / scale
 }
 
 fn bench_modal_vs_paper(c: &mut Criterion) {
@@ -244,7 +302,8 @@ fn bench_modal_vs_paper(c: &mut Criterion) {
     let spec = Spectrum::new(s.fit.k.as_ref()).unwrap();
     let all: Vec<usize> = (0..q).collect();
     let modal = |dk: MatRef<'_, f64>| {
-        let e = EigenSensitivity::new(&spec, dk, 1e-8).expect("the Q = 56 spectrum must be separated");
+        let e =
+            EigenSensitivity::new(&spec, dk, 1e-8).expect("the Q = 56 spectrum must be separated");
         e.modal_error_matrix(&spec, &sel, &all)
     };
     let d_modal = modal(s.dk.as_ref());
@@ -256,7 +315,11 @@ fn bench_modal_vs_paper(c: &mut Criterion) {
     let (mut worst_paper, mut worst_direct) = (0.0f64, 0.0f64);
     for z in &s.z_test {
         s.dict.eval(z, &mut psi, None, None);
-        let row = |d: &Mat<f64>| (0..nz).map(|j| (0..q).map(|r| psi[r] * d[(r, j)]).sum::<f64>()).collect::<Vec<_>>();
+        let row = |d: &Mat<f64>| {
+            (0..nz)
+                .map(|j| (0..q).map(|r| psi[r] * d[(r, j)]).sum::<f64>())
+                .collect::<Vec<_>>()
+        };
         let (m, dir) = (row(&d_modal), row(&d_direct));
         let mut p = vec![0.0; nz];
         reference.step(&psi, &mut p);
@@ -286,7 +349,9 @@ fn bench_modal_vs_paper(c: &mut Criterion) {
             black_box((&p, &e));
         })
     });
-    group.sample_size(10).measurement_time(Duration::from_secs(3));
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(3));
     group.bench_function(format!("modal_offline_precompute_Q{q}"), |b| {
         b.iter(|| {
             let spec = Spectrum::new(black_box(s.fit.k.as_ref())).unwrap();

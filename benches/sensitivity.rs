@@ -23,7 +23,10 @@ struct Lcg(u64);
 
 impl Lcg {
     fn next_f64(&mut self) -> f64 {
-        self.0 = self.0.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
         (self.0 >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
     }
     fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
@@ -33,7 +36,10 @@ impl Lcg {
 
 /// Van der Pol vector field `x1' = 2 x2`, `x2' = -0.8 x1 + 2 x2 - 10 x1^2 x2 + u`.
 fn vdp(x: [f64; 2], u: f64) -> [f64; 2] {
-    [2.0 * x[1], -0.8 * x[0] + 2.0 * x[1] - 10.0 * x[0] * x[0] * x[1] + u]
+    [
+        2.0 * x[1],
+        -0.8 * x[0] + 2.0 * x[1] - 10.0 * x[0] * x[0] * x[1] + u,
+    ]
 }
 
 /// One RK4 step of length `h`, input held.
@@ -72,7 +78,10 @@ fn vanderpol(n_pairs: usize, c: f64, seed: u64) -> (Vec<f64>, Vec<f64>) {
 fn paper_noise(seed: u64, c: f64) -> NoiseModel {
     let mut rng = Lcg(seed);
     let x0 = [rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0)];
-    NoiseModel::Uniform { low: vec![0.0; 2], high: vec![c * x0[0].abs(), c * x0[1].abs()] }
+    NoiseModel::Uniform {
+        low: vec![0.0; 2],
+        high: vec![c * x0[0].abs(), c * x0[1].abs()],
+    }
 }
 
 fn bench_sensitivity(c: &mut Criterion) {
@@ -80,15 +89,30 @@ fn bench_sensitivity(c: &mut Criterion) {
     let (xs, us) = vanderpol(m, level, seed);
     let noise = paper_noise(seed, level);
     let d: AnyDictionary = Polynomial::new(3, 3).unwrap().into();
-    let data = Data::new(2, 1, vec![Trajectory { x: &xs, u: &us, len: m + 1 }]).unwrap();
+    let data = Data::new(
+        2,
+        1,
+        vec![Trajectory {
+            x: &xs,
+            u: &us,
+            len: m + 1,
+        }],
+    )
+    .unwrap();
     let fit = edmd::fit(&d, &data, Regularization::Pinv { rcond: 1e-12 }).unwrap();
     let q = fit.k.nrows();
 
     let mut group = c.benchmark_group("sensitivity");
-    group.sample_size(10).measurement_time(Duration::from_secs(3));
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(3));
     for (name, order) in [("order1", Order::First), ("order2", Order::Second)] {
         group.bench_function(format!("noise_mean_delta_koopman_{name}/M{m}_Q{q}"), |b| {
-            b.iter(|| black_box(noise_mean_delta_koopman(&d, black_box(&data), &fit, &noise, order).unwrap()))
+            b.iter(|| {
+                black_box(
+                    noise_mean_delta_koopman(&d, black_box(&data), &fit, &noise, order).unwrap(),
+                )
+            })
         });
     }
     let s = 32;

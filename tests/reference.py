@@ -133,7 +133,7 @@ def fd_hessian(f: FeatureFn, Z: np.ndarray, h: float = 1e-4) -> np.ndarray:
 def snapshot_matrices(feat: FeatureFn, xs, us) -> tuple[np.ndarray, np.ndarray]:
     """``PsiX``, ``PsiY`` (M, Q); pairs never cross trajectory boundaries."""
     px, py = [], []
-    for x, u in zip(xs, us):
+    for x, u in zip(xs, us, strict=True):
         psi = feat(np.hstack([x, u]))
         px.append(psi[:-1])
         py.append(psi[1:])
@@ -178,7 +178,8 @@ def simulate(K: np.ndarray, feat: FeatureFn, x0, U, selection) -> np.ndarray:
 # -- spectrum ------------------------------------------------------------------------------------
 def sort_order(lam: np.ndarray) -> np.ndarray:
     """Indices sorting eigenvalues by nonincreasing modulus, real part, imaginary part."""
-    return np.array(sorted(range(len(lam)), key=lambda i: (-abs(lam[i]), -lam[i].real, -lam[i].imag)))
+    key = lambda i: (-abs(lam[i]), -lam[i].real, -lam[i].imag)  # noqa: E731
+    return np.array(sorted(range(len(lam)), key=key))
 
 
 def spectrum(K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -215,3 +216,43 @@ def relative_error(a, b) -> float:
     """``||a - b|| / ||b||`` (Frobenius)."""
     a, b = np.asarray(a), np.asarray(b)
     return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def pinv_derivative(G: np.ndarray, dG: np.ndarray, rcond: float = 1e-12) -> np.ndarray:
+    """Golub-Pereyra ``d(pinv G)``:
+    ``-G+ dG G+ + G+ G+^T dG^T (I - G G+) + (I - G+ G) dG^T G+^T G+``."""
+    Gp = np.linalg.pinv(G, rtol=rcond)
+    eye = np.eye(len(G))
+    return (-Gp @ dG @ Gp + Gp @ Gp.T @ dG.T @ (eye - G @ Gp)
+            + (eye - Gp @ G) @ dG.T @ Gp.T @ Gp)
+
+
+def noise_mean_delta_koopman(feat: FeatureFn, jac, hess, xs, us, mu, S, order: int = 2,
+                             rcond: float = 1e-12) -> np.ndarray:
+    """method.md's ``E[dK]`` at the (noisy) training data for noise with per-state mean ``mu``
+    (nx,) and covariance ``S`` (nx, nx), independent across snapshots, on the states only.
+
+    ``jac(Z)`` (T, Q, nz) and ``hess(Z)`` (T, Q, nz, nz) are the dictionary's derivatives.
+    ``order=1``: ``E[dPsi] = J mu`` and no covariance term; ``order=2`` adds
+    ``1/2 S : d2Psi`` to ``E[dPsi]`` and ``sum_m J_m S J_m^T`` to ``E[dG]``.
+    """
+    mu, S = np.asarray(mu, float), np.asarray(S, float)
+    nx = len(mu)
+    px, py, ex, ey, jsj = [], [], [], [], 0.0
+    for x, u in zip(xs, us, strict=True):
+        Z = np.hstack([x, u])
+        psi, J = feat(Z), jac(Z)[:, :, :nx]
+        e = J @ mu
+        if order == 2:
+            e = e + 0.5 * np.einsum("tqij,ij->tq", hess(Z)[:, :, :nx, :nx], S)
+            jsj = jsj + np.einsum("tqi,ij,tpj->qp", J[:-1], S, J[:-1])
+        px.append(psi[:-1])
+        py.append(psi[1:])
+        ex.append(e[:-1])
+        ey.append(e[1:])
+    PX, PY, EX, EY = (np.vstack(a) for a in (px, py, ex, ey))
+    M = len(PX)
+    G, A = PX.T @ PX / M, PX.T @ PY / M
+    dG = (EX.T @ PX + PX.T @ EX + jsj) / M
+    dA = (EX.T @ PY + PX.T @ EY) / M
+    return pinv_derivative(G, dG, rcond) @ A + np.linalg.pinv(G, rtol=rcond) @ dA

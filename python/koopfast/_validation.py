@@ -20,12 +20,15 @@ def as_matrix(a, name: str, *, ncols: int | None = None) -> np.ndarray:
         raise ShapeError(f"{name} must have {ncols} columns, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise NonFiniteError(f"{name} has NaN or infinite values")
-    return np.ascontiguousarray(arr)
+    # Aligned as well as contiguous: arrays from pickles or shared memory may be unaligned.
+    return np.require(arr, requirements=["C_CONTIGUOUS", "ALIGNED"])
 
 
 def _is_list(a) -> bool:
-    return isinstance(a, Sequence) and not isinstance(a, (str, bytes)) and (
-        len(a) == 0 or np.ndim(a[0]) == 2
+    return (
+        isinstance(a, Sequence)
+        and not isinstance(a, (str, bytes))
+        and (len(a) == 0 or np.ndim(a[0]) == 2)
     )
 
 
@@ -46,7 +49,7 @@ def trajectories(X, U) -> tuple[list[np.ndarray], list[np.ndarray]]:
     xs = [as_matrix(x, f"X[{k}]" if len(xs) > 1 else "X") for k, x in enumerate(xs)]
     nx = xs[0].shape[1]
     out_u = []
-    for k, (x, u) in enumerate(zip(xs, us)):
+    for k, (x, u) in enumerate(zip(xs, us, strict=False)):
         name = f"[{k}]" if len(xs) > 1 else ""
         if x.shape[1] != nx:
             raise ShapeError(f"X{name} has {x.shape[1]} states, X[0] has {nx}")

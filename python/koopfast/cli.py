@@ -35,9 +35,12 @@ def _top_parser() -> _Parser:
     p = _Parser(prog=PROG, description="koopfast: Koopman EDMDc with noise sensitivity.")
     p.add_argument("--version", action="version", version=f"koopfast {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    s = sub.add_parser("study", help="run one of the paper's studies and write a report",
-                       description="Run a study: " + ", ".join([*STUDIES, "all"]) + ". "
-                       "`koopfast study NAME --help` lists its options.")
+    s = sub.add_parser(
+        "study",
+        help="run one of the paper's studies and write a report",
+        description="Run a study: " + ", ".join([*STUDIES, "all"]) + ". "
+        "`koopfast study NAME --help` lists its options.",
+    )
     s.add_argument("name", metavar="NAME", help=f"one of {', '.join([*STUDIES, 'all'])}")
     s.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     return p
@@ -50,8 +53,10 @@ def _study_parser(name: str, mod) -> _Parser:
 
 
 def _all_parser() -> _Parser:
-    p = _Parser(prog=f"{PROG} study all",
-                description="Run every available study into DIR/NAME and write DIR/report.md.")
+    p = _Parser(
+        prog=f"{PROG} study all",
+        description="Run every available study into DIR/NAME and write DIR/report.md.",
+    )
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quick", action="store_true", help="small grids (smoke run)")
     p.add_argument("--seed", type=int, help="root seed passed to every study")
@@ -72,8 +77,13 @@ def _run_all(argv: Sequence[str]) -> int:
     except OSError as e:
         raise StudyUsageError(f"--out: {e}") from None
     (top / "report.md").unlink(missing_ok=True)
-    shared = {"--quick": args.quick, "--no-progress": args.no_progress, "--seed": args.seed,
-              "--workers": args.workers, "--scheduler": args.scheduler}
+    shared = {
+        "--quick": args.quick,
+        "--no-progress": args.no_progress,
+        "--seed": args.seed,
+        "--workers": args.workers,
+        "--scheduler": args.scheduler,
+    }
     # Load and validate every study's arguments before running any of them.
     plan, skipped = [], {}
     for name in STUDIES:

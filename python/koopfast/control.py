@@ -21,10 +21,10 @@ subtracted from the prediction as a constant offset (the paper's "use the learne
 to complement the model constraints"), i.e. the target moves by ``+err``.
 
 Why not the input part of the prediction: the paper writes ``u_hat = u(K, u_o)``, and the last
-``nu`` entries of ``Psi(z_t) K B`` predict the *next input*. The models here are trained on open-loop
-random chattering commands, so that part only learns how the chattering signal persists from one
-hold to the next; it carries no tracking law. The state part of the prediction is what relates
-the input to the robot's motion, which is what the refinement inverts.
+``nu`` entries of ``Psi(z_t) K B`` predict the *next input*. The models here are trained on
+open-loop random chattering commands, so that part only learns how the chattering signal
+persists from one hold to the next; it carries no tracking law. The state part of the
+prediction is what relates the input to the robot's motion, which is what the refinement inverts.
 """
 
 from __future__ import annotations
@@ -57,8 +57,15 @@ class NominalController:
 
     def nominal(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:
         """``u_o`` (2,) at step ``k`` for ``pose`` (3,)."""
-        v, w = kanayama(pose, reference.poses[k], reference.v[k], reference.omega[k],
-                        self.kx, self.ky, self.ktheta)
+        v, w = kanayama(
+            pose,
+            reference.poses[k],
+            reference.v[k],
+            reference.omega[k],
+            self.kx,
+            self.ky,
+            self.ktheta,
+        )
         return np.array([v, w])
 
     def step(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:
@@ -71,6 +78,16 @@ class NominalController:
 def _unwrap_near(angle: float, ref: float) -> float:
     """``angle + 2 pi n`` closest to ``ref`` (the model's theta is unwrapped)."""
     return float(angle + 2.0 * np.pi * np.round((ref - angle) / (2.0 * np.pi)))
+
+
+def _ideal_step(pose: np.ndarray, v: float, w: float, h: float) -> np.ndarray:
+    """Pose (3,) of the ideal unicycle after holding ``(v, w)`` for ``h`` (exact arc)."""
+    half = 0.5 * w * h
+    chord = v * h * (np.sin(half) / half if abs(half) > 1e-12 else 1.0)
+    th = float(pose[2])
+    return np.array(
+        [pose[0] + chord * np.cos(th + half), pose[1] + chord * np.sin(th + half), th + 2 * half]
+    )
 
 
 class KoopmanController:
@@ -99,10 +116,19 @@ class KoopmanController:
         Label in reports.
     """
 
-    def __init__(self, model: EDMDc, correction: NoiseSensitivity | OnlineEstimator | None = None,
-                 nominal: NominalController | None = None, weights=(1.0, 1.0, 0.05),
-                 rho=(0.002, 0.002), bounds=((-1.0, 1.0), (-3.0, 3.0)), iters: int = 20,
-                 name: str | None = None):
+    def __init__(
+        self,
+        model: EDMDc,
+        correction: NoiseSensitivity | OnlineEstimator | None = None,
+        nominal: NominalController | None = None,
+        weights=(1.0, 1.0, 0.05),
+        rho=(0.002, 0.002),
+        bounds=((-1.0, 1.0), (-3.0, 3.0)),
+        iters: int = 20,
+        target: str = "reference",
+        hold: float = 0.1,
+        name: str | None = None,
+    ):
         model._check_fitted()
         if model._custom:
             raise _core.KoopfastError("the Koopman controller needs a built-in (Rust) dictionary")
@@ -110,6 +136,9 @@ class KoopmanController:
         n_out = w.size
         if w.ndim != 1 or not 1 <= n_out <= model.nx_:
             raise _core.ShapeError(f"weights must have 1..{model.nx_} entries, got shape {w.shape}")
+        if target not in ("reference", "nominal"):
+            raise _core.KoopfastError(f"target must be 'reference' or 'nominal', got {target!r}")
+        self.target_mode, self.hold = target, float(hold)
         self.model, self.correction = model, correction
         self.nominal_law = nominal if nominal is not None else NominalController()
         self.n_out = n_out
@@ -123,23 +152,38 @@ class KoopmanController:
             self._offset = correction
         elif correction is not None:
             raise TypeError(
-                f"correction must be None, a NoiseSensitivity or an OnlineEstimator, got {type(correction).__name__}"
+                "correction must be None, a NoiseSensitivity or an OnlineEstimator, "
+                f"got {type(correction).__name__}"
             )
         self.F_ = np.ascontiguousarray(f)
         self.refiner = _core.KoopmanRefiner(
-            model.dictionary_, self.F_, model.nx_, w,
+            model.dictionary_,
+            self.F_,
+            model.nx_,
+            w,
             np.ascontiguousarray(rho, dtype=np.float64),
-            np.ascontiguousarray(bounds, dtype=np.float64), int(iters),
+            np.ascontiguousarray(bounds, dtype=np.float64),
+            int(iters),
         )
         self._target = np.empty(n_out)
 
     def target(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:
-        """The next reference ``r_k+1`` (n_out,): position, then heading unwrapped near ``pose``."""
-        j = min(k + 1, len(reference) - 1)
+        """The target of the refinement (n_out,).
+
+        ``target="reference"``: the next reference ``r_k+1`` (position, then the reference heading
+        unwrapped near ``pose``). ``target="nominal"``: where the ideal unicycle would be after
+        one hold under ``u_o`` (the refinement then makes the real robot behave like the model
+        the nominal law was designed on).
+        """
         t = self._target
-        t[: min(2, self.n_out)] = reference.xy[j, : self.n_out]
-        if self.n_out > 2:
-            t[2] = _unwrap_near(reference.theta[j], float(pose[2]))
+        if self.target_mode == "reference":
+            j = min(k + 1, len(reference) - 1)
+            t[: min(2, self.n_out)] = reference.xy[j, : self.n_out]
+            if self.n_out > 2:
+                t[2] = _unwrap_near(reference.theta[j], float(pose[2]))
+        else:
+            v, w = self.nominal_law.nominal(k, pose, reference)
+            t[:] = _ideal_step(pose, v, w, self.hold)[: self.n_out]
         return t.copy()
 
     def refine(self, pose: np.ndarray, u_o: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -153,7 +197,10 @@ class KoopmanController:
         return self.refiner.refine(x, uo, tg)
 
     def step(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:
-        """The command (2,) to hold over ``[t_k, t_k+1)``; records ``last_nominal``, ``last_target``."""
+        """The command (2,) to hold over ``[t_k, t_k+1)``.
+
+        Records ``last_nominal`` (``u_o``) and ``last_target``.
+        """
         pose = np.ascontiguousarray(pose, dtype=np.float64)
         u_o = self.nominal_law.nominal(k, pose, reference)
         tg = self.target(k, pose, reference)
@@ -192,7 +239,9 @@ class Trajectory:
         return np.mean((self.poses[:, :2] - self.reference.xy) ** 2, axis=0)
 
 
-def track(plant: Rosbot, controller, reference: SemicircleReference, pose0=(0.0, 0.0, 0.0)) -> Trajectory:
+def track(
+    plant: Rosbot, controller, reference: SemicircleReference, pose0=(0.0, 0.0, 0.0)
+) -> Trajectory:
     """Closed loop: reset ``plant`` at ``pose0`` (at rest), then one command per reference sample.
 
     Parameters

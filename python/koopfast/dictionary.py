@@ -14,6 +14,13 @@ import numpy as np
 from . import _core
 
 
+def _count(value, name: str, minimum: int) -> int:
+    """An integer hyperparameter >= minimum, or a KoopfastError naming it."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise _core.KoopfastError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
 class Dictionary:
     """Base class: ``build(nz)`` returns the feature map used by the Rust core."""
 
@@ -44,21 +51,24 @@ class Polynomial(Dictionary):
         self.degree = degree
 
     def build(self, nz: int) -> _core.Dictionary:
-        return _core.Dictionary.polynomial(nz, int(self.degree))
+        return _core.Dictionary.polynomial(nz, _count(self.degree, "degree", 1))
 
 
 class Trigonometric(Dictionary):
     """``[1, z, sin z_a, cos z_a (a in angles), sin z_a z_i, cos z_a z_i (i in multipliers)]``.
 
-    For a unicycle ``z = [x, y, theta, v, omega]``: ``Trigonometric(angles=[2], multipliers=[3, 4])``.
+    For a unicycle ``z = [x, y, theta, v, omega]``:
+    ``Trigonometric(angles=[2], multipliers=[3, 4])``.
     """
 
     def __init__(self, angles: Sequence[int] = (0,), multipliers: Sequence[int] = ()):
-        self.angles = tuple(int(a) for a in angles)
-        self.multipliers = tuple(int(i) for i in multipliers)
+        self.angles = tuple(angles)
+        self.multipliers = tuple(multipliers)
 
     def build(self, nz: int) -> _core.Dictionary:
-        return _core.Dictionary.trigonometric(nz, list(self.angles), list(self.multipliers))
+        angles = [_count(a, "an angle index", 0) for a in self.angles]
+        multipliers = [_count(i, "a multiplier index", 0) for i in self.multipliers]
+        return _core.Dictionary.trigonometric(nz, angles, multipliers)
 
 
 class RadialBasis(Dictionary):
@@ -87,7 +97,10 @@ class Concat(Dictionary):
 
     def __init__(self, *parts: Dictionary):
         if not parts:
-            raise ValueError("Concat needs at least one dictionary")
+            raise _core.KoopfastError("Concat needs at least one dictionary")
+        for p in parts:
+            if not isinstance(p, Dictionary) or isinstance(p, CustomDictionary):
+                raise _core.KoopfastError(f"Concat takes built-in dictionaries, got {p!r}")
         self.parts = tuple(parts)
 
     def get_params(self) -> dict:
@@ -117,10 +130,14 @@ class CustomDictionary(Dictionary):
         jac = np.ascontiguousarray(jac, dtype=np.float64)
         t, nz = Z.shape
         if psi.ndim != 2 or psi.shape[0] != t:
-            raise _core.ShapeError(f"the dictionary must return Psi of shape ({t}, Q), got {psi.shape}")
+            raise _core.ShapeError(
+                f"the dictionary must return Psi of shape ({t}, Q), got {psi.shape}"
+            )
         q = psi.shape[1]
         if jac.shape != (t, q, nz):
-            raise _core.ShapeError(f"the dictionary must return J of shape ({t}, {q}, {nz}), got {jac.shape}")
+            raise _core.ShapeError(
+                f"the dictionary must return J of shape ({t}, {q}, {nz}), got {jac.shape}"
+            )
         out = {"values": psi, "jacobian": jac}
         if hessian:
             if self.hessian is None:
@@ -137,7 +154,7 @@ class CustomDictionary(Dictionary):
     def features(self, xs, us) -> _core.PrecomputedFeatures:
         """Evaluates on every trajectory and wraps the result for the core."""
         vals, jacs, hess = [], [], [] if self.hessian is not None else None
-        for x, u in zip(xs, us):
+        for x, u in zip(xs, us, strict=False):
             e = self.evaluate(np.hstack([x, u]), hessian=self.hessian is not None)
             vals.append(e["values"])
             jacs.append(e["jacobian"])

@@ -35,7 +35,9 @@ class EDMDc:
     modes_ ``W* B`` (Q, nz), X_train_ and U_train_ (lists of the training trajectories).
     """
 
-    def __init__(self, dictionary: Dictionary | None = None, rcond: float = 1e-12, alpha: float | None = None):
+    def __init__(
+        self, dictionary: Dictionary | None = None, rcond: float = 1e-12, alpha: float | None = None
+    ):
         self.dictionary = dictionary
         self.rcond = rcond
         self.alpha = alpha
@@ -64,7 +66,9 @@ class EDMDc:
         self.dictionary_ = d.build(nx + nu)
 
     def _reg(self) -> dict:
-        return {"alpha": float(self.alpha)} if self.alpha is not None else {"rcond": float(self.rcond)}
+        return (
+            {"alpha": float(self.alpha)} if self.alpha is not None else {"rcond": float(self.rcond)}
+        )
 
     @property
     def _custom(self) -> bool:
@@ -95,7 +99,8 @@ class EDMDc:
         self._spectrum = None
         if self.rank_ < self.n_features_:
             warnings.warn(
-                f"G is rank-deficient: rank {self.rank_} of {self.n_features_} at rcond={self.rcond}; "
+                f"G is rank-deficient: rank {self.rank_} of {self.n_features_} "
+                f"at rcond={self.rcond}; "
                 "K is the minimum-norm solution",
                 RankWarning,
                 stacklevel=3,
@@ -103,7 +108,9 @@ class EDMDc:
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "koopman_operator_"):
-            raise _core.KoopfastError(f"this {type(self).__name__} is not fitted yet: call fit(X, U) first")
+            raise _core.KoopfastError(
+                f"this {type(self).__name__} is not fitted yet: call fit(X, U) first"
+            )
 
     # -- spectrum ------------------------------------------------------------------------------
     def _spec(self) -> dict:
@@ -135,6 +142,7 @@ class EDMDc:
     @property
     def B_(self) -> np.ndarray:
         """The selection matrix ``B`` (Q, nz) with ``z = Psi(z) B``."""
+        self._check_fitted()
         b = np.zeros((self.n_features_, len(self.selection_)))
         b[self.selection_, np.arange(len(self.selection_))] = 1.0
         return b
@@ -153,8 +161,9 @@ class EDMDc:
 
     def predict_lifted(self, x, u=None, koopman_operator=None) -> np.ndarray:
         """The whole one-step prediction ``Psi(z) K B``: (nz,) or (n, nz)."""
+        psi = self.transform(x, u)
         k = self.koopman_operator_ if koopman_operator is None else koopman_operator
-        return self.transform(x, u) @ k[:, self.selection_]
+        return psi @ k[:, self.selection_]
 
     def predict(self, x, u=None) -> np.ndarray:
         """Next state: (nx,) for one state ``x`` (nx,) and ``u`` (nu,), (n, nx) for a batch."""
@@ -165,10 +174,21 @@ class EDMDc:
         return self.predict_lifted(x, u)[..., self.nx_ :]
 
     def simulate(self, x0, U) -> np.ndarray:
-        """Rollout ``x_t+1 = predict(x_t, u_t)`` from ``x0`` (nx,) under ``U`` (T, nu): (T+1, nx)."""
+        """Rollout ``x_t+1 = predict(x_t, u_t)`` from ``x0`` (nx,) under ``U`` (T, nu).
+
+        Returns (T+1, nx).
+        """
         self._check_fitted()
-        x = np.asarray(x0, dtype=np.float64).reshape(self.nx_)
-        U = np.asarray(U, dtype=np.float64).reshape(-1, self.nu_)
+        x = np.asarray(x0, dtype=np.float64)
+        if x.shape != (self.nx_,):
+            raise _core.ShapeError(f"x0 must have shape ({self.nx_},), got {x.shape}")
+        U = np.asarray(U, dtype=np.float64)
+        if U.ndim == 1 and self.nu_ == 1:
+            U = U[:, None]
+        if U.ndim != 2 or U.shape[1] != self.nu_:
+            raise _core.ShapeError(f"U must have shape (T, {self.nu_}), got {U.shape}")
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(U))):
+            raise _core.NonFiniteError("x0 or U has NaN or infinite values")
         out = np.empty((U.shape[0] + 1, self.nx_))
         out[0] = x
         f = self.koopman_operator_[:, self.selection_[: self.nx_]]
@@ -240,10 +260,20 @@ class GramAccumulator:
     def n_pairs(self) -> int:
         return self._acc.n_pairs
 
-    def to_model(self) -> EDMDc:
+    def to_model(self, X=None, U=None) -> EDMDc:
+        """The fitted model. Give the whole training data ``X``, ``U`` (the chunks' union) to keep
+        them on the model, as the sensitivities need; they are not refitted."""
         m = EDMDc(self.template.dictionary, self.template.rcond, self.template.alpha)
         m._setup(self.nx, self.nu)
         m.X_train_, m.U_train_ = [], []
+        if X is not None:
+            xs, us = trajectories(X, U)
+            pairs = sum(len(x) - 1 for x in xs)
+            if pairs != self.n_pairs:
+                raise _core.ShapeError(
+                    f"X, U hold {pairs} snapshot pairs but the accumulator has {self.n_pairs}"
+                )
+            m.X_train_, m.U_train_ = xs, us
         m._set_fit(self._acc.fit(**m._reg()))
         return m
 

@@ -135,7 +135,9 @@ def _columns(rows: Sequence[Mapping], columns) -> list[tuple[str, str]]:
     return [(c, c) if isinstance(c, str) else (str(c[0]), str(c[1])) for c in columns]
 
 
-def write_csv(path: str | os.PathLike, rows: Sequence[Mapping], columns: Sequence[str] | None = None) -> Path:
+def write_csv(
+    path: str | os.PathLike, rows: Sequence[Mapping], columns: Sequence[str] | None = None
+) -> Path:
     """Write ``rows`` (a list of dicts, one per line) as CSV, atomically.
 
     Parameters
@@ -181,7 +183,9 @@ def markdown_table(rows: Sequence[Mapping], columns=None, floatfmt: str = "{:.3g
 
     lines = ["| " + " | ".join(esc(h) for _, h in cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
-        lines.append("| " + " | ".join(esc(format_value(r.get(k), floatfmt)) for k, _ in cols) + " |")
+        lines.append(
+            "| " + " | ".join(esc(format_value(r.get(k), floatfmt)) for k, _ in cols) + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -192,11 +196,16 @@ def text_table(rows: Sequence[Mapping], columns=None, floatfmt: str = "{:.3g}") 
     cells = [[format_value(r.get(k), floatfmt) for k, _ in cols] for r in rows]
     heads = [h for _, h in cols]
     widths = [max([len(h)] + [len(row[i]) for row in cells]) for i, h in enumerate(heads)]
-    numeric = [all(isinstance(r.get(k), (int, float, np.number)) or r.get(k) is None for r in rows)
-               for k, _ in cols]
+    numeric = [
+        all(isinstance(r.get(k), (int, float, np.number)) or r.get(k) is None for r in rows)
+        for k, _ in cols
+    ]
 
     def fmt(vals: list[str]) -> str:
-        return "  ".join(v.rjust(w) if num else v.ljust(w) for v, w, num in zip(vals, widths, numeric))
+        return "  ".join(
+            v.rjust(w) if num else v.ljust(w)
+            for v, w, num in zip(vals, widths, numeric, strict=True)
+        )
 
     lines = [fmt(heads), "  ".join("-" * w for w in widths)] + [fmt(c) for c in cells]
     return "\n".join(line.rstrip() for line in lines) + "\n"
@@ -253,8 +262,14 @@ class Progress:
     ...         bar.update()
     """
 
-    def __init__(self, total: int, desc: str = "", stream: TextIO | None = None, width: int = 28,
-                 disable: bool = False):
+    def __init__(
+        self,
+        total: int,
+        desc: str = "",
+        stream: TextIO | None = None,
+        width: int = 28,
+        disable: bool = False,
+    ):
         self.total = max(int(total), 0)
         self.desc = desc
         self.stream = sys.stderr if stream is None else stream
@@ -310,9 +325,10 @@ class Progress:
             self._closed = True
             return
         if self._tty:
-            self.stream.write("\r" + self._line() + ("  interrupted" if interrupted else "") + "\x1b[K\n")
+            self.stream.write(
+                "\r" + self._line() + ("  interrupted" if interrupted else "") + "\x1b[K\n"
+            )
         elif interrupted:
             self.stream.write(self._line() + "  interrupted\n")
         self.stream.flush()
         self._closed = True
-

@@ -29,11 +29,22 @@ def _fitted_with_data(model: EDMDc) -> None:
 
 def _noise_args(noise, nx: int) -> tuple[str, np.ndarray, np.ndarray | None]:
     if hasattr(noise, "expand"):
-        noise = noise.expand(nx)
+        try:
+            noise = noise.expand(nx)
+        except ValueError as e:
+            raise _core.ShapeError(f"the noise model does not fit {nx} noisy coordinates: {e}") from e
     if isinstance(noise, UniformNoise):
-        return "uniform", np.ascontiguousarray(noise.low, float), np.ascontiguousarray(noise.high, float)
+        return (
+            "uniform",
+            np.ascontiguousarray(noise.low, float),
+            np.ascontiguousarray(noise.high, float),
+        )
     if isinstance(noise, GaussianNoise):
-        return "gaussian", np.ascontiguousarray(noise.mean, float), np.ascontiguousarray(noise.std, float)
+        return (
+            "gaussian",
+            np.ascontiguousarray(noise.mean, float),
+            np.ascontiguousarray(noise.std, float),
+        )
     if isinstance(noise, SampledNoise):
         return "samples", np.ascontiguousarray(noise.samples, float), None
     raise TypeError(
@@ -52,24 +63,42 @@ def _warn_rank(model: EDMDc, res: dict) -> None:
         )
 
 
-def delta_koopman(model: EDMDc, dX) -> np.ndarray:
+def delta_koopman(model: EDMDc, dX, dU=None) -> np.ndarray:
     """First-order change ``dK`` (Q, Q) of ``model``'s Koopman operator when its training states
-    move by ``dX`` (same shape as the training states: an array, or a list per trajectory).
+    move by ``dX`` (the shape of the training states: an array, or a list per trajectory) and,
+    if given, its training inputs by ``dU`` (otherwise the inputs are exact).
 
     Golub-Pereyra derivative of the pseudo-inverse, one streaming pass, ``O(M Q^2 + Q^3)``.
     """
     _fitted_with_data(model)
-    dxs = list(dX) if isinstance(dX, (list, tuple)) else [dX]
-    if len(dxs) != len(model.X_train_):
-        raise _core.ShapeError(
-            f"dX needs one array per training trajectory: got {len(dxs)}, the model has {len(model.X_train_)}"
-        )
-    dxs = [as_matrix(d, f"dX[{k}]", ncols=model.nx_) for k, d in enumerate(dxs)]
-    for k, (d, x) in enumerate(zip(dxs, model.X_train_)):
-        if d.shape != x.shape:
-            raise _core.ShapeError(f"dX[{k}] must have the shape of the states {x.shape}, got {d.shape}")
+
+    def per_trajectory(d, name, ncols, like):
+        ds = list(d) if isinstance(d, (list, tuple)) else [d]
+        if len(ds) != len(like):
+            raise _core.ShapeError(
+                f"{name} needs one array per training trajectory: got {len(ds)}, "
+                f"the model has {len(like)}"
+            )
+        ds = [as_matrix(a, f"{name}[{k}]", ncols=ncols) for k, a in enumerate(ds)]
+        for k, (a, x) in enumerate(zip(ds, like, strict=False)):
+            if a.shape != x.shape:
+                raise _core.ShapeError(
+                    f"{name}[{k}] must have the shape {x.shape} of the training data, got {a.shape}"
+                )
+        return ds
+
+    dxs = per_trajectory(dX, "dX", model.nx_, model.X_train_)
+    if dU is not None:
+        dus = per_trajectory(dU, "dU", model.nu_, model.U_train_)
+        dxs = [np.ascontiguousarray(np.hstack([a, b])) for a, b in zip(dxs, dus, strict=False)]
     res = _core.delta_koopman(
-        model._features(), model.X_train_, model.U_train_, model.gram_, model.cross_, dxs, **model._reg()
+        model._features(),
+        model.X_train_,
+        model.U_train_,
+        model.gram_,
+        model.cross_,
+        dxs,
+        **model._reg(),
     )
     _warn_rank(model, res)
     return res["delta_koopman"]
@@ -88,6 +117,8 @@ class NoiseSensitivity:
     n_samples : int, zero-mean noise draws whose first-order responses give a per-step spread.
     random_state : int or None, seed of those draws.
     gap_tol : float, eigenvalues closer than ``gap_tol * max(1, max|lambda|)`` count as repeated.
+    on_inputs : bool, default False. If True the noise model covers ``[x, u]`` (nx + nu entries):
+        the training inputs were measured with noise too.
 
     Attributes
     ----------
@@ -100,8 +131,16 @@ class NoiseSensitivity:
     Sign convention everywhere: ``prediction(K_fitted) - prediction(K_clean)``.
     """
 
-    def __init__(self, model: EDMDc, noise, order: int = 2, n_samples: int = 32, random_state=None,
-                 gap_tol: float = 1e-8):
+    def __init__(
+        self,
+        model: EDMDc,
+        noise,
+        order: int = 2,
+        n_samples: int = 32,
+        random_state=None,
+        gap_tol: float = 1e-8,
+        on_inputs: bool = False,
+    ):
         _fitted_with_data(model)
         if order not in (1, 2):
             raise _core.KoopfastError(f"order must be 1 or 2, got {order!r}")
@@ -109,8 +148,18 @@ class NoiseSensitivity:
             raise _core.KoopfastError(f"n_samples must be a nonnegative integer, got {n_samples!r}")
         self.model, self.noise, self.order = model, noise, order
         self.n_samples, self.random_state, self.gap_tol = int(n_samples), random_state, gap_tol
-        kind, p1, p2 = _noise_args(noise, model.nx_)
-        args = (model._features(), model.X_train_, model.U_train_, model.gram_, model.cross_, kind, p1, p2)
+        self.on_inputs = bool(on_inputs)
+        kind, p1, p2 = _noise_args(noise, model.nx_ + (model.nu_ if on_inputs else 0))
+        args = (
+            model._features(),
+            model.X_train_,
+            model.U_train_,
+            model.gram_,
+            model.cross_,
+            kind,
+            p1,
+            p2,
+        )
         res = _core.noise_mean_delta_koopman(*args, order, **model._reg())
         _warn_rank(model, res)
         self.delta_koopman_ = res["delta_koopman"]
@@ -124,7 +173,9 @@ class NoiseSensitivity:
     def _eigen(self) -> dict | None:
         if self._eig is None:
             try:
-                self._eig = _core.eigen_sensitivity(self.model.koopman_operator_, self.delta_koopman_, self.gap_tol)
+                self._eig = _core.eigen_sensitivity(
+                    self.model.koopman_operator_, self.delta_koopman_, self.gap_tol
+                )
             except _core.NearRepeatedEigenvaluesError as e:
                 warnings.warn(str(e), ModalFallbackWarning, stacklevel=3)
                 self._eig = {}
@@ -153,7 +204,11 @@ class NoiseSensitivity:
         if d is None:
             raise _core.NearRepeatedEigenvaluesError("eigenvalue sensitivities are undefined here")
         clean = np.abs(lam - d)
-        return {"fitted": np.abs(lam), "clean_estimate": clean, "crosses_unit_circle": (np.abs(lam) > 1) != (clean > 1)}
+        return {
+            "fitted": np.abs(lam),
+            "clean_estimate": clean,
+            "crosses_unit_circle": (np.abs(lam) > 1) != (clean > 1),
+        }
 
     def eigen_tensors(self, max_q: int = 24):
         """The paper's per-element tensors ``c_lambda`` (Q,Q,Q), ``c_xi`` and ``c_w`` (Q,Q,Q,Q),
@@ -161,7 +216,9 @@ class NoiseSensitivity:
         return _core.paper_tensors(self.model.koopman_operator_, max_q)
 
     # -- prediction error ----------------------------------------------------------------------
-    def error_matrix(self, method: str = "direct", n_modes: int | None = None, horizon: int = 1) -> np.ndarray:
+    def error_matrix(
+        self, method: str = "direct", n_modes: int | None = None, horizon: int = 1
+    ) -> np.ndarray:
         """``D`` (Q, nz) with ``error(z) = Psi(z) D``.
 
         ``method="direct"``: ``dK B`` (``d(K^n) B`` by the exact power sum for ``horizon=n``).
@@ -202,8 +259,9 @@ class NoiseSensitivity:
             kept.append(r)
         return kept
 
-    def prediction_error(self, x, u=None, method: str = "direct", n_modes: int | None = None,
-                         horizon: int = 1) -> np.ndarray:
+    def prediction_error(
+        self, x, u=None, method: str = "direct", n_modes: int | None = None, horizon: int = 1
+    ) -> np.ndarray:
         """Estimated error of the state prediction, ``pred(K_fitted) - pred(K_clean)``:
         (nx,) for one point, (n, nx) for a batch. See ``error_matrix`` for the options."""
         m = self.model
@@ -228,7 +286,9 @@ class NoiseSensitivity:
         """The fitted model with ``K - delta_koopman_`` (the estimate of the clean model)."""
         return self.model.with_koopman_operator(self.model.koopman_operator_ - self.delta_koopman_)
 
-    def online(self, outputs: str = "state", method: str = "direct", n_modes: int | None = None) -> OnlineEstimator:
+    def online(
+        self, outputs: str = "state", method: str = "direct", n_modes: int | None = None
+    ) -> OnlineEstimator:
         """The per-step estimator for control loops (everything else precomputed here).
 
         ``outputs="state"`` reports the nx state entries, ``"all"`` also the predicted input.
@@ -242,8 +302,11 @@ class NoiseSensitivity:
         f = np.ascontiguousarray(m.koopman_operator_[:, sel])
         d = np.ascontiguousarray(self.error_matrix(method, n_modes))
         n_out = m.nx_ if outputs == "state" else m.nx_ + m.nu_
-        return OnlineEstimator(_core.OnlineEstimator(m.dictionary_, f, d, np.ascontiguousarray(self.ensemble_), n_out),
-                               m.nx_, m.nu_)
+        return OnlineEstimator(
+            _core.OnlineEstimator(m.dictionary_, f, d, np.ascontiguousarray(self.ensemble_), n_out),
+            m.nx_,
+            m.nu_,
+        )
 
 
 class OnlineEstimator:
@@ -262,7 +325,9 @@ class OnlineEstimator:
 
     def corrected(self, x, u) -> np.ndarray:
         """The corrected one-step prediction ``Psi (K - dK) B``: (n_out,)."""
-        return self._core.corrected(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64))
+        return self._core.corrected(
+            np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64)
+        )
 
     def step_batch(self, X, U):
         """X (n, nx), U (n, nu) -> (pred, err, std), each (n, n_out)."""

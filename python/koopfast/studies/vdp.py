@@ -100,15 +100,21 @@ FIGURE_CASE = (20000, 0.2)
 #: method.md's independent numpy reference: MSE(estimate - true) / MSE(true) of the x2 one-step
 #: error, mean of 5 seeds; REFERENCE[estimator][c][M]
 REFERENCE = {
-    "first_order_exact": {0.1: {2000: 0.76, 20000: 0.71, 200000: 0.84},
-                          0.2: {2000: 0.91, 20000: 0.80, 200000: 0.85},
-                          0.4: {2000: 1.08, 20000: 0.83, 200000: 0.86}},
-    "first_order_mean": {0.1: {2000: 1.01, 20000: 0.70, 200000: 0.74},
-                         0.2: {2000: 1.12, 20000: 0.76, 200000: 0.71},
-                         0.4: {2000: 1.98, 20000: 0.88, 200000: 0.77}},
-    "second_order": {0.1: {2000: 0.25, 20000: 0.08, 200000: 0.006},
-                     0.2: {2000: 0.29, 20000: 0.11, 200000: 0.05},
-                     0.4: {2000: 1.42, 20000: 0.42, 200000: 0.39}},
+    "first_order_exact": {
+        0.1: {2000: 0.76, 20000: 0.71, 200000: 0.84},
+        0.2: {2000: 0.91, 20000: 0.80, 200000: 0.85},
+        0.4: {2000: 1.08, 20000: 0.83, 200000: 0.86},
+    },
+    "first_order_mean": {
+        0.1: {2000: 1.01, 20000: 0.70, 200000: 0.74},
+        0.2: {2000: 1.12, 20000: 0.76, 200000: 0.71},
+        0.4: {2000: 1.98, 20000: 0.88, 200000: 0.77},
+    },
+    "second_order": {
+        0.1: {2000: 0.25, 20000: 0.08, 200000: 0.006},
+        0.2: {2000: 0.29, 20000: 0.11, 200000: 0.05},
+        0.4: {2000: 1.42, 20000: 0.42, 200000: 0.39},
+    },
 }
 
 
@@ -173,7 +179,9 @@ def _c_key(c: float) -> int:
 def make_data(spec: TrialSpec) -> TrialData:
     """Simulate the trial's training trajectory and test run and draw its noise (seeded by the
     spec alone)."""
-    traj_ss, test_ss = np.random.SeedSequence(spec.seed, spawn_key=(spec.n_pairs, spec.trial)).spawn(2)
+    traj_ss, test_ss = np.random.SeedSequence(
+        spec.seed, spawn_key=(spec.n_pairs, spec.trial)
+    ).spawn(2)
     noise_ss, ens_ss = np.random.SeedSequence(
         spec.seed, spawn_key=(spec.n_pairs, spec.trial, _c_key(spec.c))
     ).spawn(2)
@@ -183,6 +191,17 @@ def make_data(spec: TrialSpec) -> TrialData:
     Xn, dX = add_noise(X, noise, np.random.default_rng(noise_ss), return_noise=True)
     seed = int(ens_ss.generate_state(1, np.uint32)[0])
     return TrialData(X, U, np.ascontiguousarray(Xn), np.ascontiguousarray(dX), Xt, Ut, noise, seed)
+
+
+def _aligned(a: np.ndarray) -> np.ndarray:
+    # Arrays deserialized by Dask can be unaligned views of network frames, which the core
+    # rejects; copy those (a no-op for ordinary arrays).
+    return np.require(a, np.float64, ["C_CONTIGUOUS", "ALIGNED"])
+
+
+def _aligned_data(d: TrialData) -> TrialData:
+    arrays = {k: _aligned(getattr(d, k)) for k in ("X", "U", "Xn", "dX", "Xt", "Ut")}
+    return TrialData(**arrays, noise=d.noise, ensemble_seed=d.ensemble_seed)
 
 
 def _template(spec: TrialSpec):
@@ -205,7 +224,7 @@ def accumulate_chunk(data: TrialData, which: str, k: int, spec: TrialSpec) -> Gr
     X = {"clean": data.X, "noisy": data.Xn}[which]
     start, stop = chunk_bounds(spec.n_pairs, spec.chunk_pairs)[k]
     acc = GramAccumulator(_template(spec), X.shape[1], data.U.shape[1])
-    return acc.add(X[start:stop], data.U[start:stop])
+    return acc.add(_aligned(X[start:stop]), _aligned(data.U[start:stop]))
 
 
 def _merge(spec: TrialSpec, accs: Sequence[GramAccumulator], nx: int, nu: int) -> EDMDc:
@@ -233,7 +252,11 @@ def _scores(est: np.ndarray, true: np.ndarray) -> dict:
     for i, s in enumerate(STATES):
         mse = float(np.mean((est[:, i] - true[:, i]) ** 2))
         mse_true = float(np.mean(true[:, i] ** 2))
-        out[s] = {"mse": mse, "mse_true": mse_true, "ratio": mse / mse_true if mse_true > 0 else math.nan}
+        out[s] = {
+            "mse": mse,
+            "mse_true": mse_true,
+            "ratio": mse / mse_true if mse_true > 0 else math.nan,
+        }
     return out
 
 
@@ -264,6 +287,7 @@ def finish_trial(spec: TrialSpec, data: TrialData, clean_accs=None, noisy_accs=N
         (n_test + 1, 1), ``true`` and one (n_test, 2) array per estimator, ``std`` (n_test, 2).
     """
     t0 = time.perf_counter()
+    data = _aligned_data(data)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         clean, noisy = _fit_models(spec, data, clean_accs, noisy_accs)
@@ -275,8 +299,9 @@ def finish_trial(spec: TrialSpec, data: TrialData, clean_accs=None, noisy_accs=N
         est = {"first_order_exact": psi @ dk[:, noisy.selection_[:nx]]}
         s1 = NoiseSensitivity(noisy, data.noise, order=1, n_samples=0)
         est["first_order_mean"] = s1.prediction_error(xt, ut)
-        s2 = NoiseSensitivity(noisy, data.noise, order=2, n_samples=spec.n_samples,
-                              random_state=data.ensemble_seed)
+        s2 = NoiseSensitivity(
+            noisy, data.noise, order=2, n_samples=spec.n_samples, random_state=data.ensemble_seed
+        )
         est["second_order"] = s2.prediction_error(xt, ut)
         std = s2.prediction_std(xt, ut)
     counts: dict[str, int] = {}
@@ -287,8 +312,12 @@ def finish_trial(spec: TrialSpec, data: TrialData, clean_accs=None, noisy_accs=N
         "metrics": {name: _scores(e, true) for name, e in est.items()},
         "band": band_scores(est["second_order"], std, true, spec.coverage_k),
         "warnings": counts,
-        "ranks": {"clean": clean.rank_, "noisy": noisy.rank_, "first_order_perturbed": s1.perturbed_rank_,
-                  "second_order_perturbed": s2.perturbed_rank_},
+        "ranks": {
+            "clean": clean.rank_,
+            "noisy": noisy.rank_,
+            "first_order_perturbed": s1.perturbed_rank_,
+            "second_order_perturbed": s2.perturbed_rank_,
+        },
         "noise_high": np.asarray(data.noise.high, dtype=float),
         "seconds": time.perf_counter() - t0,
         "arrays": {"Xt": data.Xt, "Ut": data.Ut, "true": true, **est, "std": std},
@@ -302,7 +331,9 @@ def run_trial(spec: TrialSpec) -> dict:
     accs: tuple = (None, None)
     if spec.chunk_pairs is not None:
         n = len(chunk_bounds(spec.n_pairs, spec.chunk_pairs))
-        accs = tuple([accumulate_chunk(data, w, k, spec) for k in range(n)] for w in ("clean", "noisy"))
+        accs = tuple(
+            [accumulate_chunk(data, w, k, spec) for k in range(n)] for w in ("clean", "noisy")
+        )
     res = finish_trial(spec, data, *accs)
     res["seconds"] = time.perf_counter() - t0
     return res
@@ -322,13 +353,19 @@ def _dask_submit(client, spec: TrialSpec):
         return client.submit(run_trial, spec, pure=False)
     data = client.submit(make_data, spec, pure=False)
     n = len(chunk_bounds(spec.n_pairs, spec.chunk_pairs))
-    accs = [[client.submit(accumulate_chunk, data, w, k, spec, pure=False) for k in range(n)]
-            for w in ("clean", "noisy")]
+    accs = [
+        [client.submit(accumulate_chunk, data, w, k, spec, pure=False) for k in range(n)]
+        for w in ("clean", "noisy")
+    ]
     return client.submit(finish_trial, spec, data, accs[0], accs[1], pure=False)
 
 
-def run_trials(specs: Sequence[TrialSpec], workers: int = 1, client=None,
-               on_done: Callable[[], None] | None = None) -> list[dict]:
+def run_trials(
+    specs: Sequence[TrialSpec],
+    workers: int = 1,
+    client=None,
+    on_done: Callable[[], None] | None = None,
+) -> list[dict]:
     """Run trials and return their results in the order of ``specs``.
 
     Parameters
@@ -367,8 +404,9 @@ def run_trials(specs: Sequence[TrialSpec], workers: int = 1, client=None,
 
         n = min(workers, len(specs))
         threads = max(1, (os.cpu_count() or 1) // n)
-        pool = cf.ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                                      initargs=(threads,))
+        pool = cf.ProcessPoolExecutor(
+            n, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(threads,)
+        )
         try:
             futs = {pool.submit(run_trial, specs[i]): i for i in order}
             for f in cf.as_completed(futs):
@@ -396,7 +434,11 @@ def trial_rows(results: Sequence[dict]) -> list[dict]:
             row = {**base, "estimator": name}
             for s in STATES:
                 m = r["metrics"][name][s]
-                row |= {f"mse_{s}": m["mse"], f"mse_true_{s}": m["mse_true"], f"ratio_{s}": m["ratio"]}
+                row |= {
+                    f"mse_{s}": m["mse"],
+                    f"mse_true_{s}": m["mse_true"],
+                    f"ratio_{s}": m["ratio"],
+                }
             rows.append(row | {"warnings": warn})
         row = {**base, "estimator": BAND}
         for s in STATES:
@@ -427,15 +469,22 @@ def aggregate(results: Sequence[dict]) -> list[dict]:
                 ratios = [x["ratio"] for x in m]
                 mse = _nanmean([x["mse"] for x in m])
                 mse_true = _nanmean([x["mse_true"] for x in m])
-                row |= {f"ratio_{s}": _nanmean(ratios),
-                        f"median_ratio_{s}": float(np.nanmedian(ratios)) if np.isfinite(ratios).any() else math.nan,
-                        f"ratio_of_means_{s}": mse / mse_true if mse_true > 0 else math.nan,
-                        f"mse_{s}": mse, f"mse_true_{s}": mse_true}
+                row |= {
+                    f"ratio_{s}": _nanmean(ratios),
+                    f"median_ratio_{s}": float(np.nanmedian(ratios))
+                    if np.isfinite(ratios).any()
+                    else math.nan,
+                    f"ratio_of_means_{s}": mse / mse_true if mse_true > 0 else math.nan,
+                    f"mse_{s}": mse,
+                    f"mse_true_{s}": mse_true,
+                }
             rows.append(row)
         row = {"M": M, "c": c, "estimator": BAND, "trials": len(rs)}
         for s in STATES:
-            row |= {f"coverage_{s}": _nanmean([r["band"][s]["coverage"] for r in rs]),
-                    f"width_{s}": _nanmean([r["band"][s]["width"] for r in rs])}
+            row |= {
+                f"coverage_{s}": _nanmean([r["band"][s]["coverage"] for r in rs]),
+                f"width_{s}": _nanmean([r["band"][s]["width"] for r in rs]),
+            }
         rows.append(row)
     return rows
 
@@ -482,7 +531,11 @@ def _figure_case(pairs, noise) -> tuple[int, float]:
     return M, c
 
 
-_COLORS = {"first_order_exact": "tab:orange", "first_order_mean": "tab:green", "second_order": "tab:blue"}
+_COLORS = {
+    "first_order_exact": "tab:orange",
+    "first_order_mean": "tab:green",
+    "second_order": "tab:blue",
+}
 _NOISE_COLORS = ["tab:blue", "tab:orange", "tab:red", "tab:purple", "tab:green", "tab:brown"]
 
 
@@ -498,29 +551,51 @@ def _new_figure(size):
 def figure_error(results: Sequence[dict], M: int, c: float, k: float):
     """The paper's Fig. 3: estimated and true x2 error over the test steps (trial 0 with the
     +-k std band, and the mean over trials as in the paper)."""
-    rs = sorted((r for r in results if r["spec"]["n_pairs"] == M and r["spec"]["c"] == c),
-                key=lambda r: r["spec"]["trial"])
+    rs = sorted(
+        (r for r in results if r["spec"]["n_pairs"] == M and r["spec"]["c"] == c),
+        key=lambda r: r["spec"]["trial"],
+    )
     fig = _new_figure((8.0, 6.4))
     axes = fig.subplots(2, 1, sharex=True)
-    for ax, title, pick in ((axes[0], f"trial {rs[0]['spec']['trial']}", rs[:1]),
-                            (axes[1], f"mean over {len(rs)} trials (as in the paper)", rs)):
-        arr = {key: np.mean([r["arrays"][key][:, 1] for r in pick], axis=0)
-               for key in ("true", *ESTIMATORS)}
+    for ax, title, pick in (
+        (axes[0], f"trial {rs[0]['spec']['trial']}", rs[:1]),
+        (axes[1], f"mean over {len(rs)} trials (as in the paper)", rs),
+    ):
+        arr = {
+            key: np.mean([r["arrays"][key][:, 1] for r in pick], axis=0)
+            for key in ("true", *ESTIMATORS)
+        }
         t = np.arange(1, arr["true"].size + 1)
         if len(pick) == 1:
             center, sd = arr["second_order"], pick[0]["arrays"]["std"][:, 1]
-            ax.fill_between(t, center - k * sd, center + k * sd, color="tab:blue", alpha=0.18, lw=0,
-                            label=f"second order $\\pm{k:g}$ std")
+            ax.fill_between(
+                t,
+                center - k * sd,
+                center + k * sd,
+                color="tab:blue",
+                alpha=0.18,
+                lw=0,
+                label=f"second order $\\pm{k:g}$ std",
+            )
         ax.plot(t, arr["true"], "r*-", ms=6, lw=1.0, label="true error")
         for name, mk in zip(ESTIMATORS, ("s", "^", "o"), strict=True):
-            ax.plot(t, arr[name], marker=mk, ms=4, lw=0.9, color=_COLORS[name], mfc="none",
-                    label=LABELS[name])
+            ax.plot(
+                t,
+                arr[name],
+                marker=mk,
+                ms=4,
+                lw=0.9,
+                color=_COLORS[name],
+                mfc="none",
+                label=LABELS[name],
+            )
         ax.axhline(0, color="0.6", lw=0.6)
         ax.set_ylabel(r"one-step error of $x_2$")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
     axes[1].set_xlabel("test step t")
-    axes[0].legend(fontsize=8, loc="best", ncol=2)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8.5, loc="outside lower center", ncol=3)
     fig.suptitle(f"Van der Pol: estimated vs true prediction error, M = {M:g}, c = {c:g}")
     return fig
 
@@ -554,7 +629,9 @@ def figure_ratio(agg: Sequence[dict], pairs, noise):
     handles.append(Line2D([], [], ls=":", marker="x", color="0.3"))
     labels.append("method.md reference")
     axes[2].legend(handles, labels, fontsize=8, loc="best")
-    fig.suptitle("Van der Pol: estimator quality against the number of training pairs (lower is better)")
+    fig.suptitle(
+        "Van der Pol: estimator quality against the number of training pairs (lower is better)"
+    )
     return fig
 
 
@@ -609,9 +686,22 @@ class StudyConfig:
 
 def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
     """The grid, M-major then c then trial."""
-    return [TrialSpec(int(M), float(c), t, cfg.seed, cfg.n_test, cfg.n_samples, cfg.degree,
-                      cfg.chunk_pairs, cfg.coverage_k)
-            for M in cfg.pairs for c in cfg.noise for t in range(cfg.trials)]
+    return [
+        TrialSpec(
+            int(M),
+            float(c),
+            t,
+            cfg.seed,
+            cfg.n_test,
+            cfg.n_samples,
+            cfg.degree,
+            cfg.chunk_pairs,
+            cfg.coverage_k,
+        )
+        for M in cfg.pairs
+        for c in cfg.noise
+        for t in range(cfg.trials)
+    ]
 
 
 def _save_arrays(path: Path, results: Sequence[dict]) -> None:
@@ -645,41 +735,96 @@ def _reference_markdown() -> str:
     return rp.markdown_table(rows)
 
 
+_HEADER = """\
+- Command: `{argv}`
+- Grid: {grid}; {n_test} test steps; dictionary Polynomial(degree={degree}) (Q = 20 for
+  degree 3); second-order ensemble of {S} draws; seed {seed}{chunk}.
+- Wall time: {seconds:.1f} s.
+"""
+
+_SETTING = """\
+- Training: one trajectory of `collect_vanderpol(M)` (x(0) ~ U[-1,1]^2, u ~ U[-1,1], Ts = 0.01 s,
+  RK4); noise U[0, c |x(0)|] per state (`paper_uniform(c, abs(X[0]))`) on the states; clean and
+  noisy EDMDc models fitted on the same trajectory.
+- Test: the true system from a random state under a random input for {n_test} steps; one-step
+  predictions from the visited true states.
+- True error: prediction with K(noisy) minus prediction with K(clean).
+- Estimators: **first order, exact** = `delta_koopman(noisy, dX)` with the realized noise `dX`;
+  **first order, mean** = `NoiseSensitivity(order=1, n_samples=0)` (the paper's practical form);
+  **second order** = `NoiseSensitivity(order=2, n_samples={S})`; **band** = the second-order
+  estimate +- {k:g} x `prediction_std` (the ensemble's per-step standard deviation).
+- Scores per trial: MSE = mean over test steps of (estimate - true)^2 (paper eq. mse);
+  ratio = MSE / MSE(true) (1 = no better than predicting zero; lower is better). Tables show the
+  mean over trials of the per-trial ratio unless stated otherwise. Band coverage = fraction of
+  test steps with |true - second order| <= {k:g} std; band width = rms(std) / rms(true).
+- Seeds: trial (M, t) draws its trajectory and test run from
+  `SeedSequence(seed, spawn_key=(M, t))`, its noise and ensemble from
+  `SeedSequence(seed, spawn_key=(M, t, round(1e9 c)))`: results do not depend on execution order,
+  worker count or executor, and the noise levels of one (M, t) share the clean trajectory.
+"""
+
+_CHUNK_NOTE = """\
+- Chunked fitting: the clean and noisy K were accumulated chunk by chunk (`GramAccumulator`,
+  merged in chunk order); the sensitivities still ran on the full noisy training trajectory.
+"""
+
+
+def _character(agg, pairs, noise) -> str:
+    """Facts to compare with method.md: where second order beats first order, and M trends."""
+    look = {(r["estimator"], r["M"], r["c"]): r.get("ratio_x2") for r in agg}
+    med = {(r["estimator"], r["M"], r["c"]): r.get("median_ratio_x2") for r in agg}
+    lines = []
+    for c in noise:
+        for other in ("first_order_mean", "first_order_exact"):
+            wins = [M for M in pairs if look[("second_order", M, c)] < look[(other, M, c)]]
+            wins_med = [M for M in pairs if med[("second_order", M, c)] < med[(other, M, c)]]
+            lines.append(
+                f"- c = {c:g}: second order below {LABELS[other]} at {len(wins)} of {len(pairs)} M "
+                f"in the mean ratio, {len(wins_med)} of {len(pairs)} in the median."
+            )
+        if len(pairs) > 1:
+            lo, hi = pairs[0], pairs[-1]
+            trend = ", ".join(
+                f"{n.replace('_', ' ')} {look[(n, lo, c)]:.3g} -> {look[(n, hi, c)]:.3g}"
+                for n in ESTIMATORS
+            )
+            lines.append(f"- c = {c:g}, M = {lo:g} -> {hi:g} (mean ratio): {trend}.")
+    return "\n".join(lines) + "\n"
+
+
 def _report(cfg: StudyConfig, agg, results, figures: dict, seconds: float, argv: str) -> str:
     pairs, noise = sorted(cfg.pairs), list(cfg.noise)
     n_warn = sum(1 for r in results if r["warnings"].get("RankChangeWarning"))
-    warn_cases = sorted({(r["spec"]["n_pairs"], r["spec"]["c"]) for r in results
-                         if r["warnings"].get("RankChangeWarning")})
+    warn_cases = sorted(
+        {
+            (r["spec"]["n_pairs"], r["spec"]["c"])
+            for r in results
+            if r["warnings"].get("RankChangeWarning")
+        }
+    )
     k = cfg.coverage_k
+    grid = (
+        f"M in {{{', '.join(f'{m:g}' for m in pairs)}}} x c in "
+        f"{{{', '.join(f'{c:g}' for c in noise)}}} x {cfg.trials} trials"
+    )
+    chunk = f"; chunked fitting, {cfg.chunk_pairs} pairs per chunk" if cfg.chunk_pairs else ""
     parts = [
         "# Van der Pol parametric study (paper Sec. VI-A)\n",
-        f"Command: `{argv}`  \n"
-        f"Grid: M in {{{', '.join(f'{m:g}' for m in pairs)}}} x c in {{{', '.join(f'{c:g}' for c in noise)}}} "
-        f"x {cfg.trials} trials; {cfg.n_test} test steps; dictionary Polynomial(degree={cfg.degree}) "
-        f"(Q = 20 for degree 3); second-order ensemble of {cfg.n_samples} draws; seed {cfg.seed}"
-        + (f"; chunked fitting, {cfg.chunk_pairs} pairs per chunk" if cfg.chunk_pairs else "")
-        + f".  \nWall time: {seconds:.1f} s.\n",
+        _HEADER.format(
+            argv=argv,
+            grid=grid,
+            n_test=cfg.n_test,
+            degree=cfg.degree,
+            S=cfg.n_samples,
+            seed=cfg.seed,
+            chunk=chunk,
+            seconds=seconds,
+        ),
         "## Setting\n",
-        "- Training: one trajectory of `collect_vanderpol(M)` (x(0) ~ U[-1,1]^2, u ~ U[-1,1], Ts = 0.01 s, RK4); "
-        "noise U[0, c |x(0)|] per state (`paper_uniform(c, abs(X[0]))`) on the states; clean and noisy "
-        "EDMDc models from the same trajectory.\n"
-        f"- Test: the true system from a random state under a random input for {cfg.n_test} steps; one-step "
-        "predictions from the visited true states.\n"
-        "- True error: prediction with K(noisy) minus prediction with K(clean).\n"
-        "- Estimators: **first order, exact** = `delta_koopman(noisy, dX)` with the realized noise; "
-        "**first order, mean** = `NoiseSensitivity(order=1, n_samples=0)` (the paper's practical form); "
-        f"**second order** = `NoiseSensitivity(order=2, n_samples={cfg.n_samples})`; **band** = second order "
-        f"+- {k:g} x `prediction_std` (the ensemble's per-step standard deviation).\n"
-        "- Scores per trial: MSE = mean over test steps of (estimate - true)^2 (paper eq. mse); "
-        "ratio = MSE / MSE(true) (1 = no better than predicting zero; lower is better). Tables show the "
-        "mean over trials of the per-trial ratio unless stated. Band coverage = fraction of test steps with "
-        f"|true - second order| <= {k:g} std; band width = rms(std) / rms(true).\n"
-        "- Seeds: trial (M, t) uses `SeedSequence(seed, spawn_key=(M, t))` for its trajectory and test run, "
-        "`SeedSequence(seed, spawn_key=(M, t, round(1e9 c)))` for its noise and ensemble: results do not "
-        "depend on execution order, workers or executor; noise levels share the clean trajectory.\n"
-        + ("- Chunked fitting: the clean and noisy K were accumulated chunk by chunk (GramAccumulator, "
-           "merged in order); the sensitivities still ran on the full training trajectory.\n"
-           if cfg.chunk_pairs else ""),
+        _SETTING.format(n_test=cfg.n_test, S=cfg.n_samples, k=k),
+        _CHUNK_NOTE if cfg.chunk_pairs else "",
+        "## Comparison with method.md, in character\n",
+        _character(agg, pairs, noise),
         "## MSE ratio of the x2 one-step error (mean over trials)\n",
         rp.markdown_table(_pivot(agg, "ratio_x2", ESTIMATORS, pairs, noise)),
         "\n### Compared with method.md (run / reference, where the grids overlap)\n",
@@ -694,7 +839,12 @@ def _report(cfg: StudyConfig, agg, results, figures: dict, seconds: float, argv:
         "\nMean MSE over trials (the paper's averaged eq. mse, x2):\n",
         rp.markdown_table(_pivot(agg, "mse_x2", ESTIMATORS, pairs, noise)),
         "\nMean MSE(true), i.e. the size of the true x2 error:\n",
-        rp.markdown_table(_pivot(agg, "mse_true_x2", ESTIMATORS[:1], pairs, noise)),
+        rp.markdown_table(
+            [
+                r | {"estimator": "true error"}
+                for r in _pivot(agg, "mse_true_x2", ESTIMATORS[:1], pairs, noise)
+            ]
+        ),
         "\n## x1 one-step error: MSE ratio (mean over trials)\n",
         rp.markdown_table(_pivot(agg, "ratio_x1", ESTIMATORS, pairs, noise)),
         f"\n## Second-order +- {k:g} std band\n",
@@ -713,14 +863,20 @@ def _report(cfg: StudyConfig, agg, results, figures: dict, seconds: float, argv:
         ]
     parts += [
         "\n## Warnings\n",
-        f"{n_warn} of {len(results)} trials raised `RankChangeWarning` (the linearized G + dG has another "
-        "numerical rank than G)" + (f", in the cases (M, c) = {', '.join(f'({m:g}, {c:g})' for m, c in warn_cases)}"
-                                    if warn_cases else "") + ".\n",
+        f"{n_warn} of {len(results)} trials raised `RankChangeWarning` (the linearized G + dG "
+        "has another numerical rank than G)"
+        + (
+            f", in the cases (M, c) = {', '.join(f'({m:g}, {c:g})' for m, c in warn_cases)}"
+            if warn_cases
+            else ""
+        )
+        + ".\n",
         "\n## Files\n",
-        "`results.json` (written last, `complete: true`), `trials.csv` (one row per trial x estimator), "
-        "`summary.csv` (aggregates), `arrays.npz` (per trial: test states `Xt`, inputs `Ut`, `true`, the "
-        "estimates and `std`, keys `M{M}_c{c}_t{trial}/{name}`)"
-        + (", the PNG figures" if figures else "") + ".\n",
+        "`results.json` (written last, `complete: true`), `trials.csv` (one row per trial x "
+        "estimator), `summary.csv` (aggregates), `arrays.npz` (per trial: test states `Xt`, inputs "
+        "`Ut`, `true`, the estimates and `std`, keys `M{M}_c{c}_t{trial}/{name}`)"
+        + (", the PNG figures" if figures else "")
+        + ".\n",
     ]
     return "\n".join(p.rstrip("\n") + "\n" for p in parts)
 
@@ -729,17 +885,31 @@ def summary_text(agg, cfg: StudyConfig) -> str:
     """The one-screen summary: x2 ratio (mean over trials) per estimator and c against M, and the
     band coverage."""
     pairs, noise = sorted(cfg.pairs), list(cfg.noise)
-    short = {"first_order_exact": "1st exact", "first_order_mean": "1st mean", "second_order": "2nd order",
-             BAND: f"2nd +-{cfg.coverage_k:g}sd cover"}
-    rows = _pivot(agg, "ratio_x2", ESTIMATORS, pairs, noise) + _pivot(agg, "coverage_x2", [BAND], pairs, noise)
+    short = {
+        "first_order_exact": "1st exact",
+        "first_order_mean": "1st mean",
+        "second_order": "2nd order",
+        BAND: f"2nd +-{cfg.coverage_k:g}sd cover",
+    }
+    rows = _pivot(agg, "ratio_x2", ESTIMATORS, pairs, noise) + _pivot(
+        agg, "coverage_x2", [BAND], pairs, noise
+    )
     for r in rows:
         r["estimator"] = short[r["estimator"]]
-    return ("MSE(est - true) / MSE(true), x2 one-step error, mean over trials (band: coverage)\n"
-            + rp.text_table(rows))
+    return (
+        "MSE(est - true) / MSE(true), x2 one-step error, mean over trials (band: coverage)\n"
+        + rp.text_table(rows)
+    )
 
 
-def run_study(cfg: StudyConfig, out: str | os.PathLike, workers: int = 1, client=None,
-              progress: bool = True, argv: str = "koopfast study vdp") -> dict:
+def run_study(
+    cfg: StudyConfig,
+    out: str | os.PathLike,
+    workers: int = 1,
+    client=None,
+    progress: bool = True,
+    argv: str = "koopfast study vdp",
+) -> dict:
     """Run the grid and write the study folder.
 
     Files: ``arrays.npz``, ``trials.csv``, ``summary.csv``, the figures, ``report.md`` and, last,
@@ -768,15 +938,24 @@ def run_study(cfg: StudyConfig, out: str | os.PathLike, workers: int = 1, client
     doc = {
         "study": "vdp",
         "config": {k: v for k, v in asdict(cfg).items() if k != "extra"},
-        "executor": "dask" if client is not None else ("processes" if workers > 1 else "in-process"),
+        "executor": "dask"
+        if client is not None
+        else ("processes" if workers > 1 else "in-process"),
         "workers": workers,
         "seconds": seconds,
         "trials": [{k: v for k, v in r.items() if k != "arrays"} for r in results],
         "aggregate": agg,
-        "reference": {n: {f"{c:g}": {str(m): v for m, v in d.items()} for c, d in e.items()}
-                      for n, e in REFERENCE.items()},
-        "files": {"report": "report.md", "trials_csv": "trials.csv", "summary_csv": "summary.csv",
-                  "arrays": "arrays.npz", **figures},
+        "reference": {
+            n: {f"{c:g}": {str(m): v for m, v in d.items()} for c, d in e.items()}
+            for n, e in REFERENCE.items()
+        },
+        "files": {
+            "report": "report.md",
+            "trials_csv": "trials.csv",
+            "summary_csv": "summary.csv",
+            "arrays": "arrays.npz",
+            **figures,
+        },
         "complete": True,
     }
     rp.atomic_write_json(out / "results.json", doc)
@@ -793,7 +972,9 @@ def parse_list(text: str, kind: type, option: str) -> tuple:
     """``"2000,1e4,2e4"`` -> ``(2000, 10000, 20000)`` (``kind`` int: must be whole numbers)."""
     items = [s.strip() for s in str(text).split(",")]
     if not items or any(not _NUM.match(s) for s in items):
-        raise StudyUsageError(f"{option}: cannot parse {text!r} as a comma-separated list of numbers")
+        raise StudyUsageError(
+            f"{option}: cannot parse {text!r} as a comma-separated list of numbers"
+        )
     vals = [float(s) for s in items]
     if kind is int:
         if any(v != int(v) for v in vals):
@@ -805,35 +986,77 @@ def parse_list(text: str, kind: type, option: str) -> tuple:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``koopfast study vdp``."""
     parser.add_argument("--out", required=True, help="output folder (created if needed)")
-    parser.add_argument("--pairs", help="training pairs M, comma-separated (default 2000,10000,20000,200000)")
+    parser.add_argument(
+        "--pairs", help="training pairs M, comma-separated (default 2000,10000,20000,200000)"
+    )
     parser.add_argument("--noise", help="noise levels c, comma-separated (default 0.1,0.2,0.4)")
     parser.add_argument("--trials", type=int, help="trials per (M, c) (default 5)")
     parser.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
-    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                        help="local worker processes, 1 = in-process (default min(2, cpu count))")
-    parser.add_argument("--scheduler", metavar="ADDRESS",
-                        help="run on the Dask cluster of this scheduler (e.g. tcp://127.0.0.1:8786)")
-    parser.add_argument("--connect-timeout", type=float, default=10.0,
-                        help="seconds to wait for the Dask scheduler (default 10)")
-    parser.add_argument("--chunk-pairs", type=int, metavar="N",
-                        help="fit K from chunks of N pairs accumulated separately and merged")
-    parser.add_argument("--quick", action="store_true",
-                        help="small grid for smoke runs (M 500,2000; c 0.1,0.4; 2 trials)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        help="local worker processes, 1 = in-process (default min(2, cpu count))",
+    )
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on the Dask cluster of this scheduler (e.g. tcp://127.0.0.1:8786)",
+    )
+    parser.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=10.0,
+        help="seconds to wait for the Dask scheduler (default 10)",
+    )
+    parser.add_argument(
+        "--chunk-pairs",
+        type=int,
+        metavar="N",
+        help="fit K from chunks of N pairs accumulated separately and merged",
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="small grid for smoke runs (M 500,2000; c 0.1,0.4; 2 trials)",
+    )
     parser.add_argument("--test-steps", type=int, default=50, help="test steps (default 50)")
-    parser.add_argument("--samples", type=int, default=32, help="second-order ensemble draws (default 32)")
-    parser.add_argument("--band-k", type=float, default=2.0, help="band half-width in std (default 2)")
+    parser.add_argument(
+        "--samples", type=int, default=32, help="second-order ensemble draws (default 32)"
+    )
+    parser.add_argument(
+        "--band-k", type=float, default=2.0, help="band half-width in std (default 2)"
+    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def config_from_args(args: argparse.Namespace) -> StudyConfig:
     """Resolve defaults (explicit option > --quick > full grid) and validate."""
-    pairs = parse_list(args.pairs, int, "--pairs") if args.pairs else (QUICK_PAIRS if args.quick else FULL_PAIRS)
-    noise = parse_list(args.noise, float, "--noise") if args.noise else (QUICK_NOISE if args.quick else FULL_NOISE)
-    trials = args.trials if args.trials is not None else (QUICK_TRIALS if args.quick else FULL_TRIALS)
-    cfg = StudyConfig(pairs=tuple(pairs), noise=tuple(noise), trials=trials, seed=args.seed,
-                      n_test=args.test_steps, n_samples=args.samples, chunk_pairs=args.chunk_pairs,
-                      coverage_k=args.band_k, figures=not args.no_figures)
+    pairs = (
+        parse_list(args.pairs, int, "--pairs")
+        if args.pairs
+        else (QUICK_PAIRS if args.quick else FULL_PAIRS)
+    )
+    noise = (
+        parse_list(args.noise, float, "--noise")
+        if args.noise
+        else (QUICK_NOISE if args.quick else FULL_NOISE)
+    )
+    trials = (
+        args.trials if args.trials is not None else (QUICK_TRIALS if args.quick else FULL_TRIALS)
+    )
+    cfg = StudyConfig(
+        pairs=tuple(pairs),
+        noise=tuple(noise),
+        trials=trials,
+        seed=args.seed,
+        n_test=args.test_steps,
+        n_samples=args.samples,
+        chunk_pairs=args.chunk_pairs,
+        coverage_k=args.band_k,
+        figures=not args.no_figures,
+    )
     cfg.validate()
     if args.workers < 1:
         raise StudyUsageError(f"--workers must be >= 1, got {args.workers}")
@@ -841,8 +1064,9 @@ def config_from_args(args: argparse.Namespace) -> StudyConfig:
         try:
             import matplotlib  # noqa: F401
         except ImportError:
-            raise StudyUsageError("the figures need matplotlib: pip install 'koopfast[report]' "
-                                  "(or pass --no-figures)") from None
+            raise StudyUsageError(
+                "the figures need matplotlib: pip install 'koopfast[report]' (or pass --no-figures)"
+            ) from None
     return cfg
 
 
@@ -853,7 +1077,9 @@ def connect_scheduler(address: str, timeout: float = 10.0):
     """A ``dask.distributed.Client`` for ``address``; :class:`StudyUsageError` if dask is not
     installed, the address is malformed or the scheduler does not answer within ``timeout``."""
     if not _ADDRESS.match(address):
-        raise StudyUsageError(f"--scheduler: {address!r} is not a scheduler address like tcp://HOST:PORT")
+        raise StudyUsageError(
+            f"--scheduler: {address!r} is not a scheduler address like tcp://HOST:PORT"
+        )
     try:
         from distributed import Client
     except ImportError:
@@ -876,14 +1102,17 @@ def main(args: argparse.Namespace) -> int:
     client = connect_scheduler(args.scheduler, args.connect_timeout) if args.scheduler else None
     argv = getattr(args, "command_line", "koopfast study vdp")
     try:
-        doc = run_study(cfg, out, workers=args.workers, client=client, progress=not args.no_progress,
-                        argv=argv)
+        doc = run_study(
+            cfg, out, workers=args.workers, client=client, progress=not args.no_progress, argv=argv
+        )
     finally:
         if client is not None:
             client.close()
     print(summary_text(doc["aggregate"], cfg))
-    print(f"{len(doc['trials'])} trials in {doc['seconds']:.1f} s ({doc['executor']}); "
-          f"report: {Path(out) / 'report.md'}")
+    print(
+        f"{len(doc['trials'])} trials in {doc['seconds']:.1f} s ({doc['executor']}); "
+        f"report: {Path(out) / 'report.md'}"
+    )
     return 0
 
 

@@ -77,18 +77,27 @@ impl KoopmanRefiner {
     ) -> Result<Self> {
         let (q, nz) = (dict.n_features(), dict.dim_z());
         if nx == 0 || nx >= nz {
-            return Err(KoopError::InvalidArgument(format!("nx must be in 1..{nz} (the dictionary has nz = {nz}), got {nx}")));
+            return Err(KoopError::InvalidArgument(format!(
+                "nx must be in 1..{nz} (the dictionary has nz = {nz}), got {nx}"
+            )));
         }
         let nu = nz - nx;
         if n_out == 0 {
             return Err(KoopError::Shape("F must have at least one column".into()));
         }
         if f.len() != q * n_out {
-            return Err(KoopError::Shape(format!("F must be {q} x {n_out} ({} values), got {}", q * n_out, f.len())));
+            return Err(KoopError::Shape(format!(
+                "F must be {q} x {n_out} ({} values), got {}",
+                q * n_out,
+                f.len()
+            )));
         }
         check_finite("F", f.iter().copied())?;
         if weights.len() != n_out {
-            return Err(KoopError::Shape(format!("weights must have {n_out} entries (one per column of F), got {}", weights.len())));
+            return Err(KoopError::Shape(format!(
+                "weights must have {n_out} entries (one per column of F), got {}",
+                weights.len()
+            )));
         }
         if rho.len() != nu || lo.len() != nu || hi.len() != nu {
             return Err(KoopError::Shape(format!(
@@ -101,13 +110,20 @@ impl KoopmanRefiner {
         check_finite("weights", weights.iter().copied())?;
         check_finite("rho", rho.iter().copied())?;
         if weights.iter().chain(rho).any(|&w| w < 0.0) {
-            return Err(KoopError::InvalidArgument("weights and rho must be >= 0".into()));
+            return Err(KoopError::InvalidArgument(
+                "weights and rho must be >= 0".into(),
+            ));
         }
         if lo.iter().chain(hi).any(|b| b.is_nan()) {
             return Err(KoopError::NonFinite("the bounds must not be NaN".into()));
         }
-        if let Some(j) = (0..nu).find(|&j| lo[j] > hi[j] || lo[j] == f64::INFINITY || hi[j] == f64::NEG_INFINITY) {
-            return Err(KoopError::InvalidArgument(format!("bounds of input {j} are empty: [{}, {}]", lo[j], hi[j])));
+        if let Some(j) =
+            (0..nu).find(|&j| lo[j] > hi[j] || lo[j] == f64::INFINITY || hi[j] == f64::NEG_INFINITY)
+        {
+            return Err(KoopError::InvalidArgument(format!(
+                "bounds of input {j} are empty: [{}, {}]",
+                lo[j], hi[j]
+            )));
         }
         if iters == 0 {
             return Err(KoopError::InvalidArgument("iters must be >= 1".into()));
@@ -154,7 +170,11 @@ impl KoopmanRefiner {
         let nz = nx + nu;
         self.z[..nx].copy_from_slice(x);
         self.z[nx..].copy_from_slice(u);
-        let jac = if with_jac { Some(&mut self.jac[..]) } else { None };
+        let jac = if with_jac {
+            Some(&mut self.jac[..])
+        } else {
+            None
+        };
         self.dict.eval(&self.z, &mut self.psi, jac, None);
         self.pred.fill(0.0);
         for r in 0..q {
@@ -196,10 +216,18 @@ impl KoopmanRefiner {
 
     fn check(&self, x: &[f64], u: &[f64], what_u: &str) -> Result<()> {
         if x.len() != self.nx {
-            return Err(KoopError::Shape(format!("x must have nx = {} entries, got {}", self.nx, x.len())));
+            return Err(KoopError::Shape(format!(
+                "x must have nx = {} entries, got {}",
+                self.nx,
+                x.len()
+            )));
         }
         if u.len() != self.nu {
-            return Err(KoopError::Shape(format!("{what_u} must have nu = {} entries, got {}", self.nu, u.len())));
+            return Err(KoopError::Shape(format!(
+                "{what_u} must have nu = {} entries, got {}",
+                self.nu,
+                u.len()
+            )));
         }
         check_finite("x", x.iter().copied())?;
         check_finite(what_u, u.iter().copied())
@@ -209,7 +237,10 @@ impl KoopmanRefiner {
     pub fn predict(&mut self, x: &[f64], u: &[f64], out: &mut [f64]) -> Result<()> {
         self.check(x, u, "u")?;
         if out.len() != self.n_out {
-            return Err(KoopError::Shape(format!("out must have {} entries", self.n_out)));
+            return Err(KoopError::Shape(format!(
+                "out must have {} entries",
+                self.n_out
+            )));
         }
         self.evaluate(x, u, false);
         out.copy_from_slice(&self.pred);
@@ -218,14 +249,27 @@ impl KoopmanRefiner {
 
     /// The refined input for state `x` (nx), nominal input `u_o` (nu) and target (n_out), into
     /// `u` (nu). Starts from `u_o` clipped to the bounds.
-    pub fn refine(&mut self, x: &[f64], u_o: &[f64], target: &[f64], u: &mut [f64]) -> Result<RefineInfo> {
+    pub fn refine(
+        &mut self,
+        x: &[f64],
+        u_o: &[f64],
+        target: &[f64],
+        u: &mut [f64],
+    ) -> Result<RefineInfo> {
         self.check(x, u_o, "u_o")?;
         if target.len() != self.n_out {
-            return Err(KoopError::Shape(format!("target must have {} entries (one per column of F), got {}", self.n_out, target.len())));
+            return Err(KoopError::Shape(format!(
+                "target must have {} entries (one per column of F), got {}",
+                self.n_out,
+                target.len()
+            )));
         }
         check_finite("target", target.iter().copied())?;
         if u.len() != self.nu {
-            return Err(KoopError::Shape(format!("u must have nu = {} entries", self.nu)));
+            return Err(KoopError::Shape(format!(
+                "u must have nu = {} entries",
+                self.nu
+            )));
         }
         let (nu, no) = (self.nu, self.n_out);
         for j in 0..nu {
@@ -300,7 +344,9 @@ impl KoopmanRefiner {
             self.evaluate(x, u, true);
         }
         if !u.iter().all(|v| v.is_finite()) || !cost.is_finite() {
-            return Err(KoopError::Numerical("the refinement produced a non-finite input".into()));
+            return Err(KoopError::Numerical(
+                "the refinement produced a non-finite input".into(),
+            ));
         }
         Ok(RefineInfo { iterations, cost })
     }
@@ -311,13 +357,21 @@ impl KoopmanRefiner {
         let nu = self.nu;
         let n = self.free.len();
         self.step.fill(0.0);
-        let scale = self.free.iter().map(|&j| self.hess[j * nu + j]).fold(0.0f64, f64::max);
+        let scale = self
+            .free
+            .iter()
+            .map(|&j| self.hess[j * nu + j])
+            .fold(0.0f64, f64::max);
         let mut damp = 0.0;
         for _ in 0..60 {
             if self.cholesky(damp) {
                 break;
             }
-            damp = if damp == 0.0 { 1e-14 * scale.max(1e-300) } else { damp * 10.0 };
+            damp = if damp == 0.0 {
+                1e-14 * scale.max(1e-300)
+            } else {
+                damp * 10.0
+            };
         }
         // Forward / back substitution with L (n x n, row-major in chol[..n*n]).
         // `trial` is the work vector here (it is overwritten by the line search afterwards).
@@ -405,7 +459,18 @@ mod tests {
         let (d, f) = unicycle();
         let q = d.n_features();
         let f2 = f_cols(&f, q, &[0, 1]);
-        let mut r = KoopmanRefiner::new(d, &f2, 2, 3, &[1.0, 1.0], &[0.0, 0.0], &[-1.0, -3.0], &[1.0, 3.0], 50).unwrap();
+        let mut r = KoopmanRefiner::new(
+            d,
+            &f2,
+            2,
+            3,
+            &[1.0, 1.0],
+            &[0.0, 0.0],
+            &[-1.0, -3.0],
+            &[1.0, 3.0],
+            50,
+        )
+        .unwrap();
         let x = [0.3, -0.2, 0.7];
         for u_star in [[0.4, 0.9], [-0.6, -2.1], [0.95, 0.1]] {
             let mut target = [0.0; 2];
@@ -413,7 +478,10 @@ mod tests {
             let mut u = [0.0; 2];
             let info = r.refine(&x, &[0.0, 0.0], &target, &mut u).unwrap();
             for j in 0..2 {
-                assert!((u[j] - u_star[j]).abs() < 1e-8, "u = {u:?}, u* = {u_star:?}, {info:?}");
+                assert!(
+                    (u[j] - u_star[j]).abs() < 1e-8,
+                    "u = {u:?}, u* = {u_star:?}, {info:?}"
+                );
             }
             assert!(info.cost < 1e-20);
         }
@@ -422,7 +490,18 @@ mod tests {
     #[test]
     fn matches_a_grid_search_with_regularization_and_bounds() {
         let (d, f) = unicycle();
-        let mut r = KoopmanRefiner::new(d, &f, 3, 3, &[1.0, 1.0, 0.3], &[0.02, 0.005], &[-0.2, -1.0], &[0.8, 1.0], 30).unwrap();
+        let mut r = KoopmanRefiner::new(
+            d,
+            &f,
+            3,
+            3,
+            &[1.0, 1.0, 0.3],
+            &[0.02, 0.005],
+            &[-0.2, -1.0],
+            &[0.8, 1.0],
+            30,
+        )
+        .unwrap();
         let cases = [
             ([0.0, 0.0, 0.3], [0.2, 0.1], [0.05, 0.02, 0.35]),
             ([1.0, 0.5, -2.0], [0.6, -0.5], [0.9, 0.4, -2.2]),
@@ -436,9 +515,14 @@ mod tests {
             let mut p = [0.0; 3];
             for a in 0..=n {
                 for b in 0..=n {
-                    let uu = [-0.2 + a as f64 * 1.0 / n as f64, -1.0 + b as f64 * 2.0 / n as f64];
+                    let uu = [
+                        -0.2 + a as f64 * 1.0 / n as f64,
+                        -1.0 + b as f64 * 2.0 / n as f64,
+                    ];
                     r.predict(&x, &uu, &mut p).unwrap();
-                    let c = (p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + 0.3 * (p[2] - t[2]).powi(2)
+                    let c = (p[0] - t[0]).powi(2)
+                        + (p[1] - t[1]).powi(2)
+                        + 0.3 * (p[2] - t[2]).powi(2)
                         + 0.02 * (uu[0] - uo[0]).powi(2)
                         + 0.005 * (uu[1] - uo[1]).powi(2);
                     if c < best.0 {
@@ -448,7 +532,11 @@ mod tests {
             }
             assert!(info.cost <= best.0 + 1e-12, "{info:?} vs grid {best:?}");
             for j in 0..2 {
-                assert!((u[j] - best.1[j]).abs() < 3e-3, "u = {u:?} grid = {:?}", best.1);
+                assert!(
+                    (u[j] - best.1[j]).abs() < 3e-3,
+                    "u = {u:?} grid = {:?}",
+                    best.1
+                );
             }
         }
     }
@@ -460,15 +548,41 @@ mod tests {
         let mk = |f: &[f64], no: usize, w: &[f64], lo: &[f64], hi: &[f64]| {
             KoopmanRefiner::new(d.clone(), f, no, 3, w, &[0.1, 0.1], lo, hi, 5).map(|_| ())
         };
-        assert!(matches!(mk(&f[..q * 3 - 1], 3, &[1.0; 3], &[-1.0; 2], &[1.0; 2]), Err(KoopError::Shape(_))));
-        assert!(matches!(mk(&f, 3, &[1.0; 2], &[-1.0; 2], &[1.0; 2]), Err(KoopError::Shape(_))));
-        assert!(matches!(mk(&f, 3, &[1.0, -1.0, 1.0], &[-1.0; 2], &[1.0; 2]), Err(KoopError::InvalidArgument(_))));
-        assert!(matches!(mk(&f, 3, &[1.0; 3], &[1.0; 2], &[-1.0; 2]), Err(KoopError::InvalidArgument(_))));
-        assert!(matches!(mk(&f, 3, &[1.0; 3], &[f64::NAN; 2], &[1.0; 2]), Err(KoopError::NonFinite(_))));
-        let mut r = KoopmanRefiner::new(d, &f, 3, 3, &[1.0; 3], &[0.1; 2], &[-1.0; 2], &[1.0; 2], 5).unwrap();
+        assert!(matches!(
+            mk(&f[..q * 3 - 1], 3, &[1.0; 3], &[-1.0; 2], &[1.0; 2]),
+            Err(KoopError::Shape(_))
+        ));
+        assert!(matches!(
+            mk(&f, 3, &[1.0; 2], &[-1.0; 2], &[1.0; 2]),
+            Err(KoopError::Shape(_))
+        ));
+        assert!(matches!(
+            mk(&f, 3, &[1.0, -1.0, 1.0], &[-1.0; 2], &[1.0; 2]),
+            Err(KoopError::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            mk(&f, 3, &[1.0; 3], &[1.0; 2], &[-1.0; 2]),
+            Err(KoopError::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            mk(&f, 3, &[1.0; 3], &[f64::NAN; 2], &[1.0; 2]),
+            Err(KoopError::NonFinite(_))
+        ));
+        let mut r =
+            KoopmanRefiner::new(d, &f, 3, 3, &[1.0; 3], &[0.1; 2], &[-1.0; 2], &[1.0; 2], 5)
+                .unwrap();
         let mut u = [0.0; 2];
-        assert!(matches!(r.refine(&[0.0, f64::NAN, 0.0], &[0.0; 2], &[0.0; 3], &mut u), Err(KoopError::NonFinite(_))));
-        assert!(matches!(r.refine(&[0.0; 3], &[0.0; 2], &[0.0; 2], &mut u), Err(KoopError::Shape(_))));
-        assert!(matches!(r.refine(&[0.0; 2], &[0.0; 2], &[0.0; 3], &mut u), Err(KoopError::Shape(_))));
+        assert!(matches!(
+            r.refine(&[0.0, f64::NAN, 0.0], &[0.0; 2], &[0.0; 3], &mut u),
+            Err(KoopError::NonFinite(_))
+        ));
+        assert!(matches!(
+            r.refine(&[0.0; 3], &[0.0; 2], &[0.0; 2], &mut u),
+            Err(KoopError::Shape(_))
+        ));
+        assert!(matches!(
+            r.refine(&[0.0; 2], &[0.0; 2], &[0.0; 3], &mut u),
+            Err(KoopError::Shape(_))
+        ));
     }
 }

@@ -38,7 +38,9 @@ impl<'a> Data<'a> {
     /// pair and are allowed, but at least one pair must exist overall.
     pub fn new(nx: usize, nu: usize, trajectories: Vec<Trajectory<'a>>) -> Result<Self> {
         if nx == 0 {
-            return Err(KoopError::Shape("X must have at least one state column".into()));
+            return Err(KoopError::Shape(
+                "X must have at least one state column".into(),
+            ));
         }
         if trajectories.is_empty() {
             return Err(KoopError::NotEnoughData("no trajectory given".into()));
@@ -61,10 +63,15 @@ impl<'a> Data<'a> {
             check_finite(&format!("X of trajectory {k}"), t.x.iter().copied())?;
             check_finite(&format!("U of trajectory {k}"), t.u.iter().copied())?;
         }
-        let d = Data { nx, nu, trajectories };
+        let d = Data {
+            nx,
+            nu,
+            trajectories,
+        };
         if d.n_pairs() == 0 {
             return Err(KoopError::NotEnoughData(
-                "every trajectory has fewer than two snapshots, so there is no snapshot pair".into(),
+                "every trajectory has fewer than two snapshots, so there is no snapshot pair"
+                    .into(),
             ));
         }
         Ok(d)
@@ -76,7 +83,10 @@ impl<'a> Data<'a> {
 
     /// `M`, the number of snapshot pairs (never across trajectories).
     pub fn n_pairs(&self) -> usize {
-        self.trajectories.iter().map(|t| t.len.saturating_sub(1)).sum()
+        self.trajectories
+            .iter()
+            .map(|t| t.len.saturating_sub(1))
+            .sum()
     }
 
     /// The fixed list of blocks, grouped into tasks of `BLOCKS_PER_TASK`.
@@ -87,7 +97,11 @@ impl<'a> Data<'a> {
             let mut s = 0;
             while s < pairs {
                 let n = BLOCK_PAIRS.min(pairs - s);
-                blocks.push(Block { trajectory: k, start: s, pairs: n });
+                blocks.push(Block {
+                    trajectory: k,
+                    start: s,
+                    pairs: n,
+                });
                 s += n;
             }
         }

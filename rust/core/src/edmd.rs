@@ -33,8 +33,16 @@ impl Scratch {
         Scratch {
             z: vec![0.0; rows * nz],
             psi: vec![0.0; rows * q],
-            jac: if jac { vec![0.0; rows * q * nz] } else { Vec::new() },
-            hess: if hess { vec![0.0; rows * q * nz * nz] } else { Vec::new() },
+            jac: if jac {
+                vec![0.0; rows * q * nz]
+            } else {
+                Vec::new()
+            },
+            hess: if hess {
+                vec![0.0; rows * q * nz * nz]
+            } else {
+                Vec::new()
+            },
         }
     }
 
@@ -59,7 +67,9 @@ pub fn check_features(fm: &dyn FeatureMap, data: &Data) -> Result<()> {
         )));
     }
     if fm.n_features() == 0 {
-        return Err(KoopError::InvalidArgument("the dictionary has no feature".into()));
+        return Err(KoopError::InvalidArgument(
+            "the dictionary has no feature".into(),
+        ));
     }
     Ok(())
 }
@@ -92,16 +102,36 @@ where
     Some(total)
 }
 
-/// `dst += lhs^T rhs` for row-major blocks `lhs` (rows x q1) and `rhs` (rows x q2).
-pub(crate) fn add_at_b(dst: &mut Mat<f64>, lhs: &[f64], rhs: &[f64], rows: usize, q1: usize, q2: usize) {
-    let l = MatRef::from_row_major_slice(&lhs[..rows * q1], rows, q1);
-    let r = MatRef::from_row_major_slice(&rhs[..rows * q2], rows, q2);
+/// `dst += sum_i L_i^T R_i` for row-major blocks `L_i` (rows_i x q1) and `R_i` (rows_i x q2), as
+/// ONE product of the stacked blocks: small-Q products are far more efficient batched.
+/// `buf_l`, `buf_r` are reused scratch.
+pub(crate) fn add_stacked_at_b(
+    dst: &mut Mat<f64>,
+    parts: &[(&[f64], &[f64], usize)],
+    q1: usize,
+    q2: usize,
+    buf_l: &mut Vec<f64>,
+    buf_r: &mut Vec<f64>,
+) {
+    let rows: usize = parts.iter().map(|p| p.2).sum();
+    buf_l.clear();
+    buf_r.clear();
+    for (l, r, n) in parts {
+        buf_l.extend_from_slice(&l[..n * q1]);
+        buf_r.extend_from_slice(&r[..n * q2]);
+    }
+    let l = MatRef::from_row_major_slice(&buf_l[..], rows, q1);
+    let r = MatRef::from_row_major_slice(&buf_r[..], rows, q2);
     matmul(dst.as_mut(), Accum::Add, l.transpose(), r, 1.0, Par::Seq);
 }
 
 impl GramAccumulator {
     pub fn new(q: usize) -> Self {
-        GramAccumulator { g_sum: Mat::zeros(q, q), a_sum: Mat::zeros(q, q), n_pairs: 0 }
+        GramAccumulator {
+            g_sum: Mat::zeros(q, q),
+            a_sum: Mat::zeros(q, q),
+            n_pairs: 0,
+        }
     }
 
     pub fn n_features(&self) -> usize {
@@ -119,25 +149,61 @@ impl GramAccumulator {
             )));
         }
         let nz = data.nz();
+        // Per task: [G | A] sums (Q x 2Q) from one product PsiX^T [PsiX | PsiY] per block.
+        struct Acc {
+            ga: Mat<f64>,
+            n: usize,
+            s: Scratch,
+            w: Vec<f64>,
+        }
         let part = map_tasks(
             data,
-            || (GramAccumulator::new(q), Scratch::new(nz, q, false, false)),
-            |(acc, s), b| {
-                s.eval(fm, data, b, false, false);
-                let rows = b.pairs;
-                add_at_b(&mut acc.g_sum, &s.psi, &s.psi, rows, q, q);
-                add_at_b(&mut acc.a_sum, &s.psi, &s.psi[q..], rows, q, q);
-                acc.n_pairs += rows;
+            || Acc {
+                ga: Mat::zeros(q, 2 * q),
+                n: 0,
+                s: Scratch::new(nz, q, false, false),
+                w: vec![0.0; BLOCK_PAIRS * 2 * q],
             },
-            |(a, _), (b, _)| a.merge_unchecked(&b),
+            |acc, b| {
+                acc.s.eval(fm, data, b, false, false);
+                let p = b.pairs;
+                for r in 0..p {
+                    acc.w[r * 2 * q..r * 2 * q + 2 * q]
+                        .copy_from_slice(&acc.s.psi[r * q..(r + 2) * q]);
+                }
+                let w = MatRef::from_row_major_slice(&acc.w[..p * 2 * q], p, 2 * q);
+                matmul(
+                    acc.ga.as_mut(),
+                    Accum::Add,
+                    w.subcols(0, q).transpose(),
+                    w,
+                    1.0,
+                    Par::Seq,
+                );
+                acc.n += p;
+            },
+            |a, b| {
+                a.ga += &b.ga;
+                a.n += b.n;
+            },
         );
-        if let Some((p, _)) = part {
-            self.merge(&p)?;
+        if let Some(p) = part {
+            let add = GramAccumulator {
+                g_sum: p.ga.as_ref().subcols(0, q).to_owned(),
+                a_sum: p.ga.as_ref().subcols(q, q).to_owned(),
+                n_pairs: p.n,
+            };
+            self.merge(&add)?;
         }
-        let bad = self.g_sum.col_iter().chain(self.a_sum.col_iter()).any(|c| c.iter().any(|v| !v.is_finite()));
+        let bad = self
+            .g_sum
+            .col_iter()
+            .chain(self.a_sum.col_iter())
+            .any(|c| c.iter().any(|v| !v.is_finite()));
         if bad {
             return Err(KoopError::NonFinite(
-                "the dictionary produced NaN or infinite features on the data (values too large?)".into(),
+                "the dictionary produced NaN or infinite features on the data (values too large?)"
+                    .into(),
             ));
         }
         Ok(())
@@ -165,10 +231,15 @@ impl GramAccumulator {
     /// `G = sum / M`, `A = sum / M`.
     pub fn normalized(&self) -> Result<(Mat<f64>, Mat<f64>)> {
         if self.n_pairs == 0 {
-            return Err(KoopError::NotEnoughData("no snapshot pair accumulated".into()));
+            return Err(KoopError::NotEnoughData(
+                "no snapshot pair accumulated".into(),
+            ));
         }
         let inv = 1.0 / self.n_pairs as f64;
-        Ok((&self.g_sum * faer::Scale(inv), &self.a_sum * faer::Scale(inv)))
+        Ok((
+            &self.g_sum * faer::Scale(inv),
+            &self.a_sum * faer::Scale(inv),
+        ))
     }
 
     /// Fits `K = pinv(G) A`.
@@ -193,20 +264,36 @@ pub struct EdmdFit {
 
 impl EdmdFit {
     /// The fit from normalized `G` (symmetrized here) and `A`.
-    pub fn from_gram(g: Mat<f64>, a: Mat<f64>, n_pairs: usize, reg: Regularization) -> Result<Self> {
+    pub fn from_gram(
+        g: Mat<f64>,
+        a: Mat<f64>,
+        n_pairs: usize,
+        reg: Regularization,
+    ) -> Result<Self> {
         let q = g.nrows();
         if g.ncols() != q || a.nrows() != q || a.ncols() != q {
             return Err(KoopError::Shape(format!("G and A must both be {q} x {q}")));
         }
-        let bad = g.col_iter().chain(a.col_iter()).any(|c| c.iter().any(|v| !v.is_finite()));
+        let bad = g
+            .col_iter()
+            .chain(a.col_iter())
+            .any(|c| c.iter().any(|v| !v.is_finite()));
         if bad {
-            return Err(KoopError::NonFinite("G or A has NaN or infinite entries".into()));
+            return Err(KoopError::NonFinite(
+                "G or A has NaN or infinite entries".into(),
+            ));
         }
         // Symmetrize: block sums are symmetric only up to rounding.
         let g = (&g + g.transpose()) * faer::Scale(0.5);
         let inverse = GramInverse::new(g.as_ref(), reg)?;
         let k = &inverse.h * &a;
-        Ok(EdmdFit { k, g, a, inverse, n_pairs })
+        Ok(EdmdFit {
+            k,
+            g,
+            a,
+            inverse,
+            n_pairs,
+        })
     }
 }
 

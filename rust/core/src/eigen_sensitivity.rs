@@ -8,6 +8,9 @@ use faer::{c64, Mat, MatRef};
 use crate::error::{KoopError, Result};
 use crate::spectrum::Spectrum;
 
+/// Above this condition number of `Xi` the modal formulas are refused.
+pub const MAX_EIGENVECTOR_CONDITION: f64 = 1e12;
+
 #[derive(Clone, Debug)]
 pub struct EigenSensitivity {
     /// `C = W* dK Xi` (Q x Q).
@@ -31,13 +34,31 @@ impl EigenSensitivity {
     pub fn new(spec: &Spectrum, dk: MatRef<'_, f64>, gap_tol: f64) -> Result<Self> {
         let q = spec.eigenvalues.len();
         if dk.nrows() != q || dk.ncols() != q {
-            return Err(KoopError::Shape(format!("dK must be {q} x {q}, got {} x {}", dk.nrows(), dk.ncols())));
+            return Err(KoopError::Shape(format!(
+                "dK must be {q} x {q}, got {} x {}",
+                dk.nrows(),
+                dk.ncols()
+            )));
         }
         spec.check_separated(gap_tol)?;
+        // Nearly parallel eigenvectors (K close to defective) make W* = inv(Xi) meaningless even
+        // when the eigenvalues look separated.
+        if spec.condition > MAX_EIGENVECTOR_CONDITION {
+            return Err(KoopError::NearRepeatedEigenvalues(format!(
+                "the eigenvector matrix has condition number {:.3e} > {MAX_EIGENVECTOR_CONDITION:.0e}: K is close to defective",
+                spec.condition
+            )));
+        }
         let c = &spec.w * to_complex(dk) * &spec.xi;
         let l = &spec.eigenvalues;
         let dlambda = (0..q).map(|i| c[(i, i)]).collect();
-        let e = Mat::from_fn(q, q, |j, k| if j == k { c64::new(0.0, 0.0) } else { c[(j, k)] / (l[k] - l[j]) });
+        let e = Mat::from_fn(q, q, |j, k| {
+            if j == k {
+                c64::new(0.0, 0.0)
+            } else {
+                c[(j, k)] / (l[k] - l[j])
+            }
+        });
         Ok(EigenSensitivity { c, dlambda, e })
     }
 
@@ -54,7 +75,12 @@ impl EigenSensitivity {
     /// The matrix `D_r` (Q x nz, real) with `Psi(z) D_r` the first-order change of the modal
     /// prediction `sum_{q in kept} phi_q(z) lambda_q v_q^T` (paper eqs. first_term/pred_error).
     /// With every mode kept it equals `dK B`.
-    pub fn modal_error_matrix(&self, spec: &Spectrum, selection: &[usize], kept: &[usize]) -> Mat<f64> {
+    pub fn modal_error_matrix(
+        &self,
+        spec: &Spectrum,
+        selection: &[usize],
+        kept: &[usize],
+    ) -> Mat<f64> {
         let q = spec.eigenvalues.len();
         let dxi = self.delta_right(spec);
         let dw = self.delta_left(spec);
@@ -106,7 +132,12 @@ fn divided_power(a: c64, b: c64, n: usize) -> c64 {
 
 /// `d(K^n) B = sum_k K^k dK K^(n-1-k) B` (Q x nz) by Horner's rule, `O(n Q^2 nz)`: exact for any
 /// `K`, defective or not. The direct path of the horizon-n error.
-pub fn power_delta(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, b_cols: MatRef<'_, f64>, n: usize) -> Mat<f64> {
+pub fn power_delta(
+    k: MatRef<'_, f64>,
+    dk: MatRef<'_, f64>,
+    b_cols: MatRef<'_, f64>,
+    n: usize,
+) -> Mat<f64> {
     if n == 0 {
         return Mat::zeros(k.nrows(), b_cols.ncols());
     }
@@ -116,7 +147,7 @@ pub fn power_delta(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, b_cols: MatRef<'_, f
         let next = k * &z[j - 1];
         z.push(next);
     }
-    let mut acc = dk * &z[n - 1];
+    let mut acc = dk * &z[0];
     for kk in (0..n - 1).rev() {
         acc = k * &acc + dk * &z[n - 1 - kk];
     }

@@ -40,7 +40,9 @@ pub type Result<T> = std::result::Result<T, KoopError>;
 pub fn check_finite(what: &str, values: impl IntoIterator<Item = f64>) -> Result<()> {
     for (i, v) in values.into_iter().enumerate() {
         if !v.is_finite() {
-            return Err(KoopError::NonFinite(format!("{what} has a NaN or infinite value at flat index {i}")));
+            return Err(KoopError::NonFinite(format!(
+                "{what} has a NaN or infinite value at flat index {i}"
+            )));
         }
     }
     Ok(())

@@ -47,8 +47,12 @@ impl FeatureMap for AnyDictionary {
         let q = Dictionary::n_features(self);
         let nz = Dictionary::dim_z(self);
         for r in 0..=b.pairs {
-            let j = jac.as_deref_mut().map(|j| &mut j[r * q * nz..(r + 1) * q * nz]);
-            let h = hess.as_deref_mut().map(|h| &mut h[r * q * nz * nz..(r + 1) * q * nz * nz]);
+            let j = jac
+                .as_deref_mut()
+                .map(|j| &mut j[r * q * nz..(r + 1) * q * nz]);
+            let h = hess
+                .as_deref_mut()
+                .map(|h| &mut h[r * q * nz * nz..(r + 1) * q * nz * nz]);
             self.eval(&z[r * nz..(r + 1) * nz], &mut psi[r * q..(r + 1) * q], j, h);
         }
     }
@@ -80,7 +84,9 @@ impl Precomputed {
             )));
         }
         if psi.len() != jac.len() || hess.as_ref().is_some_and(|h| h.len() != psi.len()) {
-            return Err(KoopError::Shape("psi, jacobian and hessian need one entry per trajectory".into()));
+            return Err(KoopError::Shape(
+                "psi, jacobian and hessian need one entry per trajectory".into(),
+            ));
         }
         for (k, p) in psi.iter().enumerate() {
             let rows = p.len() / q.max(1);
@@ -97,9 +103,19 @@ impl Precomputed {
                 }
             }
             crate::error::check_finite(&format!("features of trajectory {k}"), p.iter().copied())?;
-            crate::error::check_finite(&format!("jacobian of trajectory {k}"), jac[k].iter().copied())?;
+            crate::error::check_finite(
+                &format!("jacobian of trajectory {k}"),
+                jac[k].iter().copied(),
+            )?;
         }
-        Ok(Precomputed { q, nz, selection, psi, jac, hess })
+        Ok(Precomputed {
+            q,
+            nz,
+            selection,
+            psi,
+            jac,
+            hess,
+        })
     }
 
     /// Rows stored for trajectory `k`.
@@ -142,7 +158,9 @@ impl FeatureMap for Precomputed {
         if let Some(h) = hess {
             let w = q * nz * nz;
             match &self.hess {
-                Some(hs) => h[..rows * w].copy_from_slice(&hs[k][b.start * w..(b.start + rows) * w]),
+                Some(hs) => {
+                    h[..rows * w].copy_from_slice(&hs[k][b.start * w..(b.start + rows) * w])
+                }
                 None => h[..rows * w].fill(0.0),
             }
         }

@@ -4,6 +4,9 @@
 //! Conventions (see method.md): snapshots are rows, `z = [x, u]`, `Psi(z)` is a row of length `Q`,
 //! `G = PsiX^T PsiX / M`, `A = PsiX^T PsiY / M`, `K = pinv(G) A`, prediction `Psi(z) K B`.
 
+// Numerical kernels index several arrays in lockstep; iterator chains would hide the math.
+#![allow(clippy::needless_range_loop)]
+
 pub mod control;
 pub mod data;
 pub mod dictionary;

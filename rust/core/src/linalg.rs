@@ -17,12 +17,16 @@ pub enum Regularization {
 impl Regularization {
     pub fn validate(&self) -> Result<()> {
         match *self {
-            Regularization::Pinv { rcond } if !(rcond.is_finite() && (0.0..1.0).contains(&rcond)) => {
-                Err(KoopError::InvalidArgument(format!("rcond must be in [0, 1), got {rcond}")))
+            Regularization::Pinv { rcond }
+                if !(rcond.is_finite() && (0.0..1.0).contains(&rcond)) =>
+            {
+                Err(KoopError::InvalidArgument(format!(
+                    "rcond must be in [0, 1), got {rcond}"
+                )))
             }
-            Regularization::Tikhonov { alpha } if !(alpha.is_finite() && alpha > 0.0) => {
-                Err(KoopError::InvalidArgument(format!("alpha must be a positive number, got {alpha}")))
-            }
+            Regularization::Tikhonov { alpha } if !(alpha.is_finite() && alpha > 0.0) => Err(
+                KoopError::InvalidArgument(format!("alpha must be a positive number, got {alpha}")),
+            ),
             _ => Ok(()),
         }
     }
@@ -72,7 +76,13 @@ impl GramInverse {
                 }
                 let rank = keep.len();
                 let null_projector = (rank < q).then_some(n);
-                Ok(GramInverse { h, null_projector, singular_values: sv, rank, regularization: reg })
+                Ok(GramInverse {
+                    h,
+                    null_projector,
+                    singular_values: sv,
+                    rank,
+                    regularization: reg,
+                })
             }
             Regularization::Tikhonov { alpha } => {
                 let mut h = Mat::<f64>::zeros(q, q);
@@ -84,7 +94,13 @@ impl GramInverse {
                         }
                     }
                 }
-                Ok(GramInverse { h, null_projector: None, singular_values: sv, rank: q, regularization: reg })
+                Ok(GramInverse {
+                    h,
+                    null_projector: None,
+                    singular_values: sv,
+                    rank: q,
+                    regularization: reg,
+                })
             }
         }
     }
@@ -102,8 +118,21 @@ impl GramInverse {
         d
     }
 
-    /// Rank that `G + dG` would have under the same truncation rule (for reporting a rank change).
+    /// Numerical rank of a symmetric `g` (e.g. `G + dG`, which need not stay positive
+    /// semidefinite) under the same relative cutoff: singular values `|s_i| > rcond max |s|`.
+    /// Tikhonov regularization never truncates, so its rank is full.
     pub fn rank_of(g: MatRef<'_, f64>, reg: Regularization) -> Result<usize> {
-        Ok(GramInverse::new(g, reg)?.rank)
+        let q = g.nrows();
+        let rcond = match reg {
+            Regularization::Pinv { rcond } => rcond,
+            Regularization::Tikhonov { .. } => return Ok(q),
+        };
+        let s = g
+            .self_adjoint_eigenvalues(Side::Lower)
+            .map_err(|e| KoopError::Numerical(format!("eigenvalues of G + dG failed: {e:?}")))?;
+        let smax = s.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        Ok(s.iter()
+            .filter(|v| v.abs() > rcond * smax && v.abs() > 0.0)
+            .count())
     }
 }

@@ -22,7 +22,9 @@ impl NoiseModel {
         match self {
             NoiseModel::Uniform { low, high } => {
                 if low.len() != nx || high.len() != nx {
-                    return fail(format!("uniform noise needs low and high of length nx = {nx}"));
+                    return fail(format!(
+                        "uniform noise needs low and high of length nx = {nx}"
+                    ));
                 }
                 check_finite("noise low", low.iter().copied())?;
                 check_finite("noise high", high.iter().copied())?;
@@ -32,7 +34,9 @@ impl NoiseModel {
             }
             NoiseModel::Gaussian { mean, std } => {
                 if mean.len() != nx || std.len() != nx {
-                    return fail(format!("gaussian noise needs mean and std of length nx = {nx}"));
+                    return fail(format!(
+                        "gaussian noise needs mean and std of length nx = {nx}"
+                    ));
                 }
                 check_finite("noise mean", mean.iter().copied())?;
                 check_finite("noise std", std.iter().copied())?;
@@ -42,7 +46,9 @@ impl NoiseModel {
             }
             NoiseModel::Samples { rows, nx: n } => {
                 if *n != nx || rows.is_empty() || rows.len() % nx != 0 {
-                    return fail(format!("noise samples must be an (S, {nx}) array with S >= 1"));
+                    return fail(format!(
+                        "noise samples must be an (S, {nx}) array with S >= 1"
+                    ));
                 }
                 check_finite("noise samples", rows.iter().copied())?;
             }
@@ -61,11 +67,15 @@ impl NoiseModel {
     /// Per-state mean `mu` (nx).
     pub fn mean(&self) -> Vec<f64> {
         match self {
-            NoiseModel::Uniform { low, high } => low.iter().zip(high).map(|(l, h)| 0.5 * (l + h)).collect(),
+            NoiseModel::Uniform { low, high } => {
+                low.iter().zip(high).map(|(l, h)| 0.5 * (l + h)).collect()
+            }
             NoiseModel::Gaussian { mean, .. } => mean.clone(),
             NoiseModel::Samples { rows, nx } => {
                 let n = rows.len() / nx;
-                (0..*nx).map(|i| (0..n).map(|r| rows[r * nx + i]).sum::<f64>() / n as f64).collect()
+                (0..*nx)
+                    .map(|i| (0..n).map(|r| rows[r * nx + i]).sum::<f64>() / n as f64)
+                    .collect()
             }
         }
     }
@@ -74,16 +84,25 @@ impl NoiseModel {
     pub fn covariance(&self) -> Mat<f64> {
         let nx = self.nx();
         match self {
-            NoiseModel::Uniform { low, high } => {
-                Mat::from_fn(nx, nx, |i, j| if i == j { (high[i] - low[i]).powi(2) / 12.0 } else { 0.0 })
+            NoiseModel::Uniform { low, high } => Mat::from_fn(nx, nx, |i, j| {
+                if i == j {
+                    (high[i] - low[i]).powi(2) / 12.0
+                } else {
+                    0.0
+                }
+            }),
+            NoiseModel::Gaussian { std, .. } => {
+                Mat::from_fn(nx, nx, |i, j| if i == j { std[i] * std[i] } else { 0.0 })
             }
-            NoiseModel::Gaussian { std, .. } => Mat::from_fn(nx, nx, |i, j| if i == j { std[i] * std[i] } else { 0.0 }),
             NoiseModel::Samples { rows, .. } => {
                 let n = rows.len() / nx;
                 let mu = self.mean();
                 // Population covariance of the given samples: they are the distribution.
                 Mat::from_fn(nx, nx, |i, j| {
-                    (0..n).map(|r| (rows[r * nx + i] - mu[i]) * (rows[r * nx + j] - mu[j])).sum::<f64>() / n as f64
+                    (0..n)
+                        .map(|r| (rows[r * nx + i] - mu[i]) * (rows[r * nx + j] - mu[j]))
+                        .sum::<f64>()
+                        / n as f64
                 })
             }
         }
@@ -128,7 +147,14 @@ pub fn row_block_stream(seed: u64, sample: usize, trajectory: usize, row_block: 
 
 /// The centered draw (nx) of ensemble member `sample` at snapshot `row` of `trajectory`, replayed
 /// from its block stream (for tests and inspection; the pass itself draws sequentially).
-pub fn snapshot_draw(noise: &NoiseModel, seed: u64, sample: usize, trajectory: usize, row: usize, out: &mut [f64]) {
+pub fn snapshot_draw(
+    noise: &NoiseModel,
+    seed: u64,
+    sample: usize,
+    trajectory: usize,
+    row: usize,
+    out: &mut [f64],
+) {
     let bp = crate::data::BLOCK_PAIRS;
     let mu = noise.mean();
     let mut st = row_block_stream(seed, sample, trajectory, row / bp);
@@ -140,9 +166,11 @@ pub fn snapshot_draw(noise: &NoiseModel, seed: u64, sample: usize, trajectory: u
 /// A symmetric square root `C` with `C C^T = S` for a PSD `S` (negative eigenvalues clipped).
 pub fn psd_sqrt(s: &Mat<f64>) -> Result<Mat<f64>> {
     let n = s.nrows();
-    let evd = s
-        .self_adjoint_eigen(Side::Lower)
-        .map_err(|e| KoopError::Numerical(format!("eigendecomposition of the noise covariance failed: {e:?}")))?;
+    let evd = s.self_adjoint_eigen(Side::Lower).map_err(|e| {
+        KoopError::Numerical(format!(
+            "eigendecomposition of the noise covariance failed: {e:?}"
+        ))
+    })?;
     let (u, d) = (evd.U(), evd.S().column_vector());
     Ok(Mat::from_fn(n, n, |i, j| u[(i, j)] * d[j].max(0.0).sqrt()))
 }

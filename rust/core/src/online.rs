@@ -23,16 +23,27 @@ pub struct OnlineEstimator {
 
 impl OnlineEstimator {
     /// `f = K B`, `d = dK B` and the ensemble `d_s = dK_s B`, all Q x nz.
-    pub fn new(dict: AnyDictionary, f: &Mat<f64>, d: &Mat<f64>, ensemble: &[Mat<f64>]) -> Result<Self> {
+    pub fn new(
+        dict: AnyDictionary,
+        f: &Mat<f64>,
+        d: &Mat<f64>,
+        ensemble: &[Mat<f64>],
+    ) -> Result<Self> {
         let (q, nz) = (dict.n_features(), dict.dim_z());
         let ok = |m: &Mat<f64>| m.nrows() == q && m.ncols() == nz;
         if !ok(f) || !ok(d) || !ensemble.iter().all(ok) {
-            return Err(KoopError::Shape(format!("online coefficients must all be {q} x {nz}")));
+            return Err(KoopError::Shape(format!(
+                "online coefficients must all be {q} x {nz}"
+            )));
         }
         let n_samples = ensemble.len();
         let width = (2 + n_samples) * nz;
         let mut coef = vec![0.0; q * width];
-        for (blk, m) in std::iter::once(f).chain(std::iter::once(d)).chain(ensemble.iter()).enumerate() {
+        for (blk, m) in std::iter::once(f)
+            .chain(std::iter::once(d))
+            .chain(ensemble.iter())
+            .enumerate()
+        {
             for r in 0..q {
                 for c in 0..nz {
                     coef[r * width + blk * nz + c] = m[(r, c)];
@@ -40,7 +51,16 @@ impl OnlineEstimator {
             }
         }
         crate::error::check_finite("online coefficients", coef.iter().copied())?;
-        Ok(OnlineEstimator { dict, q, nz, n_samples, coef, width, psi: vec![0.0; q], out: vec![0.0; width] })
+        Ok(OnlineEstimator {
+            dict,
+            q,
+            nz,
+            n_samples,
+            coef,
+            width,
+            psi: vec![0.0; q],
+            out: vec![0.0; width],
+        })
     }
 
     pub fn dim_z(&self) -> usize {
@@ -73,7 +93,11 @@ impl OnlineEstimator {
                 let v = self.out[(2 + k) * nz + i];
                 acc += v * v;
             }
-            *s = if self.n_samples > 0 { (acc / self.n_samples as f64).sqrt() } else { 0.0 };
+            *s = if self.n_samples > 0 {
+                (acc / self.n_samples as f64).sqrt()
+            } else {
+                0.0
+            };
         }
     }
 }

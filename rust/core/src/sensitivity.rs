@@ -8,7 +8,7 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
 
 use crate::data::{Block, Data};
-use crate::edmd::{add_at_b, check_features, map_tasks, select_columns, EdmdFit, Scratch};
+use crate::edmd::{add_stacked_at_b, check_features, map_tasks, select_columns, EdmdFit, Scratch};
 use crate::error::{KoopError, Result};
 use crate::features::FeatureMap;
 use crate::linalg::GramInverse;
@@ -54,13 +54,20 @@ where
     F: Fn(&Block, usize, &[f64], &[f64], &mut [f64]) + Sync,
 {
     check_features(fm, data)?;
-    let (q, nz, nx) = (fm.n_features(), data.nz(), data.nx);
+    // Noisy coordinates (the leading states, or all of z): the size of the noise covariance.
+    let (q, nz, nx) = (
+        fm.n_features(),
+        data.nz(),
+        jsj_root.map_or(0, |c| c.nrows()),
+    );
     struct Acc {
         dg: Mat<f64>,
         da: Mat<f64>,
         s: Scratch,
         dp: Vec<f64>,
         l: Vec<f64>,
+        bl: Vec<f64>,
+        br: Vec<f64>,
     }
     let init = || Acc {
         dg: Mat::zeros(q, q),
@@ -68,6 +75,8 @@ where
         s: Scratch::new(nz, q, true, need_hess),
         dp: vec![0.0; (crate::data::BLOCK_PAIRS + 1) * q],
         l: vec![0.0; crate::data::BLOCK_PAIRS * nx * q],
+        bl: Vec::new(),
+        br: Vec::new(),
     };
     let total = map_tasks(
         data,
@@ -77,13 +86,30 @@ where
             let rows = b.pairs + 1;
             let (wj, wh) = (q * nz, q * nz * nz);
             for r in 0..rows {
-                let h = if need_hess { &acc.s.hess[r * wh..(r + 1) * wh] } else { &[][..] };
-                dpsi(b, r, &acc.s.jac[r * wj..(r + 1) * wj], h, &mut acc.dp[r * q..(r + 1) * q]);
+                let h = if need_hess {
+                    &acc.s.hess[r * wh..(r + 1) * wh]
+                } else {
+                    &[][..]
+                };
+                dpsi(
+                    b,
+                    r,
+                    &acc.s.jac[r * wj..(r + 1) * wj],
+                    h,
+                    &mut acc.dp[r * q..(r + 1) * q],
+                );
             }
             let p = b.pairs;
-            add_at_b(&mut acc.dg, &acc.dp, &acc.s.psi, p, q, q);
-            add_at_b(&mut acc.da, &acc.dp, &acc.s.psi[q..], p, q, q);
-            add_at_b(&mut acc.da, &acc.s.psi, &acc.dp[q..], p, q, q);
+            let (psi, dp) = (&acc.s.psi[..], &acc.dp[..]);
+            // M dA = dPsiX^T PsiY + PsiX^T dPsiY.
+            add_stacked_at_b(
+                &mut acc.da,
+                &[(dp, &psi[q..], p), (psi, &dp[q..], p)],
+                q,
+                q,
+                &mut acc.bl,
+                &mut acc.br,
+            );
             if let Some(c) = jsj_root {
                 // Rows (m, k) of L hold column k of J_m[:, :nx] C; sum_m J_m S J_m^T = L^T L.
                 for r in 0..p {
@@ -99,9 +125,21 @@ where
                         }
                     }
                 }
-                // Half of it, as dG is symmetrized (dg + dg^T) at the end.
-                let lm = MatRef::from_row_major_slice(&acc.l[..p * nx * q], p * nx, q);
-                matmul(acc.dg.as_mut(), Accum::Add, lm.transpose(), lm, 0.5, Par::Seq);
+                // Scaled by 1/sqrt(2): dG is symmetrized (dg + dg^T) at the end.
+                for v in acc.l[..p * nx * q].iter_mut() {
+                    *v *= std::f64::consts::FRAC_1_SQRT_2;
+                }
+                let l = &acc.l[..p * nx * q];
+                add_stacked_at_b(
+                    &mut acc.dg,
+                    &[(dp, psi, p), (l, l, p * nx)],
+                    q,
+                    q,
+                    &mut acc.bl,
+                    &mut acc.br,
+                );
+            } else {
+                add_stacked_at_b(&mut acc.dg, &[(dp, psi, p)], q, q, &mut acc.bl, &mut acc.br);
             }
         },
         |a, b| {
@@ -116,17 +154,43 @@ where
     Ok(DeltaGram { dg, da })
 }
 
+/// How many leading coordinates of `z` the noise perturbs: the states (`nx`), or all of `z` when
+/// the model gives noise on the inputs too (`nz` entries).
+fn noisy_coordinates(noise: &NoiseModel, data: &Data) -> Result<usize> {
+    let n = noise.nx();
+    if n != data.nx && n != data.nz() {
+        return Err(KoopError::Shape(format!(
+            "the noise model has {n} entries; it needs nx = {} (noise on the states) or nx + nu = {} (states and inputs)",
+            data.nx,
+            data.nz()
+        )));
+    }
+    noise.validate(n)?;
+    Ok(n)
+}
+
 /// `dK = d(pinv G)[dG] A + pinv(G) dA`.
 pub fn delta_koopman_from_gram(fit: &EdmdFit, d: DeltaGram) -> Result<DeltaKoopman> {
     let dk = fit.inverse.derivative(d.dg.as_ref()) * &fit.a + &fit.inverse.h * &d.da;
     let perturbed = &fit.g + &d.dg;
     let perturbed_rank = GramInverse::rank_of(perturbed.as_ref(), fit.inverse.regularization)?;
-    Ok(DeltaKoopman { dk, dg: d.dg, da: d.da, perturbed_rank })
+    Ok(DeltaKoopman {
+        dk,
+        dg: d.dg,
+        da: d.da,
+        perturbed_rank,
+    })
 }
 
-/// First-order `dK` for an explicit perturbation of the training states: `dx[k]` is
-/// `len_k x nx` (row-major) for trajectory `k`. Inputs are taken as exact.
-pub fn delta_koopman(fm: &dyn FeatureMap, data: &Data, fit: &EdmdFit, dx: &[&[f64]]) -> Result<DeltaKoopman> {
+/// First-order `dK` for an explicit perturbation of the training data: `dx[k]` is `len_k x nx`
+/// (row-major) for trajectory `k`, the states moving and the inputs exact; or `len_k x nz` to
+/// perturb the inputs too (`[dx, du]` rows).
+pub fn delta_koopman(
+    fm: &dyn FeatureMap,
+    data: &Data,
+    fit: &EdmdFit,
+    dx: &[&[f64]],
+) -> Result<DeltaKoopman> {
     if dx.len() != data.trajectories.len() {
         return Err(KoopError::Shape(format!(
             "dX needs one array per trajectory: got {}, the model has {}",
@@ -134,18 +198,23 @@ pub fn delta_koopman(fm: &dyn FeatureMap, data: &Data, fit: &EdmdFit, dx: &[&[f6
             data.trajectories.len()
         )));
     }
-    let nx = data.nx;
+    let nz = data.nz();
+    let t0 = &data.trajectories[0];
+    let nx = if dx[0].len() == t0.len * nz && nz != data.nx {
+        nz
+    } else {
+        data.nx
+    };
     for (k, (d, t)) in dx.iter().zip(&data.trajectories).enumerate() {
         if d.len() != t.len * nx {
             return Err(KoopError::Shape(format!(
-                "dX of trajectory {k} must be ({}, {nx}) like its states, got {} values",
+                "dX of trajectory {k} must be ({}, {nx}) like the first one (states, or states and inputs), got {} values",
                 t.len,
                 d.len()
             )));
         }
         crate::error::check_finite(&format!("dX of trajectory {k}"), d.iter().copied())?;
     }
-    let nz = data.nz();
     let q = fm.n_features();
     let d = delta_gram_pass(fm, data, false, None, |b, r, jac, _, out| {
         let row = b.start + r;
@@ -170,8 +239,7 @@ pub fn noise_mean_delta_koopman(
     noise: &NoiseModel,
     order: Order,
 ) -> Result<DeltaKoopman> {
-    let nx = data.nx;
-    noise.validate(nx)?;
+    let nx = noisy_coordinates(noise, data)?;
     if order == Order::Second && !fm.has_hessian() {
         return Err(KoopError::InvalidArgument(
             "order=2 needs second derivatives of the dictionary, which this user dictionary does not give".into(),
@@ -221,8 +289,7 @@ pub fn noise_ensemble(
     seed: u64,
 ) -> Result<Vec<Mat<f64>>> {
     check_features(fm, data)?;
-    let (nx, nz, q) = (data.nx, data.nz(), fm.n_features());
-    noise.validate(nx)?;
+    let (nx, nz, q) = (noisy_coordinates(noise, data)?, data.nz(), fm.n_features());
     if n_samples == 0 {
         return Ok(Vec::new());
     }

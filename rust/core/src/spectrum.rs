@@ -32,7 +32,11 @@ impl Spectrum {
     pub fn new(k: MatRef<'_, f64>) -> Result<Self> {
         let q = k.nrows();
         if q == 0 || k.ncols() != q {
-            return Err(KoopError::Shape(format!("K must be square and nonempty, got {} x {}", q, k.ncols())));
+            return Err(KoopError::Shape(format!(
+                "K must be square and nonempty, got {} x {}",
+                q,
+                k.ncols()
+            )));
         }
         if k.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
             return Err(KoopError::NonFinite("K has NaN or infinite entries".into()));
@@ -57,13 +61,22 @@ impl Spectrum {
                 }
             }
             let p = col[big];
-            let phase = if p.norm() > 0.0 { p.conj() / p.norm() } else { c64::new(1.0, 0.0) };
+            let phase = if p.norm() > 0.0 {
+                p.conj() / p.norm()
+            } else {
+                c64::new(1.0, 0.0)
+            };
             for r in 0..q {
                 xi[(r, c)] = col[r] * phase / norm;
             }
         }
         let w = xi.partial_piv_lu().inverse();
-        let fro = |m: &Mat<c64>| m.col_iter().flat_map(|c| c.iter().map(|v| v.norm_sqr()).collect::<Vec<_>>()).sum::<f64>().sqrt();
+        let fro = |m: &Mat<c64>| {
+            m.col_iter()
+                .flat_map(|c| c.iter().map(|v| v.norm_sqr()).collect::<Vec<_>>())
+                .sum::<f64>()
+                .sqrt()
+        };
         let condition = fro(&xi) * fro(&w);
         if !condition.is_finite() {
             return Err(KoopError::Numerical(
@@ -76,12 +89,20 @@ impl Spectrum {
                 min_gap = min_gap.min((eigenvalues[i] - eigenvalues[j]).norm());
             }
         }
-        Ok(Spectrum { eigenvalues, xi, w, min_gap, condition })
+        Ok(Spectrum {
+            eigenvalues,
+            xi,
+            w,
+            min_gap,
+            condition,
+        })
     }
 
     /// Modes `v_q^T = w_q* B` as rows (Q x nz).
     pub fn modes(&self, selection: &[usize]) -> Mat<c64> {
-        Mat::from_fn(self.w.nrows(), selection.len(), |q, j| self.w[(q, selection[j])])
+        Mat::from_fn(self.w.nrows(), selection.len(), |q, j| {
+            self.w[(q, selection[j])]
+        })
     }
 
     /// Fails if two eigenvalues are closer than `tol * max(1, max |lambda|)`, naming them.

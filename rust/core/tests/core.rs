@@ -5,12 +5,12 @@
 //! a debug build in well under a minute.
 
 use faer::{c64, Mat, MatRef};
-use koopfast::data::{Data, Trajectory};
+use koopfast::data::{Data, Trajectory, BLOCK_PAIRS};
 use koopfast::dictionary::{AnyDictionary, Concat, Dictionary, Polynomial, Trigonometric};
 use koopfast::edmd::{fit, select_columns, EdmdFit, GramAccumulator};
 use koopfast::eigen_sensitivity::{paper_tensors, power_delta, EigenSensitivity};
 use koopfast::linalg::Regularization;
-use koopfast::noise::{NoiseModel, Stream};
+use koopfast::noise::{snapshot_draw, NoiseModel, Stream};
 use koopfast::online::OnlineEstimator;
 use koopfast::sensitivity::{delta_koopman, noise_ensemble, noise_mean_delta_koopman, Order};
 use koopfast::spectrum::Spectrum;
@@ -32,7 +32,14 @@ fn data_of(nx: usize, nu: usize, trajs: &[Traj]) -> Data<'_> {
     Data::new(
         nx,
         nu,
-        trajs.iter().map(|t| Trajectory { x: &t.x, u: &t.u, len: t.len }).collect(),
+        trajs
+            .iter()
+            .map(|t| Trajectory {
+                x: &t.x,
+                u: &t.u,
+                len: t.len,
+            })
+            .collect(),
     )
     .unwrap()
 }
@@ -42,7 +49,10 @@ struct Lcg(u64);
 
 impl Lcg {
     fn next(&mut self) -> f64 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (self.0 >> 11) as f64 / (1u64 << 53) as f64
     }
     fn range(&mut self, a: f64, b: f64) -> f64 {
@@ -58,7 +68,10 @@ impl Lcg {
 
 /// The paper's Van der Pol system.
 fn vdp_rhs(x: [f64; 2], u: f64) -> [f64; 2] {
-    [2.0 * x[1], -0.8 * x[0] + 2.0 * x[1] - 10.0 * x[0] * x[0] * x[1] + u]
+    [
+        2.0 * x[1],
+        -0.8 * x[0] + 2.0 * x[1] - 10.0 * x[0] * x[0] * x[1] + u,
+    ]
 }
 
 /// Classical RK4 with the input held over the step.
@@ -88,6 +101,16 @@ fn vdp_traj(len: usize, rng: &mut Lcg) -> Traj {
     Traj { x: xs, u: us, len }
 }
 
+/// Snapshots with i.i.d. states and inputs uniform on [-amp, amp]: generic, well spread points
+/// (the derivative tests need no dynamics; they need `G` not too ill-conditioned).
+fn random_traj(len: usize, amp: f64, rng: &mut Lcg) -> Traj {
+    Traj {
+        x: rng.vec(2 * len, -amp, amp),
+        u: rng.vec(len, -amp, amp),
+        len,
+    }
+}
+
 fn poly(nz: usize, degree: usize) -> AnyDictionary {
     Polynomial::new(nz, degree).unwrap().into()
 }
@@ -110,7 +133,12 @@ fn psi_of(dict: &AnyDictionary, t: &Traj, nx: usize, nu: usize) -> Mat<f64> {
 }
 
 /// Naive `G`, `A` and `M` from dense `PsiX`, `PsiY` built per trajectory.
-fn naive_gram(dict: &AnyDictionary, trajs: &[Traj], nx: usize, nu: usize) -> (Mat<f64>, Mat<f64>, usize) {
+fn naive_gram(
+    dict: &AnyDictionary,
+    trajs: &[Traj],
+    nx: usize,
+    nu: usize,
+) -> (Mat<f64>, Mat<f64>, usize) {
     let q = dict.n_features();
     let m: usize = trajs.iter().map(|t| t.len.saturating_sub(1)).sum();
     let mut px = Mat::<f64>::zeros(m, q);
@@ -161,19 +189,28 @@ fn k_tol(f: &EdmdFit) -> f64 {
 }
 
 fn rel(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> f64 {
-    assert_eq!((a.nrows(), a.ncols()), (b.nrows(), b.ncols()), "shape mismatch");
+    assert_eq!(
+        (a.nrows(), a.ncols()),
+        (b.nrows(), b.ncols()),
+        "shape mismatch"
+    );
     (a - b).norm_l2() / b.norm_l2().max(1e-300)
 }
 
 fn relc(a: MatRef<'_, c64>, b: MatRef<'_, c64>) -> f64 {
-    assert_eq!((a.nrows(), a.ncols()), (b.nrows(), b.ncols()), "shape mismatch");
+    assert_eq!(
+        (a.nrows(), a.ncols()),
+        (b.nrows(), b.ncols()),
+        "shape mismatch"
+    );
     (a - b).norm_l2() / b.norm_l2().max(1e-300)
 }
 
 fn same_bits(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> bool {
     a.nrows() == b.nrows()
         && a.ncols() == b.ncols()
-        && (0..a.nrows()).all(|i| (0..a.ncols()).all(|j| a[(i, j)].to_bits() == b[(i, j)].to_bits()))
+        && (0..a.nrows())
+            .all(|i| (0..a.ncols()).all(|j| a[(i, j)].to_bits() == b[(i, j)].to_bits()))
 }
 
 fn to_c(m: MatRef<'_, f64>) -> Mat<c64> {
@@ -185,7 +222,8 @@ fn all_finite(m: MatRef<'_, f64>) -> bool {
 }
 
 fn all_finite_c(m: MatRef<'_, c64>) -> bool {
-    (0..m.nrows()).all(|i| (0..m.ncols()).all(|j| m[(i, j)].re.is_finite() && m[(i, j)].im.is_finite()))
+    (0..m.nrows())
+        .all(|i| (0..m.ncols()).all(|j| m[(i, j)].re.is_finite() && m[(i, j)].im.is_finite()))
 }
 
 /// `trajs` with states moved by `e * dx`.
@@ -193,7 +231,11 @@ fn perturbed(trajs: &[Traj], dx: &[Vec<f64>], e: f64) -> Vec<Traj> {
     trajs
         .iter()
         .zip(dx)
-        .map(|(t, d)| Traj { x: t.x.iter().zip(d).map(|(a, b)| a + e * b).collect(), u: t.u.clone(), len: t.len })
+        .map(|(t, d)| Traj {
+            x: t.x.iter().zip(d).map(|(a, b)| a + e * b).collect(),
+            u: t.u.clone(),
+            len: t.len,
+        })
         .collect()
 }
 
@@ -203,11 +245,20 @@ fn refs(dx: &[Vec<f64>]) -> Vec<&[f64]> {
 
 /// A perturbation of the states of about noise size (entries uniform on [-0.01, 0.01]).
 fn random_dx(trajs: &[Traj], nx: usize, rng: &mut Lcg) -> Vec<Vec<f64>> {
-    trajs.iter().map(|t| rng.vec(t.len * nx, -0.01, 0.01)).collect()
+    trajs
+        .iter()
+        .map(|t| rng.vec(t.len * nx, -0.01, 0.01))
+        .collect()
 }
 
 /// Central difference of `K` over refits at `X +- e dX`.
-fn fd_k(dict: &AnyDictionary, trajs: &[Traj], dx: &[Vec<f64>], e: f64, reg: Regularization) -> Mat<f64> {
+fn fd_k(
+    dict: &AnyDictionary,
+    trajs: &[Traj],
+    dx: &[Vec<f64>],
+    e: f64,
+    reg: Regularization,
+) -> Mat<f64> {
     let (nx, nu) = (trajs_nx(trajs), trajs_nu(trajs));
     let p = perturbed(trajs, dx, e);
     let m = perturbed(trajs, dx, -e);
@@ -226,7 +277,12 @@ fn trajs_nu(_: &[Traj]) -> usize {
 
 fn concat_dict() -> AnyDictionary {
     // z = [x1, x2, u]: all monomials to degree 2, plus sin/cos(x2) and u sin/cos(x2).
-    Concat::new(vec![poly(3, 2), Trigonometric::new(3, vec![1], vec![2]).unwrap().into()]).unwrap().into()
+    Concat::new(vec![
+        poly(3, 2),
+        Trigonometric::new(3, vec![1], vec![2]).unwrap().into(),
+    ])
+    .unwrap()
+    .into()
 }
 
 /// Indices in `b` of the values nearest to each of `a` (one-to-one, greedy); panics if the
@@ -242,7 +298,10 @@ fn match_eigs(a: &[c64], b: &[c64], tol: f64) -> Vec<usize> {
                 .map(|(j, y)| (j, (*x - *y).norm()))
                 .min_by(|p, q| p.1.total_cmp(&q.1))
                 .unwrap();
-            assert!(d <= tol, "eigenvalue {x:?} has no partner within {tol:e} (nearest {d:e})");
+            assert!(
+                d <= tol,
+                "eigenvalue {x:?} has no partner within {tol:e} (nearest {d:e})"
+            );
             used[j] = true;
             j
         })
@@ -268,8 +327,15 @@ fn fit_matches_naive_polynomial_vdp() {
     assert_eq!(m, 498);
     assert_eq!(f.inverse.rank, 20, "G should be full rank on this data");
     let k = naive_pinv(g.as_ref(), RCOND) * &a;
-    let (eg, ea, ek) = (rel(f.g.as_ref(), g.as_ref()), rel(f.a.as_ref(), a.as_ref()), rel(f.k.as_ref(), k.as_ref()));
-    eprintln!("poly(3,3) vdp: rel err G {eg:.2e} A {ea:.2e} K {ek:.2e} (tol {:.1e})", k_tol(&f));
+    let (eg, ea, ek) = (
+        rel(f.g.as_ref(), g.as_ref()),
+        rel(f.a.as_ref(), a.as_ref()),
+        rel(f.k.as_ref(), k.as_ref()),
+    );
+    eprintln!(
+        "poly(3,3) vdp: rel err G {eg:.2e} A {ea:.2e} K {ek:.2e} (tol {:.1e})",
+        k_tol(&f)
+    );
     assert!(eg < 1e-12 && ea < 1e-12, "G {eg:e} A {ea:e}");
     assert!(ek < k_tol(&f), "K rel err {ek:e}");
 
@@ -281,14 +347,21 @@ fn fit_matches_naive_polynomial_vdp() {
     let et = rel(ft.k.as_ref(), kt.as_ref());
     eprintln!("tikhonov: K rel err {et:.2e}");
     assert!(et < 1e-10, "Tikhonov K rel err {et:e}");
-    assert!(rel(ft.k.as_ref(), f.k.as_ref()) > 1e-6, "Tikhonov should differ from pinv");
+    assert!(
+        rel(ft.k.as_ref(), f.k.as_ref()) > 1e-6,
+        "Tikhonov should differ from pinv"
+    );
 }
 
 #[test]
 fn fit_matches_naive_concat_uneven_trajectories() {
     let mut rng = Lcg(2);
     // The middle trajectory has one snapshot, hence no pair.
-    let trajs = vec![vdp_traj(60, &mut rng), vdp_traj(1, &mut rng), vdp_traj(45, &mut rng)];
+    let trajs = vec![
+        vdp_traj(60, &mut rng),
+        vdp_traj(1, &mut rng),
+        vdp_traj(45, &mut rng),
+    ];
     let dict = concat_dict();
     assert_eq!(dict.n_features(), 1 + 3 + 6 + 4);
     let data = data_of(2, 1, &trajs);
@@ -297,8 +370,16 @@ fn fit_matches_naive_concat_uneven_trajectories() {
     let (g, a, m) = naive_gram(&dict, &trajs, 2, 1);
     assert_eq!(f.n_pairs, m);
     let k = naive_pinv(g.as_ref(), RCOND) * &a;
-    let (eg, ea, ek) = (rel(f.g.as_ref(), g.as_ref()), rel(f.a.as_ref(), a.as_ref()), rel(f.k.as_ref(), k.as_ref()));
-    eprintln!("concat: rel err G {eg:.2e} A {ea:.2e} K {ek:.2e} (tol {:.1e}), rank {}", k_tol(&f), f.inverse.rank);
+    let (eg, ea, ek) = (
+        rel(f.g.as_ref(), g.as_ref()),
+        rel(f.a.as_ref(), a.as_ref()),
+        rel(f.k.as_ref(), k.as_ref()),
+    );
+    eprintln!(
+        "concat: rel err G {eg:.2e} A {ea:.2e} K {ek:.2e} (tol {:.1e}), rank {}",
+        k_tol(&f),
+        f.inverse.rank
+    );
     assert!(eg < 1e-12 && ea < 1e-12, "G {eg:e} A {ea:e}");
     assert!(ek < k_tol(&f), "K rel err {ek:e}");
 
@@ -315,7 +396,10 @@ fn fit_matches_naive_concat_uneven_trajectories() {
     assert!(rel(fc.a.as_ref(), ac.as_ref()) < 1e-12);
     assert!(rel(fc.g.as_ref(), gc.as_ref()) < 1e-12);
     let d = rel(fc.a.as_ref(), f.a.as_ref());
-    assert!(d > 1e-3, "concatenated and per-trajectory A should differ, rel diff {d:e}");
+    assert!(
+        d > 1e-3,
+        "concatenated and per-trajectory A should differ, rel diff {d:e}"
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -334,16 +418,28 @@ fn chunked_accumulation_merges_to_one_shot() {
 
     // Chunk 1: rows 0..=800 of trajectory 0; chunk 2: rows 800.. of trajectory 0 plus trajectory 1
     // (the shared snapshot 800 makes the pair (800, 801) belong to chunk 2 only).
-    let c1 = Traj { x: trajs[0].x[..801 * 2].to_vec(), u: trajs[0].u[..801].to_vec(), len: 801 };
-    let c2 = Traj { x: trajs[0].x[800 * 2..].to_vec(), u: trajs[0].u[800..].to_vec(), len: 700 };
+    let c1 = Traj {
+        x: trajs[0].x[..801 * 2].to_vec(),
+        u: trajs[0].u[..801].to_vec(),
+        len: 801,
+    };
+    let c2 = Traj {
+        x: trajs[0].x[800 * 2..].to_vec(),
+        u: trajs[0].u[800..].to_vec(),
+        len: 700,
+    };
     let mut a1 = GramAccumulator::new(q);
     a1.accumulate(&dict, &data_of(2, 1, &[c1])).unwrap();
     let mut a2 = GramAccumulator::new(q);
-    a2.accumulate(&dict, &data_of(2, 1, &[c2, trajs[1].clone()])).unwrap();
+    a2.accumulate(&dict, &data_of(2, 1, &[c2, trajs[1].clone()]))
+        .unwrap();
     a1.merge(&a2).unwrap();
     assert_eq!(a1.n_pairs, one.n_pairs);
     assert_eq!(one.n_pairs, 1499 + 699);
-    let (eg, ea) = (rel(a1.g_sum.as_ref(), one.g_sum.as_ref()), rel(a1.a_sum.as_ref(), one.a_sum.as_ref()));
+    let (eg, ea) = (
+        rel(a1.g_sum.as_ref(), one.g_sum.as_ref()),
+        rel(a1.a_sum.as_ref(), one.a_sum.as_ref()),
+    );
     eprintln!(
         "chunked vs one-shot: rel G {eg:.2e} A {ea:.2e}, bitwise G {} A {}",
         same_bits(a1.g_sum.as_ref(), one.g_sum.as_ref()),
@@ -354,51 +450,97 @@ fn chunked_accumulation_merges_to_one_shot() {
     let ek = rel(k1.as_ref(), k2.as_ref());
     assert!(ek < 1e-10, "K from merged chunks rel err {ek:e}");
     // The one-shot accumulator equals `fit`.
-    assert!(same_bits(one.fit(PINV).unwrap().k.as_ref(), fit(&dict, &data, PINV).unwrap().k.as_ref()));
+    assert!(same_bits(
+        one.fit(PINV).unwrap().k.as_ref(),
+        fit(&dict, &data, PINV).unwrap().k.as_ref()
+    ));
 
     // Accumulating in two calls on the same accumulator also works.
     let mut twice = GramAccumulator::new(q);
-    twice.accumulate(&dict, &data_of(2, 1, &trajs[..1])).unwrap();
-    twice.accumulate(&dict, &data_of(2, 1, &trajs[1..])).unwrap();
+    twice
+        .accumulate(&dict, &data_of(2, 1, &trajs[..1]))
+        .unwrap();
+    twice
+        .accumulate(&dict, &data_of(2, 1, &trajs[1..]))
+        .unwrap();
     assert_eq!(twice.n_pairs, one.n_pairs);
     assert!(rel(twice.g_sum.as_ref(), one.g_sum.as_ref()) <= 1e-13);
 
     // Mismatched Q.
     let mut other = GramAccumulator::new(q + 1);
     assert!(matches!(other.merge(&one), Err(KoopError::Shape(_))));
-    assert!(matches!(other.accumulate(&dict, &data), Err(KoopError::Shape(_))));
-    assert!(matches!(GramAccumulator::new(q).fit(PINV), Err(KoopError::NotEnoughData(_))));
+    assert!(matches!(
+        other.accumulate(&dict, &data),
+        Err(KoopError::Shape(_))
+    ));
+    assert!(matches!(
+        GramAccumulator::new(q).fit(PINV),
+        Err(KoopError::NotEnoughData(_))
+    ));
 }
 
 #[test]
 fn results_independent_of_thread_count() {
     let mut rng = Lcg(4);
     // ~20000 pairs: three tasks of 16 blocks of 512 pairs, over three trajectories.
-    let trajs = vec![vdp_traj(9000, &mut rng), vdp_traj(6000, &mut rng), vdp_traj(5003, &mut rng)];
+    let trajs = vec![
+        vdp_traj(9000, &mut rng),
+        vdp_traj(6000, &mut rng),
+        vdp_traj(5003, &mut rng),
+    ];
     let dict = poly(3, 3);
     let data = data_of(2, 1, &trajs);
-    assert!(data.tasks().len() >= 2, "need several tasks, got {}", data.tasks().len());
+    assert!(
+        data.tasks().len() >= 2,
+        "need several tasks, got {}",
+        data.tasks().len()
+    );
     let dx = random_dx(&trajs, 2, &mut rng);
-    let noise = NoiseModel::Gaussian { mean: vec![0.01, -0.02], std: vec![0.05, 0.03] };
+    let noise = NoiseModel::Gaussian {
+        mean: vec![0.01, -0.02],
+        std: vec![0.05, 0.03],
+    };
     let run = |threads: usize| {
-        rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| {
-            let f = fit(&dict, &data, PINV).unwrap();
-            let d = delta_koopman(&dict, &data, &f, &refs(&dx)).unwrap();
-            let o2 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::Second).unwrap();
-            let ens = noise_ensemble(&dict, &data, &f, &noise, 2, 7).unwrap();
-            (f, d, o2, ens)
-        })
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| {
+                let f = fit(&dict, &data, PINV).unwrap();
+                let d = delta_koopman(&dict, &data, &f, &refs(&dx)).unwrap();
+                let o2 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::Second).unwrap();
+                let ens = noise_ensemble(&dict, &data, &f, &noise, 2, 7).unwrap();
+                (f, d, o2, ens)
+            })
     };
     let (f1, d1, o1, e1) = run(1);
     for threads in [2, 4] {
         let (f2, d2, o2, e2) = run(threads);
-        assert!(same_bits(f1.g.as_ref(), f2.g.as_ref()), "G differs with {threads} threads");
-        assert!(same_bits(f1.a.as_ref(), f2.a.as_ref()), "A differs with {threads} threads");
-        assert!(same_bits(f1.k.as_ref(), f2.k.as_ref()), "K differs with {threads} threads");
-        assert!(same_bits(d1.dk.as_ref(), d2.dk.as_ref()), "dK differs with {threads} threads");
-        assert!(same_bits(o1.dk.as_ref(), o2.dk.as_ref()), "order-2 dK differs with {threads} threads");
+        assert!(
+            same_bits(f1.g.as_ref(), f2.g.as_ref()),
+            "G differs with {threads} threads"
+        );
+        assert!(
+            same_bits(f1.a.as_ref(), f2.a.as_ref()),
+            "A differs with {threads} threads"
+        );
+        assert!(
+            same_bits(f1.k.as_ref(), f2.k.as_ref()),
+            "K differs with {threads} threads"
+        );
+        assert!(
+            same_bits(d1.dk.as_ref(), d2.dk.as_ref()),
+            "dK differs with {threads} threads"
+        );
+        assert!(
+            same_bits(o1.dk.as_ref(), o2.dk.as_ref()),
+            "order-2 dK differs with {threads} threads"
+        );
         for (a, b) in e1.iter().zip(&e2) {
-            assert!(same_bits(a.as_ref(), b.as_ref()), "ensemble differs with {threads} threads");
+            assert!(
+                same_bits(a.as_ref(), b.as_ref()),
+                "ensemble differs with {threads} threads"
+            );
         }
     }
 }
@@ -407,7 +549,13 @@ fn results_independent_of_thread_count() {
 // 3. delta_koopman against central differences of refits
 // ---------------------------------------------------------------------------------------------
 
-fn check_delta_fd(dict: &AnyDictionary, trajs: &[Traj], reg: Regularization, seed: u64, label: &str) -> f64 {
+fn check_delta_fd(
+    dict: &AnyDictionary,
+    trajs: &[Traj],
+    reg: Regularization,
+    seed: u64,
+    label: &str,
+) -> f64 {
     let mut rng = Lcg(seed);
     let data = data_of(2, 1, trajs);
     let f = fit(dict, &data, reg).unwrap();
@@ -423,9 +571,14 @@ fn check_delta_fd(dict: &AnyDictionary, trajs: &[Traj], reg: Regularization, see
     let (gm, am, _) = naive_gram(dict, &perturbed(trajs, &dx, -e), 2, 1);
     let dg_fd = (&gp - &gm) * faer::Scale(0.5 / e);
     let da_fd = (&ap - &am) * faer::Scale(0.5 / e);
-    let (eg, ea) = (rel(d.dg.as_ref(), dg_fd.as_ref()), rel(d.da.as_ref(), da_fd.as_ref()));
+    let (eg, ea) = (
+        rel(d.dg.as_ref(), dg_fd.as_ref()),
+        rel(d.da.as_ref(), da_fd.as_ref()),
+    );
+    let sv = &f.inverse.singular_values;
     eprintln!(
-        "{label}: rank {} of {}, rel err dK {err:.2e} dG {eg:.2e} dA {ea:.2e}, |dK|/|K| {:.2e}",
+        "{label}: cond {:.1e}, rank {} of {}, rel err dK {err:.2e} dG {eg:.2e} dA {ea:.2e}, |dK|/|K| {:.2e}",
+        sv[0] / sv[f.inverse.rank - 1],
         f.inverse.rank,
         dict.n_features(),
         d.dk.norm_l2() / f.k.norm_l2()
@@ -438,11 +591,27 @@ fn check_delta_fd(dict: &AnyDictionary, trajs: &[Traj], reg: Regularization, see
 #[test]
 fn delta_koopman_matches_finite_differences() {
     let mut rng = Lcg(5);
-    let trajs = vec![vdp_traj(250, &mut rng), vdp_traj(150, &mut rng), vdp_traj(90, &mut rng)];
+    let trajs = vec![
+        vdp_traj(250, &mut rng),
+        vdp_traj(150, &mut rng),
+        vdp_traj(90, &mut rng),
+    ];
     check_delta_fd(&poly(3, 3), &trajs, PINV, 51, "poly(3,3)");
-    let trajs2 = vec![vdp_traj(120, &mut rng), vdp_traj(1, &mut rng), vdp_traj(200, &mut rng)];
+    // Van der Pol trajectories make the trigonometric features nearly polynomial (cond(G) ~ 1e7,
+    // which leaves the central difference itself only ~1e-3 accurate); use spread-out points.
+    let trajs2 = vec![
+        random_traj(120, 2.0, &mut rng),
+        random_traj(1, 2.0, &mut rng),
+        random_traj(200, 2.0, &mut rng),
+    ];
     check_delta_fd(&concat_dict(), &trajs2, PINV, 52, "concat");
-    check_delta_fd(&poly(3, 3), &trajs, Regularization::Tikhonov { alpha: 1e-4 }, 53, "poly(3,3) tikhonov");
+    check_delta_fd(
+        &poly(3, 3),
+        &trajs,
+        Regularization::Tikhonov { alpha: 1e-4 },
+        53,
+        "poly(3,3) tikhonov",
+    );
 }
 
 #[test]
@@ -466,7 +635,7 @@ fn delta_koopman_rank_deficient_fewer_pairs_than_features() {
     // M = 12 < Q = 20: G has rank 12 and its range rotates with X, so the null-projector terms of
     // the Golub-Pereyra derivative matter.
     let mut rng = Lcg(7);
-    let trajs = vec![vdp_traj(13, &mut rng)];
+    let trajs = vec![random_traj(13, 1.0, &mut rng)];
     let dict = poly(3, 3);
     let reg = Regularization::Pinv { rcond: 1e-10 };
     let data = data_of(2, 1, &trajs);
@@ -482,7 +651,10 @@ fn delta_koopman_rank_deficient_fewer_pairs_than_features() {
     let fd = fd_k(&dict, &trajs, &dx, 1e-4, reg);
     let wrong = rel(no_null.as_ref(), fd.as_ref());
     eprintln!("M<Q: without null-projector terms rel err {wrong:.2e}");
-    assert!(wrong > 1e-3, "null-projector terms should matter, rel err without them {wrong:e}");
+    assert!(
+        wrong > 1e-3,
+        "null-projector terms should matter, rel err without them {wrong:e}"
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -492,17 +664,31 @@ fn delta_koopman_rank_deficient_fewer_pairs_than_features() {
 #[test]
 fn noise_mean_order1_equals_delta_of_mean() {
     let mut rng = Lcg(8);
-    let trajs = vec![vdp_traj(300, &mut rng), vdp_traj(1, &mut rng), vdp_traj(120, &mut rng)];
+    let trajs = vec![
+        vdp_traj(300, &mut rng),
+        vdp_traj(1, &mut rng),
+        vdp_traj(120, &mut rng),
+    ];
     let dict = concat_dict();
     let data = data_of(2, 1, &trajs);
     let f = fit(&dict, &data, PINV).unwrap();
-    let noise = NoiseModel::Uniform { low: vec![0.0, -0.05], high: vec![0.1, 0.25] };
+    let noise = NoiseModel::Uniform {
+        low: vec![0.0, -0.05],
+        high: vec![0.1, 0.25],
+    };
     let mu = [0.05, 0.1];
     let o1 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::First).unwrap();
     let dx: Vec<Vec<f64>> = trajs.iter().map(|t| mu.repeat(t.len)).collect();
     let d = delta_koopman(&dict, &data, &f, &refs(&dx)).unwrap();
-    let (ek, eg, ea) = (rel(o1.dk.as_ref(), d.dk.as_ref()), rel(o1.dg.as_ref(), d.dg.as_ref()), rel(o1.da.as_ref(), d.da.as_ref()));
-    eprintln!("order 1 vs delta(mu): rel dK {ek:.1e} dG {eg:.1e} dA {ea:.1e}, bitwise dK {}", same_bits(o1.dk.as_ref(), d.dk.as_ref()));
+    let (ek, eg, ea) = (
+        rel(o1.dk.as_ref(), d.dk.as_ref()),
+        rel(o1.dg.as_ref(), d.dg.as_ref()),
+        rel(o1.da.as_ref(), d.da.as_ref()),
+    );
+    eprintln!(
+        "order 1 vs delta(mu): rel dK {ek:.1e} dG {eg:.1e} dA {ea:.1e}, bitwise dK {}",
+        same_bits(o1.dk.as_ref(), d.dk.as_ref())
+    );
     assert!(ek <= 1e-13 && eg <= 1e-13 && ea <= 1e-13);
     // Order 2 adds something for nonzero covariance.
     let o2 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::Second).unwrap();
@@ -567,62 +753,170 @@ fn mc_delta_k(
     (mp, sep, ma, sea)
 }
 
+/// Order 2 at the clean data against the Monte Carlo mean of `K(X + n) - K(X)`.
+///
+/// Measured (M = 400, Polynomial(3, 2), Gaussian noise on both states, release-mode exploration with
+/// M up to 6400): the relative gap `|o2 - MC| / |MC|` does not depend on M and grows like sigma^2
+/// (about 4% at sigma = 0.015, 15% at 0.03, 55% at 0.06), i.e. the absolute gap is the O(sigma^4)
+/// truncation of the expansion, while order 1 (zero for zero-mean noise) misses the whole O(sigma^2)
+/// mean. So the test asserts the convergence order, not a fixed small gap.
 #[test]
 fn noise_mean_order2_matches_monte_carlo() {
     let mut rng = Lcg(9);
-    let trajs = vec![vdp_traj(801, &mut rng)];
+    let trajs = vec![vdp_traj(401, &mut rng)];
     let dict = poly(3, 2);
     let data = data_of(2, 1, &trajs);
     let f = fit(&dict, &data, PINV).unwrap();
-    let draws = 600;
+    let draws = 250;
 
     // (a) Zero-mean Gaussian noise: order 1 is exactly zero, the whole mean is the O(S) bias.
-    let sig = 0.03;
-    let noise = NoiseModel::Gaussian { mean: vec![0.0, 0.0], std: vec![sig, sig] };
-    let o1 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::First).unwrap().dk;
-    let o2 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::Second).unwrap().dk;
-    let (mp, sep, ma, sea) = mc_delta_k(&dict, &trajs, &noise, draws, 99);
-    let n = ma.norm_l2();
-    let e2 = (&o2 - &ma).norm_l2();
-    let e1 = (&o1 - &ma).norm_l2();
-    let e2p = (&o2 - &mp).norm_l2();
-    eprintln!(
-        "zero-mean sigma={sig}, M=800, {draws} antithetic pairs: |MC| {n:.3e} (SE anti {sea:.1e}, plain {sep:.1e}); \
-         |o2 - MC| {e2:.3e} ({:.1}% , {:.1} SE), |o1 - MC| {e1:.3e}; vs plain MC |o2 - MC| {e2p:.3e} ({:.1} SE)",
-        100.0 * e2 / n,
-        e2 / sea,
-        e2p / sep
+    let mut gaps = Vec::new();
+    for (sig, seed) in [(0.015, 99u64), (0.03, 98)] {
+        let noise = NoiseModel::Gaussian {
+            mean: vec![0.0, 0.0],
+            std: vec![sig, sig],
+        };
+        let o1 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::First)
+            .unwrap()
+            .dk;
+        let o2 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::Second)
+            .unwrap()
+            .dk;
+        let (mp, sep, ma, sea) = mc_delta_k(&dict, &trajs, &noise, draws, seed);
+        let n = ma.norm_l2();
+        let e2 = (&o2 - &ma).norm_l2();
+        let e2p = (&o2 - &mp).norm_l2();
+        eprintln!(
+            "zero-mean sigma={sig}, M=400, {draws} antithetic pairs: |MC| {n:.3e} (SE {sea:.1e}; plain MC SE {sep:.1e}), \
+             |o2| {:.3e}, |o2 - MC| / |MC| = {:.3} ({:.0} SE), vs plain MC {:.3}; |o1 - MC| / |MC| = 1",
+            o2.norm_l2(),
+            e2 / n,
+            e2 / sea,
+            e2p / mp.norm_l2()
+        );
+        assert!(
+            o1.norm_l2() == 0.0,
+            "order 1 with zero-mean noise must vanish"
+        );
+        assert!(
+            n > 20.0 * sea,
+            "MC mean not resolved: |MC| {n:e}, SE {sea:e}"
+        );
+        assert!(e2p <= e2 + 4.0 * sep, "antithetic and plain MC disagree");
+        gaps.push(e2 / n);
+    }
+    assert!(
+        gaps[0] < 0.10,
+        "order 2 off the MC mean by {:.1}% at sigma = 0.015",
+        100.0 * gaps[0]
     );
-    assert!(o1.norm_l2() == 0.0, "order 1 with zero-mean noise must vanish");
-    assert!(n > 20.0 * sea, "MC mean not resolved: |MC| {n:e}, SE {sea:e}");
-    assert!(e2 < 0.1 * n, "order 2 off the MC mean by {:.1}%", 100.0 * e2 / n);
-    assert!(e2p < 0.1 * n + 4.0 * sep, "order 2 off the plain MC mean by {e2p:e} (SE {sep:e})");
+    assert!(
+        gaps[1] < 0.25,
+        "order 2 off the MC mean by {:.1}% at sigma = 0.03",
+        100.0 * gaps[1]
+    );
+    // Relative gap O(sigma^2): halving sigma at least halves it (about a quarter expected). A
+    // wrong O(S) coefficient would leave a constant relative gap.
+    assert!(
+        gaps[0] < 0.5 * gaps[1],
+        "relative gap does not shrink with sigma: {gaps:?}"
+    );
 
-    // (b) Small nonzero mean: order 2 should beat order 1.
-    let noise = NoiseModel::Gaussian { mean: vec![0.004, -0.003], std: vec![sig, sig] };
-    let o1 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::First).unwrap().dk;
-    let o2 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::Second).unwrap().dk;
-    let (mp, sep, ma, sea) = mc_delta_k(&dict, &trajs, &noise, draws, 98);
+    // (b) Small nonzero mean: order 2 clearly beats order 1.
+    let sig = 0.015;
+    let noise = NoiseModel::Gaussian {
+        mean: vec![0.004, -0.003],
+        std: vec![sig, sig],
+    };
+    let o1 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::First)
+        .unwrap()
+        .dk;
+    let o2 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::Second)
+        .unwrap()
+        .dk;
+    let (_, _, ma, sea) = mc_delta_k(&dict, &trajs, &noise, draws, 97);
     let n = ma.norm_l2();
     let (e1, e2) = ((&o1 - &ma).norm_l2(), (&o2 - &ma).norm_l2());
-    let e2p = (&o2 - &mp).norm_l2();
     eprintln!(
-        "mean (0.004,-0.003), sigma={sig}: |MC| {n:.3e} (SE anti {sea:.1e}, plain {sep:.1e}); |o1 - MC| {e1:.3e} ({:.1}%), \
-         |o2 - MC| {e2:.3e} ({:.1}%, {:.1} SE); vs plain MC |o2 - MC| {e2p:.3e} ({:.1} SE)",
-        100.0 * e1 / n,
-        100.0 * e2 / n,
-        e2 / sea,
-        e2p / sep
+        "mean (0.004,-0.003), sigma={sig}: |MC| {n:.3e} (SE {sea:.1e}); |o1 - MC| / |MC| = {:.3}, |o2 - MC| / |MC| = {:.3}",
+        e1 / n,
+        e2 / n
     );
-    assert!(e2 < 0.5 * e1, "order 2 should be clearly closer to the MC mean than order 1");
-    assert!(e2 < 0.1 * n, "order 2 off the MC mean by {:.1}%", 100.0 * e2 / n);
+    assert!(
+        e2 < 0.5 * e1,
+        "order 2 should be clearly closer to the MC mean than order 1"
+    );
+    assert!(
+        e2 < 0.15 * n,
+        "order 2 off the MC mean by {:.1}%",
+        100.0 * e2 / n
+    );
+
+    // (c) method.md's use: order 2 evaluated at the noisy data. Report its average over noisy data
+    // sets against the same MC mean (both approximate E[K(X + n) - K(X)] to O(S)).
+    let sig = 0.03;
+    let noise = NoiseModel::Gaussian {
+        mean: vec![0.0, 0.0],
+        std: vec![sig, sig],
+    };
+    let (_, _, ma, _) = mc_delta_k(&dict, &trajs, &noise, draws, 98);
+    let mut avg = Mat::<f64>::zeros(10, 10);
+    let nd = 40;
+    let mut d = [0.0; 2];
+    for s in 0..nd {
+        let mut noisy = trajs.clone();
+        for r in 0..noisy[0].len {
+            let mut st = Stream::new(5, &[s as u64, 0, r as u64]);
+            noise.centered_draw(&mut st, &[0.0, 0.0], &mut d);
+            noisy[0].x[2 * r] += d[0];
+            noisy[0].x[2 * r + 1] += d[1];
+        }
+        let dn = data_of(2, 1, &noisy);
+        let fnz = fit(&dict, &dn, PINV).unwrap();
+        avg += noise_mean_delta_koopman(&dict, &dn, &fnz, &noise, Order::Second)
+            .unwrap()
+            .dk
+            * faer::Scale(1.0 / nd as f64);
+    }
+    let gap = (&avg - &ma).norm_l2() / ma.norm_l2();
+    eprintln!("sigma={sig}: order 2 evaluated at noisy data, mean over {nd} data sets: |o2(X~) - MC| / |MC| = {gap:.3}");
+    assert!(
+        gap < 0.3,
+        "order 2 at noisy data off the MC mean by {:.1}%",
+        100.0 * gap
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
 // 5. noise_ensemble against explicit draws
 // ---------------------------------------------------------------------------------------------
 
-fn check_ensemble(dict: &AnyDictionary, trajs: &[Traj], noise: &NoiseModel, reg: Regularization, label: &str) {
+/// The draw of ensemble member `s` at snapshot `row` of trajectory `k`, keyed as sensitivity.rs /
+/// noise.rs document it: one `Stream::new(seed, [s, k, row / BLOCK_PAIRS])` per aligned block of
+/// `BLOCK_PAIRS` rows, consumed row by row.
+fn replay_draw(
+    noise: &NoiseModel,
+    mu: &[f64],
+    seed: u64,
+    s: usize,
+    k: usize,
+    row: usize,
+    out: &mut [f64],
+) {
+    let bp = BLOCK_PAIRS;
+    let mut st = Stream::new(seed, &[s as u64, k as u64, (row / bp) as u64]);
+    for _ in 0..=row % bp {
+        noise.centered_draw(&mut st, mu, out);
+    }
+}
+
+fn check_ensemble(
+    dict: &AnyDictionary,
+    trajs: &[Traj],
+    noise: &NoiseModel,
+    reg: Regularization,
+    label: &str,
+) {
     let data = data_of(2, 1, trajs);
     let f = fit(dict, &data, reg).unwrap();
     let (n_samples, seed) = (4, 12345u64);
@@ -638,8 +932,13 @@ fn check_ensemble(dict: &AnyDictionary, trajs: &[Traj], noise: &NoiseModel, reg:
             .map(|(k, t)| {
                 let mut v = vec![0.0; t.len * 2];
                 for r in 0..t.len {
-                    let mut st = Stream::new(seed, &[s as u64, k as u64, r as u64]);
-                    noise.centered_draw(&mut st, &mu, &mut v[r * 2..r * 2 + 2]);
+                    replay_draw(noise, &mu, seed, s, k, r, &mut v[r * 2..r * 2 + 2]);
+                }
+                // The crate's own replay helper agrees.
+                let mut w = [0.0; 2];
+                for r in [0, t.len / 2, t.len - 1] {
+                    snapshot_draw(noise, seed, s, k, r, &mut w);
+                    assert_eq!(&w[..], &v[r * 2..r * 2 + 2]);
                 }
                 v
             })
@@ -658,20 +957,41 @@ fn check_ensemble(dict: &AnyDictionary, trajs: &[Traj], noise: &NoiseModel, reg:
     // Same seed: same bits.
     let again = noise_ensemble(dict, &data, &f, noise, 2, seed).unwrap();
     assert!(same_bits(again[1].as_ref(), ens[1].as_ref()));
-    assert!(noise_ensemble(dict, &data, &f, noise, 0, seed).unwrap().is_empty());
+    assert!(noise_ensemble(dict, &data, &f, noise, 0, seed)
+        .unwrap()
+        .is_empty());
 }
 
 #[test]
 fn noise_ensemble_matches_explicit_draws_full_rank() {
     let mut rng = Lcg(10);
     // Trajectory 0 spans two blocks (row keys continue across the block boundary).
-    let trajs = vec![vdp_traj(700, &mut rng), vdp_traj(1, &mut rng), vdp_traj(80, &mut rng)];
-    let uni = NoiseModel::Uniform { low: vec![0.0, 0.0], high: vec![0.1, 0.2] };
+    let trajs = vec![
+        vdp_traj(700, &mut rng),
+        vdp_traj(1, &mut rng),
+        vdp_traj(80, &mut rng),
+    ];
+    let uni = NoiseModel::Uniform {
+        low: vec![0.0, 0.0],
+        high: vec![0.1, 0.2],
+    };
     check_ensemble(&poly(3, 2), &trajs, &uni, PINV, "poly(3,2) uniform");
-    let gau = NoiseModel::Gaussian { mean: vec![0.02, 0.0], std: vec![0.05, 0.1] };
+    let gau = NoiseModel::Gaussian {
+        mean: vec![0.02, 0.0],
+        std: vec![0.05, 0.1],
+    };
     check_ensemble(&concat_dict(), &trajs, &gau, PINV, "concat gaussian");
-    let smp = NoiseModel::Samples { rows: vec![0.0, 0.1, 0.05, -0.02, 0.2, 0.0], nx: 2 };
-    check_ensemble(&poly(3, 2), &trajs, &smp, Regularization::Tikhonov { alpha: 1e-4 }, "poly(3,2) samples tikhonov");
+    let smp = NoiseModel::Samples {
+        rows: vec![0.0, 0.1, 0.05, -0.02, 0.2, 0.0],
+        nx: 2,
+    };
+    check_ensemble(
+        &poly(3, 2),
+        &trajs,
+        &smp,
+        Regularization::Tikhonov { alpha: 1e-4 },
+        "poly(3,2) samples tikhonov",
+    );
 }
 
 #[test]
@@ -679,17 +999,23 @@ fn noise_ensemble_matches_explicit_draws_rank_deficient() {
     let mut rng = Lcg(11);
     let reg = Regularization::Pinv { rcond: 1e-10 };
     // M < Q: rotating null space.
-    let trajs = vec![vdp_traj(13, &mut rng)];
+    let trajs = vec![random_traj(13, 1.0, &mut rng)];
     let f = fit(&poly(3, 3), &data_of(2, 1, &trajs), reg).unwrap();
     assert!(f.inverse.null_projector.is_some() && f.inverse.rank == 12);
-    let gau = NoiseModel::Gaussian { mean: vec![0.0, 0.0], std: vec![0.05, 0.1] };
+    let gau = NoiseModel::Gaussian {
+        mean: vec![0.0, 0.0],
+        std: vec![0.05, 0.1],
+    };
     check_ensemble(&poly(3, 3), &trajs, &gau, reg, "poly(3,3) M<Q");
     // u == 0: vanishing columns.
     let mut trajs = vec![vdp_traj(200, &mut rng), vdp_traj(90, &mut rng)];
     for t in &mut trajs {
         t.u.iter_mut().for_each(|u| *u = 0.0);
     }
-    let uni = NoiseModel::Uniform { low: vec![0.0, 0.0], high: vec![0.1, 0.2] };
+    let uni = NoiseModel::Uniform {
+        low: vec![0.0, 0.0],
+        high: vec![0.1, 0.2],
+    };
     check_ensemble(&poly(3, 2), &trajs, &uni, reg, "poly(3,2) u=0");
 }
 
@@ -703,23 +1029,38 @@ fn check_spectrum(k: MatRef<'_, f64>, label: &str) -> Spectrum {
     let lam = &spec.eigenvalues;
     assert_eq!(lam.len(), q);
     let kc = to_c(k);
-    let diag = Mat::from_fn(q, q, |i, j| if i == j { lam[i] } else { c64::new(0.0, 0.0) });
+    let diag = Mat::from_fn(
+        q,
+        q,
+        |i, j| if i == j { lam[i] } else { c64::new(0.0, 0.0) },
+    );
     let res = (&kc * &spec.xi - &spec.xi * &diag).norm_l2() / (kc.norm_l2() * spec.xi.norm_l2());
     let wx = &spec.w * &spec.xi;
     let id = Mat::from_fn(q, q, |i, j| c64::new(if i == j { 1.0 } else { 0.0 }, 0.0));
     let ew = (&wx - &id).norm_l2();
-    eprintln!("{label}: |K Xi - Xi L| rel {res:.1e}, |W Xi - I| {ew:.1e}, cond {:.2e}, min gap {:.2e}", spec.condition, spec.min_gap);
+    eprintln!(
+        "{label}: |K Xi - Xi L| rel {res:.1e}, |W Xi - I| {ew:.1e}, cond {:.2e}, min gap {:.2e}",
+        spec.condition, spec.min_gap
+    );
     assert!(res < 1e-10, "{label}: eigen residual {res:e}");
     assert!(ew < 1e-10, "{label}: W Xi - I = {ew:e}");
     // Ordering: nonincreasing modulus; in a conjugate pair, positive imaginary part first.
     for i in 1..q {
-        assert!(lam[i].norm() <= lam[i - 1].norm(), "{label}: order broken at {i}: {lam:?}");
+        assert!(
+            lam[i].norm() <= lam[i - 1].norm(),
+            "{label}: order broken at {i}: {lam:?}"
+        );
     }
     let mut i = 0;
     while i < q {
         if lam[i].im != 0.0 {
-            assert!(lam[i].im > 0.0, "{label}: pair at {i} starts with negative imaginary part");
-            assert!(i + 1 < q && (lam[i + 1] - lam[i].conj()).norm() <= 1e-12 * lam[i].norm().max(1.0));
+            assert!(
+                lam[i].im > 0.0,
+                "{label}: pair at {i} starts with negative imaginary part"
+            );
+            assert!(
+                i + 1 < q && (lam[i + 1] - lam[i].conj()).norm() <= 1e-12 * lam[i].norm().max(1.0)
+            );
             i += 2;
         } else {
             i += 1;
@@ -731,22 +1072,33 @@ fn check_spectrum(k: MatRef<'_, f64>, label: &str) -> Spectrum {
         let nrm = col.iter().map(|v| v.norm_sqr()).sum::<f64>().sqrt();
         assert!((nrm - 1.0).abs() < 1e-12);
         let nmax = (0..q).map(|r| col[r].norm()).fold(0.0, f64::max);
-        let big = (0..q).find(|&r| col[r].norm() >= nmax * (1.0 - 1e-11)).unwrap();
-        assert!(col[big].re > 0.0 && col[big].im.abs() <= 1e-12, "{label}: column {c} phase");
+        let big = (0..q)
+            .find(|&r| col[r].norm() >= nmax * (1.0 - 1e-11))
+            .unwrap();
+        assert!(
+            col[big].re > 0.0 && col[big].im.abs() <= 1e-12,
+            "{label}: column {c} phase"
+        );
     }
     // Eigenvalues agree with nalgebra's Schur form.
     let nk = nalgebra::DMatrix::from_fn(q, q, |i, j| k[(i, j)]);
-    let ne: Vec<c64> = nk.complex_eigenvalues().iter().map(|z| c64::new(z.re, z.im)).collect();
+    let ne: Vec<c64> = nk
+        .complex_eigenvalues()
+        .iter()
+        .map(|z| c64::new(z.re, z.im))
+        .collect();
     let scale = lam[0].norm().max(1.0);
     match_eigs(lam, &ne, 1e-8 * scale);
     // Deterministic.
     let again = Spectrum::new(k).unwrap();
+    let bits = |v: c64| (v.re.to_bits(), v.im.to_bits());
+    for (a, b) in again.eigenvalues.iter().zip(lam) {
+        assert_eq!(bits(*a), bits(*b));
+    }
     for i in 0..q {
-        assert_eq!(again.eigenvalues[i].re.to_bits(), lam[i].re.to_bits());
-        assert_eq!(again.eigenvalues[i].im.to_bits(), lam[i].im.to_bits());
         for j in 0..q {
-            assert_eq!(again.xi[(i, j)].re.to_bits(), spec.xi[(i, j)].re.to_bits());
-            assert_eq!(again.w[(i, j)].im.to_bits(), spec.w[(i, j)].im.to_bits());
+            assert_eq!(bits(again.xi[(i, j)]), bits(spec.xi[(i, j)]));
+            assert_eq!(bits(again.w[(i, j)]), bits(spec.w[(i, j)]));
         }
     }
     spec
@@ -762,7 +1114,10 @@ fn spectrum_of_fitted_and_random_k() {
     check_spectrum(f3.k.as_ref(), "fitted poly(3,3)");
     let k = rng.mat(8, 8, -0.5, 0.5);
     let spec = check_spectrum(k.as_ref(), "random 8x8");
-    assert!(spec.eigenvalues.iter().any(|l| l.im != 0.0), "want a complex pair in the random test");
+    assert!(
+        spec.eigenvalues.iter().any(|l| l.im != 0.0),
+        "want a complex pair in the random test"
+    );
 }
 
 #[test]
@@ -780,7 +1135,10 @@ fn spectrum_tie_breaking() {
     let l = &spec.eigenvalues;
     let want = [(0.9, 0.0), (-0.9, 0.0), (0.6, 0.3), (0.6, -0.3), (0.5, 0.0)];
     for (i, &(re, im)) in want.iter().enumerate() {
-        assert!((l[i].re - re).abs() < 1e-14 && (l[i].im - im).abs() < 1e-14, "position {i}: {l:?}");
+        assert!(
+            (l[i].re - re).abs() < 1e-14 && (l[i].im - im).abs() < 1e-14,
+            "position {i}: {l:?}"
+        );
     }
     // Modes are the selected columns of W.
     let m = spec.modes(&[1, 3]);
@@ -841,13 +1199,29 @@ fn check_eigen_sensitivity(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, sel: &[usize
     // normalized eigenvectors); likewise (W+ - W-) / 2e Xi = -E - diag.
     let pxi = &spec.w * (&xp - &xm) * cs2;
     let pw = (&wp - &wm) * &spec.xi * cs2;
-    let off = |m: &Mat<c64>, sign: f64| Mat::from_fn(q, q, |i, j| if i == j { c64::new(0.0, 0.0) } else { m[(i, j)] * sign });
+    let off = |m: &Mat<c64>, sign: f64| {
+        Mat::from_fn(q, q, |i, j| {
+            if i == j {
+                c64::new(0.0, 0.0)
+            } else {
+                m[(i, j)] * sign
+            }
+        })
+    };
     let exi = relc(off(&pxi, 1.0).as_ref(), off(&es.e, 1.0).as_ref());
     let ew = relc(off(&pw, 1.0).as_ref(), off(&es.e, -1.0).as_ref());
     // Diagonals of the two projections cancel (W Xi = I along the path).
-    let dd = (0..q).map(|i| (pxi[(i, i)] + pw[(i, i)]).norm()).fold(0.0, f64::max);
+    let dd = (0..q)
+        .map(|i| (pxi[(i, i)] + pw[(i, i)]).norm())
+        .fold(0.0, f64::max);
     // delta_right / delta_left versus the FD with the rescaling removed.
-    let alpha = Mat::from_fn(q, q, |i, j| if i == j { pxi[(i, i)] } else { c64::new(0.0, 0.0) });
+    let alpha = Mat::from_fn(q, q, |i, j| {
+        if i == j {
+            pxi[(i, i)]
+        } else {
+            c64::new(0.0, 0.0)
+        }
+    });
     let dxi_fd = (&xp - &xm) * cs2 - &spec.xi * &alpha;
     let dw_fd = (&wp - &wm) * cs2 + &alpha * &spec.w;
     let exr = relc(es.delta_right(&spec).as_ref(), dxi_fd.as_ref());
@@ -858,15 +1232,24 @@ fn check_eigen_sensitivity(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, sel: &[usize
         spec.min_gap, spec.condition
     );
     assert!(el < 1e-6, "{label}: dlambda rel err {el:e}");
-    assert!(exi < 1e-5 && ew < 1e-5, "{label}: E rel err {exi:e} / {ew:e}");
+    assert!(
+        exi < 1e-5 && ew < 1e-5,
+        "{label}: E rel err {exi:e} / {ew:e}"
+    );
     assert!(exr < 1e-5 && ewl < 1e-5, "{label}: dXi {exr:e} dW {ewl:e}");
     assert!(dd < 1e-5 * es.e.norm_l2().max(1.0));
 
     // Modal error with all modes kept equals dK B.
     let all: Vec<usize> = (0..q).collect();
     let db = select_columns(dk, sel);
-    let em = rel(es.modal_error_matrix(&spec, sel, &all).as_ref(), db.as_ref());
-    assert!(em < 1e-9, "{label}: modal error (all modes) vs dK B rel err {em:e}");
+    let em = rel(
+        es.modal_error_matrix(&spec, sel, &all).as_ref(),
+        db.as_ref(),
+    );
+    assert!(
+        em < 1e-9,
+        "{label}: modal error (all modes) vs dK B rel err {em:e}"
+    );
     // Truncated modal model: FD of Re sum_{kept} xi_q lambda_q w_q* B.
     let mut r = q / 2;
     if r > 0 && spec.eigenvalues[r - 1].im > 0.0 {
@@ -874,11 +1257,22 @@ fn check_eigen_sensitivity(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, sel: &[usize
     }
     let kept: Vec<usize> = (0..r).collect();
     let modal = |l: &[c64], x: &Mat<c64>, w: &Mat<c64>| {
-        Mat::from_fn(q, sel.len(), |a, j| kept.iter().map(|&m| x[(a, m)] * l[m] * w[(m, sel[j])]).sum::<c64>().re)
+        Mat::from_fn(q, sel.len(), |a, j| {
+            kept.iter()
+                .map(|&m| x[(a, m)] * l[m] * w[(m, sel[j])])
+                .sum::<c64>()
+                .re
+        })
     };
     let fd_modal = (modal(&lp, &xp, &wp) - modal(&lm, &xm, &wm)) * faer::Scale(s2);
-    let et = rel(es.modal_error_matrix(&spec, sel, &kept).as_ref(), fd_modal.as_ref());
-    assert!(et < 1e-5, "{label}: truncated modal error ({r} modes) vs FD rel err {et:e}");
+    let et = rel(
+        es.modal_error_matrix(&spec, sel, &kept).as_ref(),
+        fd_modal.as_ref(),
+    );
+    assert!(
+        et < 1e-5,
+        "{label}: truncated modal error ({r} modes) vs FD rel err {et:e}"
+    );
 
     // Horizon-n error: divided differences = Horner = FD of K^n B.
     let bcols = select_columns(Mat::<f64>::identity(q, q).as_ref(), sel);
@@ -896,8 +1290,13 @@ fn check_eigen_sensitivity(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, sel: &[usize
         let km = k - dk * faer::Scale(e);
         let fd = (pow(kp.as_ref(), n) - pow(km.as_ref(), n)) * faer::Scale(s2);
         let (ehp, epf) = (rel(h.as_ref(), p.as_ref()), rel(p.as_ref(), fd.as_ref()));
-        eprintln!("{label}: horizon({n}) vs sum_k K^k dK K^(n-1-k) B rel {ehp:.1e}; that vs FD {epf:.1e}");
-        assert!(ehp < 1e-9, "{label}: horizon({n}) vs exact sum rel err {ehp:e}");
+        eprintln!(
+            "{label}: horizon({n}) vs sum_k K^k dK K^(n-1-k) B rel {ehp:.1e}; that vs FD {epf:.1e}"
+        );
+        assert!(
+            ehp < 1e-9,
+            "{label}: horizon({n}) vs exact sum rel err {ehp:e}"
+        );
         assert!(epf < 1e-6, "{label}: exact sum ({n}) vs FD rel err {epf:e}");
         if n == 1 {
             assert!(rel(h.as_ref(), db.as_ref()) < 1e-12);
@@ -906,7 +1305,12 @@ fn check_eigen_sensitivity(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, sel: &[usize
 }
 
 /// `sum_{k<n} K^k dK K^(n-1-k) B`, term by term (the test's own reference for `d(K^n) B`).
-fn horner_power_delta(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, b: MatRef<'_, f64>, n: usize) -> Mat<f64> {
+fn horner_power_delta(
+    k: MatRef<'_, f64>,
+    dk: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    n: usize,
+) -> Mat<f64> {
     let q = k.nrows();
     let pow = |m: usize| {
         let mut p = Mat::<f64>::identity(q, q);
@@ -923,27 +1327,38 @@ fn horner_power_delta(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, b: MatRef<'_, f64
 }
 
 #[test]
-#[ignore = "bug: power_delta (eigen_sensitivity.rs:119) starts Horner with dK K^(n-1) B instead of dK B, wrong for n >= 2"]
 fn power_delta_matches_exact_sum_and_fd() {
     let (k, dk) = random_k(19);
     let b = select_columns(Mat::<f64>::identity(6, 6).as_ref(), &[1, 2, 4]);
-    assert_eq!(power_delta(k.as_ref(), dk.as_ref(), b.as_ref(), 0).norm_l2(), 0.0);
+    assert_eq!(
+        power_delta(k.as_ref(), dk.as_ref(), b.as_ref(), 0).norm_l2(),
+        0.0
+    );
     let e = 1e-6;
     for n in [1usize, 2, 3, 10] {
         let p = power_delta(k.as_ref(), dk.as_ref(), b.as_ref(), n);
         let want = horner_power_delta(k.as_ref(), dk.as_ref(), b.as_ref(), n);
         let kp = &k + &dk * faer::Scale(e);
         let km = &k - &dk * faer::Scale(e);
-        let fd = (horner_pow(kp.as_ref(), n) - horner_pow(km.as_ref(), n)) * &b * faer::Scale(0.5 / e);
+        let fd =
+            (horner_pow(kp.as_ref(), n) - horner_pow(km.as_ref(), n)) * &b * faer::Scale(0.5 / e);
         let (ew, ef) = (rel(p.as_ref(), want.as_ref()), rel(p.as_ref(), fd.as_ref()));
         eprintln!("power_delta({n}): vs exact sum {ew:.2e}, vs FD {ef:.2e}");
-        assert!(ew < 1e-12 && ef < 1e-6, "power_delta({n}) rel err {ew:e} (exact sum), {ef:e} (FD)");
+        assert!(
+            ew < 1e-12 && ef < 1e-6,
+            "power_delta({n}) rel err {ew:e} (exact sum), {ef:e} (FD)"
+        );
     }
     // Exact for a defective K too: d(K^2) = dK K + K dK.
     let mut j = Mat::<f64>::identity(2, 2);
     j[(0, 1)] = 1.0;
     let dj = Mat::from_fn(2, 2, |i, c| 0.1 * (1 + i + 2 * c) as f64);
-    let p = power_delta(j.as_ref(), dj.as_ref(), Mat::<f64>::identity(2, 2).as_ref(), 2);
+    let p = power_delta(
+        j.as_ref(),
+        dj.as_ref(),
+        Mat::<f64>::identity(2, 2).as_ref(),
+        2,
+    );
     let want = &dj * &j + &j * &dj;
     assert!(rel(p.as_ref(), want.as_ref()) < 1e-15);
 }
@@ -971,7 +1386,12 @@ fn eigen_sensitivity_fitted_k() {
     let f = fit(&dict, &data, PINV).unwrap();
     let dx = random_dx(&trajs, 2, &mut rng);
     let d = delta_koopman(&dict, &data, &f, &refs(&dx)).unwrap();
-    check_eigen_sensitivity(f.k.as_ref(), d.dk.as_ref(), &dict.selection(), "fitted poly(3,2)");
+    check_eigen_sensitivity(
+        f.k.as_ref(),
+        d.dk.as_ref(),
+        &dict.selection(),
+        "fitted poly(3,2)",
+    );
 }
 
 #[test]
@@ -981,7 +1401,10 @@ fn paper_tensors_contract_to_factored_form() {
     let spec = Spectrum::new(k.as_ref()).unwrap();
     let es = EigenSensitivity::new(&spec, dk.as_ref(), 1e-8).unwrap();
     let (cl, cxi, cw) = paper_tensors(&spec, 6).unwrap();
-    assert_eq!((cl.len(), cxi.len(), cw.len()), (q * q * q, q.pow(4), q.pow(4)));
+    assert_eq!(
+        (cl.len(), cxi.len(), cw.len()),
+        (q * q * q, q.pow(4), q.pow(4))
+    );
     let dxi = es.delta_right(&spec);
     let dw = es.delta_left(&spec);
     let mut dl_t = Mat::<c64>::zeros(q, 1);
@@ -1001,10 +1424,17 @@ fn paper_tensors_contract_to_factored_form() {
         }
     }
     let dl = Mat::from_fn(q, 1, |i, _| es.dlambda[i]);
-    let (e1, e2, e3) = (relc(dl_t.as_ref(), dl.as_ref()), relc(dxi_t.as_ref(), dxi.as_ref()), relc(dw_t.as_ref(), dw.as_ref()));
+    let (e1, e2, e3) = (
+        relc(dl_t.as_ref(), dl.as_ref()),
+        relc(dxi_t.as_ref(), dxi.as_ref()),
+        relc(dw_t.as_ref(), dw.as_ref()),
+    );
     eprintln!("paper tensors: dlambda {e1:.1e} dXi {e2:.1e} dW {e3:.1e}");
     assert!(e1 < 1e-10 && e2 < 1e-10 && e3 < 1e-10);
-    assert!(matches!(paper_tensors(&spec, 5), Err(KoopError::InvalidArgument(_))));
+    assert!(matches!(
+        paper_tensors(&spec, 5),
+        Err(KoopError::InvalidArgument(_))
+    ));
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1024,13 +1454,19 @@ fn near_repeated_eigenvalues_are_refused() {
     let near = build([0.9, 0.9 + 1e-10, 0.3]);
     let spec = Spectrum::new(near.as_ref()).unwrap();
     let r = EigenSensitivity::new(&spec, dk.as_ref(), 1e-6);
-    assert!(matches!(r, Err(KoopError::NearRepeatedEigenvalues(_))), "got {r:?}");
+    assert!(
+        matches!(r, Err(KoopError::NearRepeatedEigenvalues(_))),
+        "got {r:?}"
+    );
     // Control: separated eigenvalues pass with the same tolerance.
     let far = build([0.9, 0.5, 0.3]);
     let spec = Spectrum::new(far.as_ref()).unwrap();
     assert!(EigenSensitivity::new(&spec, dk.as_ref(), 1e-6).is_ok());
     // Shape check.
-    assert!(matches!(EigenSensitivity::new(&spec, Mat::<f64>::zeros(2, 2).as_ref(), 1e-6), Err(KoopError::Shape(_))));
+    assert!(matches!(
+        EigenSensitivity::new(&spec, Mat::<f64>::zeros(2, 2).as_ref(), 1e-6),
+        Err(KoopError::Shape(_))
+    ));
 }
 
 #[test]
@@ -1041,29 +1477,49 @@ fn defective_jordan_block_errors_without_nan() {
     match Spectrum::new(k.as_ref()) {
         Err(e) => {
             eprintln!("Jordan block: Spectrum::new -> {e:?}");
-            assert!(matches!(e, KoopError::Numerical(_) | KoopError::NearRepeatedEigenvalues(_)));
+            assert!(matches!(
+                e,
+                KoopError::Numerical(_) | KoopError::NearRepeatedEigenvalues(_)
+            ));
         }
         Ok(spec) => {
-            eprintln!("Jordan block: eigenvalues {:?}, cond {:.2e}", spec.eigenvalues, spec.condition);
-            assert!(spec.eigenvalues.iter().all(|l| l.re.is_finite() && l.im.is_finite()));
+            eprintln!(
+                "Jordan block: eigenvalues {:?}, cond {:.2e}",
+                spec.eigenvalues, spec.condition
+            );
+            assert!(spec
+                .eigenvalues
+                .iter()
+                .all(|l| l.re.is_finite() && l.im.is_finite()));
             assert!(all_finite_c(spec.w.as_ref()) && all_finite_c(spec.xi.as_ref()));
             let r = EigenSensitivity::new(&spec, dk.as_ref(), 1e-6);
             assert!(
-                matches!(r, Err(KoopError::NearRepeatedEigenvalues(_)) | Err(KoopError::Numerical(_))),
+                matches!(
+                    r,
+                    Err(KoopError::NearRepeatedEigenvalues(_)) | Err(KoopError::Numerical(_))
+                ),
                 "got {r:?}"
             );
             // Even with no gap tolerance: an error, or finite output.
             if let Ok(es) = EigenSensitivity::new(&spec, dk.as_ref(), 0.0) {
                 assert!(all_finite_c(es.c.as_ref()) && all_finite_c(es.e.as_ref()));
-                assert!(all_finite(es.horizon_error_matrix(&spec, &[0, 1], 3).as_ref()));
+                assert!(all_finite(
+                    es.horizon_error_matrix(&spec, &[0, 1], 3).as_ref()
+                ));
             }
         }
     }
     // Non-finite and non-square K.
     let mut bad = k.clone();
     bad[(0, 0)] = f64::NAN;
-    assert!(matches!(Spectrum::new(bad.as_ref()), Err(KoopError::NonFinite(_))));
-    assert!(matches!(Spectrum::new(Mat::<f64>::zeros(2, 3).as_ref()), Err(KoopError::Shape(_))));
+    assert!(matches!(
+        Spectrum::new(bad.as_ref()),
+        Err(KoopError::NonFinite(_))
+    ));
+    assert!(matches!(
+        Spectrum::new(Mat::<f64>::zeros(2, 3).as_ref()),
+        Err(KoopError::Shape(_))
+    ));
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1093,12 +1549,19 @@ fn online_step_matches_hand_computation() {
             let rms = (pe.iter().map(|m| m[(0, i)].powi(2)).sum::<f64>() / 5.0).sqrt();
             assert!((pred[i] - pf[(0, i)]).abs() <= 1e-13 * pf[(0, i)].abs().max(1.0));
             assert!((err[i] - pd[(0, i)]).abs() <= 1e-13 * pd[(0, i)].abs().max(1.0));
-            assert!((std[i] - rms).abs() <= 1e-13 * rms.max(1.0), "std {} vs {rms}", std[i]);
+            assert!(
+                (std[i] - rms).abs() <= 1e-13 * rms.max(1.0),
+                "std {} vs {rms}",
+                std[i]
+            );
         }
         // Only the states requested.
         let (mut p2, mut e2, mut s2) = (vec![0.0; 2], vec![0.0; 2], vec![0.0; 2]);
         est.step(&z, &mut p2, &mut e2, &mut s2);
-        assert_eq!((&p2[..], &e2[..], &s2[..]), (&pred[..2], &err[..2], &std[..2]));
+        assert_eq!(
+            (&p2[..], &e2[..], &s2[..]),
+            (&pred[..2], &err[..2], &std[..2])
+        );
     }
     // No ensemble: zero spread.
     let mut est0 = OnlineEstimator::new(dict.clone(), &f, &d, &[]).unwrap();
@@ -1107,11 +1570,20 @@ fn online_step_matches_hand_computation() {
     assert_eq!(std, vec![0.0; 3]);
     // Shapes and finiteness.
     let wrong = Mat::<f64>::zeros(q, 2);
-    assert!(matches!(OnlineEstimator::new(dict.clone(), &wrong, &d, &[]), Err(KoopError::Shape(_))));
-    assert!(matches!(OnlineEstimator::new(dict.clone(), &f, &d, &[wrong]), Err(KoopError::Shape(_))));
+    assert!(matches!(
+        OnlineEstimator::new(dict.clone(), &wrong, &d, &[]),
+        Err(KoopError::Shape(_))
+    ));
+    assert!(matches!(
+        OnlineEstimator::new(dict.clone(), &f, &d, &[wrong]),
+        Err(KoopError::Shape(_))
+    ));
     let mut nan = d.clone();
     nan[(0, 0)] = f64::NAN;
-    assert!(matches!(OnlineEstimator::new(dict, &f, &nan, &[]), Err(KoopError::NonFinite(_))));
+    assert!(matches!(
+        OnlineEstimator::new(dict, &f, &nan, &[]),
+        Err(KoopError::NonFinite(_))
+    ));
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1126,22 +1598,45 @@ fn bad_input_gives_the_right_error() {
     let xs: &[f64] = &[0.1, 0.2, 0.3, 0.4, 0.5, 0.6];
     let us: &[f64] = &[0.0, 1.0, 2.0];
     // Mismatched lengths.
-    assert!(matches!(Data::new(2, 1, vec![tr(xs, &us[..2], 3)]), Err(KoopError::Shape(_))));
-    assert!(matches!(Data::new(2, 1, vec![tr(&xs[..5], us, 3)]), Err(KoopError::Shape(_))));
-    assert!(matches!(Data::new(0, 1, vec![tr(&[], us, 3)]), Err(KoopError::Shape(_))));
+    assert!(matches!(
+        Data::new(2, 1, vec![tr(xs, &us[..2], 3)]),
+        Err(KoopError::Shape(_))
+    ));
+    assert!(matches!(
+        Data::new(2, 1, vec![tr(&xs[..5], us, 3)]),
+        Err(KoopError::Shape(_))
+    ));
+    assert!(matches!(
+        Data::new(0, 1, vec![tr(&[], us, 3)]),
+        Err(KoopError::Shape(_))
+    ));
     // NaN / infinity.
     let xn: &[f64] = &[0.1, f64::NAN, 0.3, 0.4, 0.5, 0.6];
     let ui: &[f64] = &[0.0, f64::INFINITY, 2.0];
-    assert!(matches!(Data::new(2, 1, vec![tr(xn, us, 3)]), Err(KoopError::NonFinite(_))));
-    assert!(matches!(Data::new(2, 1, vec![tr(xs, ui, 3)]), Err(KoopError::NonFinite(_))));
+    assert!(matches!(
+        Data::new(2, 1, vec![tr(xn, us, 3)]),
+        Err(KoopError::NonFinite(_))
+    ));
+    assert!(matches!(
+        Data::new(2, 1, vec![tr(xs, ui, 3)]),
+        Err(KoopError::NonFinite(_))
+    ));
     // No pairs.
-    assert!(matches!(Data::new(2, 1, vec![]), Err(KoopError::NotEnoughData(_))));
+    assert!(matches!(
+        Data::new(2, 1, vec![]),
+        Err(KoopError::NotEnoughData(_))
+    ));
     assert!(matches!(
         Data::new(2, 1, vec![tr(&xs[..2], &us[..1], 1), tr(&[], &[], 0)]),
         Err(KoopError::NotEnoughData(_))
     ));
     // Accepted: empty and single-snapshot trajectories next to a real one, and nu = 0.
-    let ok = Data::new(2, 1, vec![tr(&[], &[], 0), tr(xs, us, 3), tr(&xs[..2], &us[..1], 1)]).unwrap();
+    let ok = Data::new(
+        2,
+        1,
+        vec![tr(&[], &[], 0), tr(xs, us, 3), tr(&xs[..2], &us[..1], 1)],
+    )
+    .unwrap();
     assert_eq!(ok.n_pairs(), 2);
     let auto = Data::new(2, 0, vec![tr(xs, &[], 3)]).unwrap();
     assert_eq!(auto.nz(), 2);
@@ -1154,17 +1649,34 @@ fn bad_input_gives_the_right_error() {
         Regularization::Pinv { rcond: f64::NAN },
         Regularization::Tikhonov { alpha: 0.0 },
         Regularization::Tikhonov { alpha: -1.0 },
-        Regularization::Tikhonov { alpha: f64::INFINITY },
+        Regularization::Tikhonov {
+            alpha: f64::INFINITY,
+        },
     ] {
-        assert!(matches!(bad.validate(), Err(KoopError::InvalidArgument(_))), "{bad:?}");
-        assert!(matches!(fit(&poly(3, 2), &ok, bad), Err(KoopError::InvalidArgument(_))), "{bad:?}");
+        assert!(
+            matches!(bad.validate(), Err(KoopError::InvalidArgument(_))),
+            "{bad:?}"
+        );
+        assert!(
+            matches!(
+                fit(&poly(3, 2), &ok, bad),
+                Err(KoopError::InvalidArgument(_))
+            ),
+            "{bad:?}"
+        );
     }
     assert!(Regularization::Pinv { rcond: 0.0 }.validate().is_ok());
     assert!(Regularization::Tikhonov { alpha: 1e-8 }.validate().is_ok());
 
     // Dictionary dimension mismatch.
-    assert!(matches!(fit(&poly(4, 2), &ok, PINV), Err(KoopError::Shape(_))));
-    assert!(matches!(fit(&poly(2, 2), &ok, PINV), Err(KoopError::Shape(_))));
+    assert!(matches!(
+        fit(&poly(4, 2), &ok, PINV),
+        Err(KoopError::Shape(_))
+    ));
+    assert!(matches!(
+        fit(&poly(2, 2), &ok, PINV),
+        Err(KoopError::Shape(_))
+    ));
 
     // Sensitivity arguments.
     let mut rng = Lcg(18);
@@ -1173,71 +1685,64 @@ fn bad_input_gives_the_right_error() {
     let dict = poly(3, 2);
     let f = fit(&dict, &data, PINV).unwrap();
     let dx = random_dx(&trajs, 2, &mut rng);
-    assert!(matches!(delta_koopman(&dict, &data, &f, &refs(&dx[..1])), Err(KoopError::Shape(_))));
+    assert!(matches!(
+        delta_koopman(&dict, &data, &f, &refs(&dx[..1])),
+        Err(KoopError::Shape(_))
+    ));
     let short = [dx[0].as_slice(), &dx[1][..10]];
-    assert!(matches!(delta_koopman(&dict, &data, &f, &short), Err(KoopError::Shape(_))));
+    assert!(matches!(
+        delta_koopman(&dict, &data, &f, &short),
+        Err(KoopError::Shape(_))
+    ));
     let mut dxn = dx.clone();
     dxn[1][3] = f64::NAN;
-    assert!(matches!(delta_koopman(&dict, &data, &f, &refs(&dxn)), Err(KoopError::NonFinite(_))));
-    assert!(matches!(delta_koopman(&poly(4, 2), &data, &f, &refs(&dx)), Err(KoopError::Shape(_))));
-    let wrong_nx = NoiseModel::Gaussian { mean: vec![0.0; 3], std: vec![0.1; 3] };
+    assert!(matches!(
+        delta_koopman(&dict, &data, &f, &refs(&dxn)),
+        Err(KoopError::NonFinite(_))
+    ));
+    assert!(matches!(
+        delta_koopman(&poly(4, 2), &data, &f, &refs(&dx)),
+        Err(KoopError::Shape(_))
+    ));
+    // Noise needs nx (states) or nx + nu (states and inputs) entries.
+    let wrong_nx = NoiseModel::Gaussian {
+        mean: vec![0.0; 7],
+        std: vec![0.1; 7],
+    };
     assert!(matches!(
         noise_mean_delta_koopman(&dict, &data, &f, &wrong_nx, Order::First),
+        Err(KoopError::Shape(_))
+    ));
+    assert!(matches!(
+        noise_ensemble(&dict, &data, &f, &wrong_nx, 2, 0),
+        Err(KoopError::Shape(_))
+    ));
+    let neg = NoiseModel::Gaussian {
+        mean: vec![0.0; 2],
+        std: vec![0.1, -0.1],
+    };
+    assert!(matches!(
+        noise_ensemble(&dict, &data, &f, &neg, 2, 0),
         Err(KoopError::InvalidArgument(_))
     ));
-    assert!(matches!(noise_ensemble(&dict, &data, &f, &wrong_nx, 2, 0), Err(KoopError::InvalidArgument(_))));
-    let neg = NoiseModel::Gaussian { mean: vec![0.0; 2], std: vec![0.1, -0.1] };
-    assert!(matches!(noise_ensemble(&dict, &data, &f, &neg, 2, 0), Err(KoopError::InvalidArgument(_))));
-    let inv = NoiseModel::Uniform { low: vec![0.0, 1.0], high: vec![1.0, 0.0] };
+    let inv = NoiseModel::Uniform {
+        low: vec![0.0, 1.0],
+        high: vec![1.0, 0.0],
+    };
     assert!(matches!(
         noise_mean_delta_koopman(&dict, &data, &f, &inv, Order::Second),
         Err(KoopError::InvalidArgument(_))
     ));
     // EdmdFit::from_gram shape and finiteness.
     let g = Mat::<f64>::identity(3, 3);
-    assert!(matches!(EdmdFit::from_gram(g.clone(), Mat::zeros(3, 2), 5, PINV), Err(KoopError::Shape(_))));
+    assert!(matches!(
+        EdmdFit::from_gram(g.clone(), Mat::zeros(3, 2), 5, PINV),
+        Err(KoopError::Shape(_))
+    ));
     let mut gn = g.clone();
     gn[(1, 1)] = f64::NAN;
-    assert!(matches!(EdmdFit::from_gram(gn, Mat::zeros(3, 3), 5, PINV), Err(KoopError::NonFinite(_))));
-}
-
-#[test]
-#[ignore]
-fn zz_explore() {
-    let m = 401;
-    let sig = 0.03;
-    let mut rng = Lcg(9);
-    let trajs = vec![vdp_traj(m, &mut rng)];
-    let dict = poly(3, 2);
-    let data = data_of(2, 1, &trajs);
-    let f = fit(&dict, &data, PINV).unwrap();
-    let noise = NoiseModel::Gaussian { mean: vec![0.0, 0.0], std: vec![sig, sig] };
-    let o2 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::Second).unwrap().dk;
-    let (mp, _, ma, _) = mc_delta_k(&dict, &trajs, &noise, 300, 99);
-    // At noisy data.
-    let mut acc = Mat::<f64>::zeros(10, 10);
-    let mut e_real = 0.0; let mut n_real = 0.0; let mut e_clean = 0.0;
-    let draws = 100;
-    for s in 0..draws {
-        let mut noisy = trajs.clone();
-        let mut d = [0.0; 2];
-        for r in 0..m {
-            let mut st = Stream::new(99, &[s as u64, 0, r as u64]);
-            noise.centered_draw(&mut st, &[0.0, 0.0], &mut d);
-            noisy[0].x[2 * r] += d[0];
-            noisy[0].x[2 * r + 1] += d[1];
-        }
-        let dn = data_of(2, 1, &noisy);
-        let fnz = fit(&dict, &dn, PINV).unwrap();
-        let on = noise_mean_delta_koopman(&dict, &dn, &fnz, &noise, Order::Second).unwrap().dk;
-        let truth = &fnz.k - &f.k;
-        e_real += (&on - &truth).norm_l2().powi(2);
-        e_clean += (&o2 - &truth).norm_l2().powi(2);
-        n_real += truth.norm_l2().powi(2);
-        acc += &on;
-    }
-    let avg = acc * faer::Scale(1.0 / draws as f64);
-    eprintln!("|MC anti| {:.3e} |MC plain| {:.3e} |o2 at X| {:.3e} |mean o2 at noisy| {:.3e}", ma.norm_l2(), mp.norm_l2(), o2.norm_l2(), avg.norm_l2());
-    eprintln!("rel |o2(X) - MC| {:.3e}  rel |mean o2(X~) - MC| {:.3e}", (&o2 - &ma).norm_l2() / ma.norm_l2(), (&avg - &ma).norm_l2() / ma.norm_l2());
-    eprintln!("per realization: MSE(o2(X~) - truth)/MSE(truth) {:.3e}, with o2(X): {:.3e}", e_real / n_real, e_clean / n_real);
+    assert!(matches!(
+        EdmdFit::from_gram(gn, Mat::zeros(3, 3), 5, PINV),
+        Err(KoopError::NonFinite(_))
+    ));
 }

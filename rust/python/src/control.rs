@@ -8,7 +8,9 @@ use pyo3::prelude::*;
 use crate::{slice2, to_py, PyDictionary};
 
 fn vec1<'a>(a: &'a PyReadonlyArray1<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
-    a.as_slice().map_err(|_| crate::ShapeError::new_err(format!("{what} must be a contiguous float64 array")))
+    a.as_slice().map_err(|_| {
+        crate::ShapeError::new_err(format!("{what} must be a contiguous float64 array"))
+    })
 }
 
 /// The Koopman layer of the hierarchical controller:
@@ -39,13 +41,18 @@ impl PyRefiner {
     ) -> PyResult<Self> {
         let q = koopfast::dictionary::Dictionary::n_features(&dictionary.inner);
         if f.shape()[0] != q {
-            return Err(crate::ShapeError::new_err(format!("F must have Q = {q} rows, got shape {:?}", f.shape())));
+            return Err(crate::ShapeError::new_err(format!(
+                "F must have Q = {q} rows, got shape {:?}",
+                f.shape()
+            )));
         }
         let n_out = f.shape()[1];
         let fs = slice2(&f, "F")?;
         let b = bounds.shape();
         if b[1] != 2 {
-            return Err(crate::ShapeError::new_err(format!("bounds must be (nu, 2) rows [lo, hi], got shape {b:?}")));
+            return Err(crate::ShapeError::new_err(format!(
+                "bounds must be (nu, 2) rows [lo, hi], got shape {b:?}"
+            )));
         }
         let bs = slice2(&bounds, "bounds")?;
         let lo: Vec<f64> = bs.iter().step_by(2).copied().collect();
@@ -63,7 +70,12 @@ impl PyRefiner {
         )
         .map_err(to_py)?;
         let nu = inner.nu();
-        Ok(PyRefiner { inner, u: vec![0.0; nu], iterations: 0, cost: f64::NAN })
+        Ok(PyRefiner {
+            inner,
+            u: vec![0.0; nu],
+            iterations: 0,
+            cost: f64::NAN,
+        })
     }
 
     /// The refined input (nu,) for state `x` (nx,), nominal input `u_o` (nu,), target (n_out,).
@@ -82,9 +94,16 @@ impl PyRefiner {
     }
 
     /// The model's one-step prediction `Psi([x, u]) F`, (n_out,).
-    fn predict<'py>(&mut self, py: Python<'py>, x: PyReadonlyArray1<'py, f64>, u: PyReadonlyArray1<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn predict<'py>(
+        &mut self,
+        py: Python<'py>,
+        x: PyReadonlyArray1<'py, f64>,
+        u: PyReadonlyArray1<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let mut out = vec![0.0; self.inner.n_out()];
-        self.inner.predict(vec1(&x, "x")?, vec1(&u, "u")?, &mut out).map_err(to_py)?;
+        self.inner
+            .predict(vec1(&x, "x")?, vec1(&u, "u")?, &mut out)
+            .map_err(to_py)?;
         Ok(PyArray1::from_vec(py, out))
     }
 

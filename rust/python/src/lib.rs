@@ -7,7 +7,9 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use faer::{c64, Mat, MatRef};
 use koopfast::data::{Data, Trajectory};
-use koopfast::dictionary::{AnyDictionary, Concat, Dictionary, Polynomial, RadialBasis, RbfKind, Trigonometric};
+use koopfast::dictionary::{
+    AnyDictionary, Concat, Dictionary, Polynomial, RadialBasis, RbfKind, Trigonometric,
+};
 use koopfast::edmd::{self, EdmdFit, GramAccumulator};
 use koopfast::eigen_sensitivity::{self as es, EigenSensitivity};
 use koopfast::features::{FeatureMap, Precomputed};
@@ -18,18 +20,51 @@ use koopfast::sensitivity::{self, Order};
 use koopfast::spectrum::Spectrum;
 use koopfast::KoopError;
 use numpy::ndarray::{Array1, Array2, Array3};
-use numpy::{IntoPyArray, PyUntypedArrayMethods, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArrayDyn};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2,
+    PyReadonlyArrayDyn, PyUntypedArrayMethods,
+};
 use pyo3::create_exception;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-create_exception!(_core, KoopfastError, PyValueError, "Base class of koopfast's errors (a ValueError).");
-create_exception!(_core, ShapeError, KoopfastError, "An array has the wrong shape.");
-create_exception!(_core, NonFiniteError, KoopfastError, "An input has NaN or infinite values.");
-create_exception!(_core, NotEnoughDataError, KoopfastError, "Too few snapshots or pairs.");
-create_exception!(_core, NearRepeatedEigenvaluesError, KoopfastError, "Eigenvalues too close for the modal formulas.");
-create_exception!(_core, NumericalError, KoopfastError, "A numerical routine failed.");
+create_exception!(
+    _core,
+    KoopfastError,
+    PyValueError,
+    "Base class of koopfast's errors (a ValueError)."
+);
+create_exception!(
+    _core,
+    ShapeError,
+    KoopfastError,
+    "An array has the wrong shape."
+);
+create_exception!(
+    _core,
+    NonFiniteError,
+    KoopfastError,
+    "An input has NaN or infinite values."
+);
+create_exception!(
+    _core,
+    NotEnoughDataError,
+    KoopfastError,
+    "Too few snapshots or pairs."
+);
+create_exception!(
+    _core,
+    NearRepeatedEigenvaluesError,
+    KoopfastError,
+    "Eigenvalues too close for the modal formulas."
+);
+create_exception!(
+    _core,
+    NumericalError,
+    KoopfastError,
+    "A numerical routine failed."
+);
 
 pub(crate) fn to_py(e: KoopError) -> PyErr {
     let msg = e.to_string();
@@ -44,7 +79,10 @@ pub(crate) fn to_py(e: KoopError) -> PyErr {
 }
 
 /// Runs core work without the GIL; a panic becomes a `KoopfastError`, never a crash.
-pub(crate) fn run<T: Send, F: Send + FnOnce() -> koopfast::Result<T>>(py: Python<'_>, f: F) -> PyResult<T> {
+pub(crate) fn run<T: Send, F: Send + FnOnce() -> koopfast::Result<T>>(
+    py: Python<'_>,
+    f: F,
+) -> PyResult<T> {
     py.detach(|| catch_unwind(AssertUnwindSafe(f)))
         .map_err(|p| {
             let what = p
@@ -52,13 +90,16 @@ pub(crate) fn run<T: Send, F: Send + FnOnce() -> koopfast::Result<T>>(py: Python
                 .cloned()
                 .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
                 .unwrap_or_default();
-            KoopfastError::new_err(format!("internal error in the Rust core (please report): {what}"))
+            KoopfastError::new_err(format!(
+                "internal error in the Rust core (please report): {what}"
+            ))
         })?
         .map_err(to_py)
 }
 
 pub(crate) fn slice2<'a>(a: &'a PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
-    a.as_slice().map_err(|_| ShapeError::new_err(format!("{what} must be a C-contiguous float64 array")))
+    a.as_slice()
+        .map_err(|_| ShapeError::new_err(format!("{what} must be a C-contiguous float64 array")))
 }
 
 pub(crate) fn mat<'a>(a: &'a PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<MatRef<'a, f64>> {
@@ -83,7 +124,9 @@ fn regularization(rcond: Option<f64>, alpha: Option<f64>) -> PyResult<Regulariza
     match (rcond, alpha) {
         (_, Some(alpha)) => Ok(Regularization::Tikhonov { alpha }),
         (Some(rcond), None) => Ok(Regularization::Pinv { rcond }),
-        (None, None) => Err(KoopfastError::new_err("give rcond (pseudo-inverse) or alpha (Tikhonov)")),
+        (None, None) => Err(KoopfastError::new_err(
+            "give rcond (pseudo-inverse) or alpha (Tikhonov)",
+        )),
     }
 }
 
@@ -98,32 +141,48 @@ pub(crate) struct PyDictionary {
 impl PyDictionary {
     #[staticmethod]
     fn polynomial(nz: usize, degree: usize) -> PyResult<Self> {
-        Ok(PyDictionary { inner: AnyDictionary::Polynomial(Polynomial::new(nz, degree).map_err(to_py)?) })
+        Ok(PyDictionary {
+            inner: AnyDictionary::Polynomial(Polynomial::new(nz, degree).map_err(to_py)?),
+        })
     }
 
     #[staticmethod]
     fn trigonometric(nz: usize, angles: Vec<usize>, multipliers: Vec<usize>) -> PyResult<Self> {
         let d = Trigonometric::new(nz, angles, multipliers).map_err(to_py)?;
-        Ok(PyDictionary { inner: AnyDictionary::Trigonometric(d) })
+        Ok(PyDictionary {
+            inner: AnyDictionary::Trigonometric(d),
+        })
     }
 
     #[staticmethod]
-    fn radial_basis(centers: PyReadonlyArray2<'_, f64>, kind: &str, epsilon: f64) -> PyResult<Self> {
+    fn radial_basis(
+        centers: PyReadonlyArray2<'_, f64>,
+        kind: &str,
+        epsilon: f64,
+    ) -> PyResult<Self> {
         let k = match kind {
             "thin_plate" => RbfKind::ThinPlate,
             "gaussian" => RbfKind::Gaussian,
-            _ => return Err(KoopfastError::new_err(format!("unknown RBF kind {kind:?}: use 'thin_plate' or 'gaussian'"))),
+            _ => {
+                return Err(KoopfastError::new_err(format!(
+                    "unknown RBF kind {kind:?}: use 'thin_plate' or 'gaussian'"
+                )))
+            }
         };
         let s = centers.shape();
         let c = slice2(&centers, "centers")?.to_vec();
         let d = RadialBasis::new(s[1], c, s[0], k, epsilon).map_err(to_py)?;
-        Ok(PyDictionary { inner: AnyDictionary::RadialBasis(d) })
+        Ok(PyDictionary {
+            inner: AnyDictionary::RadialBasis(d),
+        })
     }
 
     #[staticmethod]
     fn concat(parts: Vec<PyDictionary>) -> PyResult<Self> {
         let d = Concat::new(parts.into_iter().map(|p| p.inner).collect()).map_err(to_py)?;
-        Ok(PyDictionary { inner: AnyDictionary::Concat(d) })
+        Ok(PyDictionary {
+            inner: AnyDictionary::Concat(d),
+        })
     }
 
     #[getter]
@@ -153,7 +212,10 @@ impl PyDictionary {
         let (q, nz) = (self.n_features(), self.dim_z());
         let t = z.shape()[0];
         if z.shape()[1] != nz {
-            return Err(ShapeError::new_err(format!("z must have {nz} columns, got {}", z.shape()[1])));
+            return Err(ShapeError::new_err(format!(
+                "z must have {nz} columns, got {}",
+                z.shape()[1]
+            )));
         }
         let zs = slice2(&z, "z")?;
         koopfast::error::check_finite("z", zs.iter().copied()).map_err(to_py)?;
@@ -165,18 +227,30 @@ impl PyDictionary {
             for r in 0..t {
                 let j = jacobian.then(|| &mut jac[r * q * nz..(r + 1) * q * nz]);
                 let h = hessian.then(|| &mut hess[r * q * nz * nz..(r + 1) * q * nz * nz]);
-                d.eval(&zs[r * nz..(r + 1) * nz], &mut psi[r * q..(r + 1) * q], j, h);
+                d.eval(
+                    &zs[r * nz..(r + 1) * nz],
+                    &mut psi[r * q..(r + 1) * q],
+                    j,
+                    h,
+                );
             }
             Ok((psi, jac, hess))
         })?;
         let out = PyDict::new(py);
-        out.set_item("values", Array2::from_shape_vec((t, q), psi).map_err(|e| KoopfastError::new_err(e.to_string()))?.into_pyarray(py))?;
+        out.set_item(
+            "values",
+            Array2::from_shape_vec((t, q), psi)
+                .map_err(|e| KoopfastError::new_err(e.to_string()))?
+                .into_pyarray(py),
+        )?;
         if jacobian {
-            let a = numpy::ndarray::Array::from_shape_vec((t, q, nz), jac).map_err(|e| KoopfastError::new_err(e.to_string()))?;
+            let a = numpy::ndarray::Array::from_shape_vec((t, q, nz), jac)
+                .map_err(|e| KoopfastError::new_err(e.to_string()))?;
             out.set_item("jacobian", a.into_pyarray(py))?;
         }
         if hessian {
-            let a = numpy::ndarray::Array::from_shape_vec((t, q, nz, nz), hess).map_err(|e| KoopfastError::new_err(e.to_string()))?;
+            let a = numpy::ndarray::Array::from_shape_vec((t, q, nz, nz), hess)
+                .map_err(|e| KoopfastError::new_err(e.to_string()))?;
             out.set_item("hessian", a.into_pyarray(py))?;
         }
         Ok(out)
@@ -207,12 +281,21 @@ impl PyPrecomputed {
         let q = values.first().map_or(0, |v| v.shape()[1]);
         let nz = selection.len();
         let flat = |a: &PyReadonlyArrayDyn<'_, f64>| -> PyResult<Vec<f64>> {
-            Ok(a.as_slice().map_err(|_| ShapeError::new_err("features must be C-contiguous float64"))?.to_vec())
+            Ok(a.as_slice()
+                .map_err(|_| ShapeError::new_err("features must be C-contiguous float64"))?
+                .to_vec())
         };
-        let psi = values.iter().map(|v| Ok(slice2(v, "values")?.to_vec())).collect::<PyResult<Vec<_>>>()?;
+        let psi = values
+            .iter()
+            .map(|v| Ok(slice2(v, "values")?.to_vec()))
+            .collect::<PyResult<Vec<_>>>()?;
         let jac = jacobians.iter().map(flat).collect::<PyResult<Vec<_>>>()?;
-        let hess = hessians.map(|h| h.iter().map(flat).collect::<PyResult<Vec<_>>>()).transpose()?;
-        Ok(PyPrecomputed { inner: Precomputed::new(q, nz, selection, psi, jac, hess).map_err(to_py)? })
+        let hess = hessians
+            .map(|h| h.iter().map(flat).collect::<PyResult<Vec<_>>>())
+            .transpose()?;
+        Ok(PyPrecomputed {
+            inner: Precomputed::new(q, nz, selection, psi, jac, hess).map_err(to_py)?,
+        })
     }
 }
 
@@ -238,7 +321,9 @@ fn features<'py>(obj: &Bound<'py, PyAny>) -> PyResult<Features<'py>> {
     if let Ok(p) = obj.extract::<PyRef<'py, PyPrecomputed>>() {
         return Ok(Features::Pre(p));
     }
-    Err(KoopfastError::new_err("features must be a koopfast._core.Dictionary or PrecomputedFeatures"))
+    Err(KoopfastError::new_err(
+        "features must be a koopfast._core.Dictionary or PrecomputedFeatures",
+    ))
 }
 
 /// Borrowed trajectories; the arrays stay alive (and read-only) while the slices are used.
@@ -254,7 +339,11 @@ impl<'py> Trajs<'py> {
             Features::Dict(_) => None,
         };
         if self.xs.len() != self.us.len() {
-            return Err(ShapeError::new_err(format!("{} state arrays but {} input arrays", self.xs.len(), self.us.len())));
+            return Err(ShapeError::new_err(format!(
+                "{} state arrays but {} input arrays",
+                self.xs.len(),
+                self.us.len()
+            )));
         }
         let nx = self.xs.first().map_or(0, |x| x.shape()[1]);
         let nu = self.us.first().map_or(0, |u| u.shape()[1]);
@@ -268,13 +357,21 @@ impl<'py> Trajs<'py> {
                 )));
             }
             let len = x.shape()[0];
-            ts.push(Trajectory { x: slice2(x, "X")?, u: slice2(u, "U")?, len });
+            ts.push(Trajectory {
+                x: slice2(x, "X")?,
+                u: slice2(u, "U")?,
+                len,
+            });
         }
         let data = Data::new(nx, nu, ts).map_err(to_py)?;
         if let Some(p) = pre {
             for (k, t) in data.trajectories.iter().enumerate() {
                 if p.rows(k) != t.len {
-                    return Err(ShapeError::new_err(format!("precomputed features of trajectory {k} have {} rows, X has {}", p.rows(k), t.len)));
+                    return Err(ShapeError::new_err(format!(
+                        "precomputed features of trajectory {k} have {} rows, X has {}",
+                        p.rows(k),
+                        t.len
+                    )));
                 }
             }
         }
@@ -282,14 +379,16 @@ impl<'py> Trajs<'py> {
     }
 }
 
-
 fn fit_dict<'py>(py: Python<'py>, f: &EdmdFit) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("koopman_operator", to_np2(py, f.k.as_ref()))?;
     d.set_item("gram", to_np2(py, f.g.as_ref()))?;
     d.set_item("cross", to_np2(py, f.a.as_ref()))?;
     d.set_item("rank", f.inverse.rank)?;
-    d.set_item("singular_values", PyArray1::from_vec(py, f.inverse.singular_values.clone()))?;
+    d.set_item(
+        "singular_values",
+        PyArray1::from_vec(py, f.inverse.singular_values.clone()),
+    )?;
     d.set_item("n_pairs", f.n_pairs)?;
     Ok(d)
 }
@@ -324,7 +423,9 @@ struct PyGramAccumulator {
 impl PyGramAccumulator {
     #[new]
     fn new(n_features: usize) -> Self {
-        PyGramAccumulator { inner: GramAccumulator::new(n_features) }
+        PyGramAccumulator {
+            inner: GramAccumulator::new(n_features),
+        }
     }
 
     fn accumulate<'py>(
@@ -347,7 +448,12 @@ impl PyGramAccumulator {
     }
 
     #[pyo3(signature = (rcond = None, alpha = None))]
-    fn fit<'py>(&self, py: Python<'py>, rcond: Option<f64>, alpha: Option<f64>) -> PyResult<Bound<'py, PyDict>> {
+    fn fit<'py>(
+        &self,
+        py: Python<'py>,
+        rcond: Option<f64>,
+        alpha: Option<f64>,
+    ) -> PyResult<Bound<'py, PyDict>> {
         let reg = regularization(rcond, alpha)?;
         let acc = &self.inner;
         let r = run(py, || acc.fit(reg))?;
@@ -360,23 +466,53 @@ impl PyGramAccumulator {
     }
 
     /// (g_sum, a_sum, n_pairs), for pickling and sending to other processes.
-    fn state<'py>(&self, py: Python<'py>) -> (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, usize) {
-        (to_np2(py, self.inner.g_sum.as_ref()), to_np2(py, self.inner.a_sum.as_ref()), self.inner.n_pairs)
+    fn state<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, usize) {
+        (
+            to_np2(py, self.inner.g_sum.as_ref()),
+            to_np2(py, self.inner.a_sum.as_ref()),
+            self.inner.n_pairs,
+        )
     }
 
     #[staticmethod]
-    fn from_state(g_sum: PyReadonlyArray2<'_, f64>, a_sum: PyReadonlyArray2<'_, f64>, n_pairs: usize) -> PyResult<Self> {
+    fn from_state(
+        g_sum: PyReadonlyArray2<'_, f64>,
+        a_sum: PyReadonlyArray2<'_, f64>,
+        n_pairs: usize,
+    ) -> PyResult<Self> {
         let g = mat(&g_sum, "g_sum")?.to_owned();
         let a = mat(&a_sum, "a_sum")?.to_owned();
         if g.nrows() != g.ncols() || a.nrows() != g.nrows() || a.ncols() != g.ncols() {
-            return Err(ShapeError::new_err("g_sum and a_sum must be square of the same size"));
+            return Err(ShapeError::new_err(
+                "g_sum and a_sum must be square of the same size",
+            ));
         }
-        Ok(PyGramAccumulator { inner: GramAccumulator { g_sum: g, a_sum: a, n_pairs } })
+        Ok(PyGramAccumulator {
+            inner: GramAccumulator {
+                g_sum: g,
+                a_sum: a,
+                n_pairs,
+            },
+        })
     }
 }
 
-fn rebuild_fit(g: &PyReadonlyArray2<'_, f64>, a: &PyReadonlyArray2<'_, f64>, n_pairs: usize, reg: Regularization) -> PyResult<EdmdFit> {
-    EdmdFit::from_gram(mat(g, "gram")?.to_owned(), mat(a, "cross")?.to_owned(), n_pairs, reg).map_err(to_py)
+fn rebuild_fit(
+    g: &PyReadonlyArray2<'_, f64>,
+    a: &PyReadonlyArray2<'_, f64>,
+    n_pairs: usize,
+    reg: Regularization,
+) -> PyResult<EdmdFit> {
+    EdmdFit::from_gram(
+        mat(g, "gram")?.to_owned(),
+        mat(a, "cross")?.to_owned(),
+        n_pairs,
+        reg,
+    )
+    .map_err(to_py)
 }
 
 fn delta_dict<'py>(py: Python<'py>, d: &sensitivity::DeltaKoopman) -> PyResult<Bound<'py, PyDict>> {
@@ -409,27 +545,53 @@ fn delta_koopman<'py>(
     let t = Trajs { xs, us };
     let data = t.data(&f)?;
     let fit = rebuild_fit(&gram, &cross, data.n_pairs(), reg)?;
-    let d: Vec<&[f64]> = dxs.iter().map(|a| slice2(a, "dX")).collect::<PyResult<_>>()?;
+    let d: Vec<&[f64]> = dxs
+        .iter()
+        .map(|a| slice2(a, "dX"))
+        .collect::<PyResult<_>>()?;
     let r = run(py, || sensitivity::delta_koopman(fm, &data, &fit, &d))?;
     delta_dict(py, &r)
 }
 
-fn noise_model(kind: &str, a: PyReadonlyArrayDyn<'_, f64>, b: Option<PyReadonlyArrayDyn<'_, f64>>) -> PyResult<NoiseModel> {
+fn noise_model(
+    kind: &str,
+    a: PyReadonlyArrayDyn<'_, f64>,
+    b: Option<PyReadonlyArrayDyn<'_, f64>>,
+) -> PyResult<NoiseModel> {
     let v = |x: &PyReadonlyArrayDyn<'_, f64>| -> PyResult<Vec<f64>> {
-        Ok(x.as_slice().map_err(|_| ShapeError::new_err("noise parameters must be C-contiguous float64"))?.to_vec())
+        Ok(x.as_slice()
+            .map_err(|_| ShapeError::new_err("noise parameters must be C-contiguous float64"))?
+            .to_vec())
     };
-    let need_b = || b.as_ref().ok_or_else(|| KoopfastError::new_err(format!("{kind} noise needs two parameter arrays")));
+    let need_b = || {
+        b.as_ref().ok_or_else(|| {
+            KoopfastError::new_err(format!("{kind} noise needs two parameter arrays"))
+        })
+    };
     match kind {
-        "uniform" => Ok(NoiseModel::Uniform { low: v(&a)?, high: v(need_b()?)? }),
-        "gaussian" => Ok(NoiseModel::Gaussian { mean: v(&a)?, std: v(need_b()?)? }),
+        "uniform" => Ok(NoiseModel::Uniform {
+            low: v(&a)?,
+            high: v(need_b()?)?,
+        }),
+        "gaussian" => Ok(NoiseModel::Gaussian {
+            mean: v(&a)?,
+            std: v(need_b()?)?,
+        }),
         "samples" => {
             let s = a.shape();
             if s.len() != 2 {
-                return Err(ShapeError::new_err("noise samples must be a 2-D (S, nx) array"));
+                return Err(ShapeError::new_err(
+                    "noise samples must be a 2-D (S, nx) array",
+                ));
             }
-            Ok(NoiseModel::Samples { rows: v(&a)?, nx: s[1] })
+            Ok(NoiseModel::Samples {
+                rows: v(&a)?,
+                nx: s[1],
+            })
         }
-        _ => Err(KoopfastError::new_err(format!("unknown noise kind {kind:?}: use 'uniform', 'gaussian' or 'samples'"))),
+        _ => Err(KoopfastError::new_err(format!(
+            "unknown noise kind {kind:?}: use 'uniform', 'gaussian' or 'samples'"
+        ))),
     }
 }
 
@@ -455,7 +617,11 @@ fn noise_mean_delta_koopman<'py>(
     let order = match order {
         1 => Order::First,
         2 => Order::Second,
-        o => return Err(KoopfastError::new_err(format!("order must be 1 or 2, got {o}"))),
+        o => {
+            return Err(KoopfastError::new_err(format!(
+                "order must be 1 or 2, got {o}"
+            )))
+        }
     };
     let noise = noise_model(kind, p1, p2)?;
     let f = self::features(features)?;
@@ -463,7 +629,9 @@ fn noise_mean_delta_koopman<'py>(
     let t = Trajs { xs, us };
     let data = t.data(&f)?;
     let fit = rebuild_fit(&gram, &cross, data.n_pairs(), reg)?;
-    let r = run(py, || sensitivity::noise_mean_delta_koopman(fm, &data, &fit, &noise, order))?;
+    let r = run(py, || {
+        sensitivity::noise_mean_delta_koopman(fm, &data, &fit, &noise, order)
+    })?;
     delta_dict(py, &r)
 }
 
@@ -493,7 +661,9 @@ fn noise_ensemble<'py>(
     let t = Trajs { xs, us };
     let data = t.data(&f)?;
     let fit = rebuild_fit(&gram, &cross, data.n_pairs(), reg)?;
-    let r = run(py, || sensitivity::noise_ensemble(fm, &data, &fit, &noise, n_samples, seed))?;
+    let r = run(py, || {
+        sensitivity::noise_ensemble(fm, &data, &fit, &noise, n_samples, seed)
+    })?;
     if r.is_empty() {
         let q = fm.n_features();
         return Ok(Array3::<f64>::zeros((0, q, data.nz())).into_pyarray(py));
@@ -508,7 +678,10 @@ fn spectrum<'py>(py: Python<'py>, k: PyReadonlyArray2<'py, f64>) -> PyResult<Bou
     let km = mat(&k, "K")?;
     let s = run(py, || Spectrum::new(km))?;
     let d = PyDict::new(py);
-    d.set_item("eigenvalues", Array1::from_vec(s.eigenvalues.clone()).into_pyarray(py))?;
+    d.set_item(
+        "eigenvalues",
+        Array1::from_vec(s.eigenvalues.clone()).into_pyarray(py),
+    )?;
     d.set_item("eigenvectors", to_np2c(py, s.xi.as_ref()))?;
     d.set_item("left_eigenvectors", to_np2c(py, s.w.as_ref()))?;
     d.set_item("min_gap", s.min_gap)?;
@@ -519,7 +692,12 @@ fn spectrum<'py>(py: Python<'py>, k: PyReadonlyArray2<'py, f64>) -> PyResult<Bou
 /// Eigen-sensitivities of K to dK: dict with delta_eigenvalues (Q,), delta_eigenvectors (Q, Q),
 /// delta_left_eigenvectors (Q, Q), and the coupling C = W* dK Xi.
 #[pyfunction]
-fn eigen_sensitivity<'py>(py: Python<'py>, k: PyReadonlyArray2<'py, f64>, dk: PyReadonlyArray2<'py, f64>, gap_tol: f64) -> PyResult<Bound<'py, PyDict>> {
+fn eigen_sensitivity<'py>(
+    py: Python<'py>,
+    k: PyReadonlyArray2<'py, f64>,
+    dk: PyReadonlyArray2<'py, f64>,
+    gap_tol: f64,
+) -> PyResult<Bound<'py, PyDict>> {
     let (km, dkm) = (mat(&k, "K")?, mat(&dk, "dK")?);
     let (s, e) = run(py, || {
         let s = Spectrum::new(km)?;
@@ -527,9 +705,18 @@ fn eigen_sensitivity<'py>(py: Python<'py>, k: PyReadonlyArray2<'py, f64>, dk: Py
         Ok((s, e))
     })?;
     let d = PyDict::new(py);
-    d.set_item("delta_eigenvalues", Array1::from_vec(e.dlambda.clone()).into_pyarray(py))?;
-    d.set_item("delta_eigenvectors", to_np2c(py, e.delta_right(&s).as_ref()))?;
-    d.set_item("delta_left_eigenvectors", to_np2c(py, e.delta_left(&s).as_ref()))?;
+    d.set_item(
+        "delta_eigenvalues",
+        Array1::from_vec(e.dlambda.clone()).into_pyarray(py),
+    )?;
+    d.set_item(
+        "delta_eigenvectors",
+        to_np2c(py, e.delta_right(&s).as_ref()),
+    )?;
+    d.set_item(
+        "delta_left_eigenvectors",
+        to_np2c(py, e.delta_left(&s).as_ref()),
+    )?;
     d.set_item("coupling", to_np2c(py, e.c.as_ref()))?;
     Ok(d)
 }
@@ -547,7 +734,9 @@ fn modal_error_matrix<'py>(
     let (km, dkm) = (mat(&k, "K")?, mat(&dk, "dK")?);
     let q = km.nrows();
     if selection.iter().chain(&kept).any(|&i| i >= q) {
-        return Err(KoopfastError::new_err(format!("selection and kept modes must be below Q = {q}")));
+        return Err(KoopfastError::new_err(format!(
+            "selection and kept modes must be below Q = {q}"
+        )));
     }
     let m = run(py, || {
         let s = Spectrum::new(km)?;
@@ -572,10 +761,14 @@ fn horizon_error_matrix<'py>(
     let (km, dkm) = (mat(&k, "K")?, mat(&dk, "dK")?);
     let q = km.nrows();
     if km.ncols() != q || dkm.nrows() != q || dkm.ncols() != q {
-        return Err(ShapeError::new_err(format!("K and dK must both be {q} x {q}")));
+        return Err(ShapeError::new_err(format!(
+            "K and dK must both be {q} x {q}"
+        )));
     }
     if selection.iter().any(|&i| i >= q) {
-        return Err(KoopfastError::new_err(format!("selection must be below Q = {q}")));
+        return Err(KoopfastError::new_err(format!(
+            "selection must be below Q = {q}"
+        )));
     }
     let m = run(py, || {
         if modal {
@@ -607,9 +800,18 @@ fn paper_tensors<'py>(
         es::paper_tensors(&s, max_q)
     })?;
     let e = |e: numpy::ndarray::ShapeError| KoopfastError::new_err(e.to_string());
-    let cl = numpy::ndarray::Array::from_shape_vec((q, q, q), cl).map_err(e)?.into_pyarray(py).into_any();
-    let cx = numpy::ndarray::Array::from_shape_vec((q, q, q, q), cx).map_err(e)?.into_pyarray(py).into_any();
-    let cw = numpy::ndarray::Array::from_shape_vec((q, q, q, q), cw).map_err(e)?.into_pyarray(py).into_any();
+    let cl = numpy::ndarray::Array::from_shape_vec((q, q, q), cl)
+        .map_err(e)?
+        .into_pyarray(py)
+        .into_any();
+    let cx = numpy::ndarray::Array::from_shape_vec((q, q, q, q), cx)
+        .map_err(e)?
+        .into_pyarray(py)
+        .into_any();
+    let cw = numpy::ndarray::Array::from_shape_vec((q, q, q, q), cw)
+        .map_err(e)?
+        .into_pyarray(py)
+        .into_any();
     Ok((cl, cx, cw))
 }
 
@@ -635,16 +837,30 @@ impl PyOnline {
         let fm = mat(&f, "F")?.to_owned();
         let dm = mat(&d, "D")?.to_owned();
         let sh = ensemble.shape();
-        let es = ensemble.as_slice().map_err(|_| ShapeError::new_err("ensemble must be C-contiguous"))?;
+        let es = ensemble
+            .as_slice()
+            .map_err(|_| ShapeError::new_err("ensemble must be C-contiguous"))?;
         let ens: Vec<Mat<f64>> = (0..sh[0])
-            .map(|s| MatRef::from_row_major_slice(&es[s * sh[1] * sh[2]..(s + 1) * sh[1] * sh[2]], sh[1], sh[2]).to_owned())
+            .map(|s| {
+                MatRef::from_row_major_slice(
+                    &es[s * sh[1] * sh[2]..(s + 1) * sh[1] * sh[2]],
+                    sh[1],
+                    sh[2],
+                )
+                .to_owned()
+            })
             .collect();
-        let inner = OnlineEstimator::new(dictionary.inner.clone(), &fm, &dm, &ens).map_err(to_py)?;
+        let inner =
+            OnlineEstimator::new(dictionary.inner.clone(), &fm, &dm, &ens).map_err(to_py)?;
         let nz = inner.dim_z();
         if n_out == 0 || n_out > nz {
             return Err(KoopfastError::new_err(format!("n_out must be in 1..={nz}")));
         }
-        Ok(PyOnline { inner, n_out, z: vec![0.0; nz] })
+        Ok(PyOnline {
+            inner,
+            n_out,
+            z: vec![0.0; nz],
+        })
     }
 
     /// One step at (x, u): (prediction, error, std), each (n_out,).
@@ -654,23 +870,39 @@ impl PyOnline {
         py: Python<'py>,
         x: PyReadonlyArray1<'py, f64>,
         u: PyReadonlyArray1<'py, f64>,
-    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
+    ) -> PyResult<(
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+    )> {
         self.load(&x, &u)?;
         let n = self.n_out;
         let mut out = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
         let [p, e, s] = &mut out;
         self.inner.step(&self.z, p, e, s);
         let [p, e, s] = out;
-        Ok((PyArray1::from_vec(py, p), PyArray1::from_vec(py, e), PyArray1::from_vec(py, s)))
+        Ok((
+            PyArray1::from_vec(py, p),
+            PyArray1::from_vec(py, e),
+            PyArray1::from_vec(py, s),
+        ))
     }
 
     /// The prediction corrected by the estimated error (`K - dK`), (n_out,).
-    fn corrected<'py>(&mut self, py: Python<'py>, x: PyReadonlyArray1<'py, f64>, u: PyReadonlyArray1<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn corrected<'py>(
+        &mut self,
+        py: Python<'py>,
+        x: PyReadonlyArray1<'py, f64>,
+        u: PyReadonlyArray1<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         self.load(&x, &u)?;
         let n = self.n_out;
         let (mut p, mut e, mut s) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
         self.inner.step(&self.z, &mut p, &mut e, &mut s);
-        Ok(PyArray1::from_vec(py, p.iter().zip(&e).map(|(a, b)| a - b).collect()))
+        Ok(PyArray1::from_vec(
+            py,
+            p.iter().zip(&e).map(|(a, b)| a - b).collect(),
+        ))
     }
 
     /// Batch form: X (n, nx), U (n, nu) -> three (n, n_out) arrays.
@@ -680,11 +912,17 @@ impl PyOnline {
         py: Python<'py>,
         x: PyReadonlyArray2<'py, f64>,
         u: PyReadonlyArray2<'py, f64>,
-    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
+    ) -> PyResult<(
+        Bound<'py, PyArray2<f64>>,
+        Bound<'py, PyArray2<f64>>,
+        Bound<'py, PyArray2<f64>>,
+    )> {
         let nz = self.inner.dim_z();
         let (n, nx, nu) = (x.shape()[0], x.shape()[1], u.shape()[1]);
         if u.shape()[0] != n || nx + nu != nz {
-            return Err(ShapeError::new_err(format!("X (n, nx) and U (n, nu) need the same n and nx + nu = {nz}")));
+            return Err(ShapeError::new_err(format!(
+                "X (n, nx) and U (n, nu) need the same n and nx + nu = {nz}"
+            )));
         }
         let (xs, us) = (slice2(&x, "X")?, slice2(&u, "U")?);
         koopfast::error::check_finite("X", xs.iter().copied()).map_err(to_py)?;
@@ -697,11 +935,20 @@ impl PyOnline {
             for r in 0..n {
                 z[..nx].copy_from_slice(&xs[r * nx..(r + 1) * nx]);
                 z[nx..].copy_from_slice(&us[r * nu..(r + 1) * nu]);
-                est.step(&z, &mut p[r * k..(r + 1) * k], &mut e[r * k..(r + 1) * k], &mut s[r * k..(r + 1) * k]);
+                est.step(
+                    &z,
+                    &mut p[r * k..(r + 1) * k],
+                    &mut e[r * k..(r + 1) * k],
+                    &mut s[r * k..(r + 1) * k],
+                );
             }
             Ok((p, e, s))
         })?;
-        let a = |v: Vec<f64>| Array2::from_shape_vec((n, k), v).map(|a| a.into_pyarray(py)).map_err(|e| KoopfastError::new_err(e.to_string()));
+        let a = |v: Vec<f64>| {
+            Array2::from_shape_vec((n, k), v)
+                .map(|a| a.into_pyarray(py))
+                .map_err(|e| KoopfastError::new_err(e.to_string()))
+        };
         Ok((a(p)?, a(e)?, a(s)?))
     }
 
@@ -712,10 +959,24 @@ impl PyOnline {
 }
 
 impl PyOnline {
-    fn load(&mut self, x: &PyReadonlyArray1<'_, f64>, u: &PyReadonlyArray1<'_, f64>) -> PyResult<()> {
-        let (xs, us) = (x.as_slice().map_err(|_| ShapeError::new_err("x must be contiguous float64"))?, u.as_slice().map_err(|_| ShapeError::new_err("u must be contiguous float64"))?);
+    fn load(
+        &mut self,
+        x: &PyReadonlyArray1<'_, f64>,
+        u: &PyReadonlyArray1<'_, f64>,
+    ) -> PyResult<()> {
+        let (xs, us) = (
+            x.as_slice()
+                .map_err(|_| ShapeError::new_err("x must be contiguous float64"))?,
+            u.as_slice()
+                .map_err(|_| ShapeError::new_err("u must be contiguous float64"))?,
+        );
         if xs.len() + us.len() != self.z.len() {
-            return Err(ShapeError::new_err(format!("x and u must have {} entries together, got {} + {}", self.z.len(), xs.len(), us.len())));
+            return Err(ShapeError::new_err(format!(
+                "x and u must have {} entries together, got {} + {}",
+                self.z.len(),
+                xs.len(),
+                us.len()
+            )));
         }
         self.z[..xs.len()].copy_from_slice(xs);
         self.z[xs.len()..].copy_from_slice(us);
@@ -733,7 +994,10 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("ShapeError", py.get_type::<ShapeError>())?;
     m.add("NonFiniteError", py.get_type::<NonFiniteError>())?;
     m.add("NotEnoughDataError", py.get_type::<NotEnoughDataError>())?;
-    m.add("NearRepeatedEigenvaluesError", py.get_type::<NearRepeatedEigenvaluesError>())?;
+    m.add(
+        "NearRepeatedEigenvaluesError",
+        py.get_type::<NearRepeatedEigenvaluesError>(),
+    )?;
     m.add("NumericalError", py.get_type::<NumericalError>())?;
     m.add_class::<PyDictionary>()?;
     m.add_class::<PyPrecomputed>()?;

@@ -1,0 +1,59 @@
+"""Per-step cost of the Koopman controller, measured from Python.
+
+Run: ``python benches/bench_control.py``. Prints the median microseconds per call of the Rust
+refinement (``KoopmanRefiner.refine``) and of a whole controller step (nominal law, target,
+refinement), for the plain and the error-corrected (``F - D`` and online-offset) controllers.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import koopfast as kf
+import numpy as np
+from koopfast.control import KoopmanController
+from koopfast.systems.rosbot import RosbotParams, collect_rosbot, semicircle_reference
+
+
+def median_us(fn, n: int = 5000, repeats: int = 7) -> float:
+    """Median over ``repeats`` batches of the mean time per call of ``fn()`` [us]."""
+    for _ in range(200):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        out.append((time.perf_counter() - t0) / n * 1e6)
+    return float(np.median(out))
+
+
+def main() -> None:
+    warnings.simplefilter("ignore")
+    X, U = collect_rosbot(10, 1000, rng=0, params=RosbotParams(process_noise_std=0.001))
+    d = kf.Trigonometric(angles=[2], multipliers=[3, 4])
+    noise = kf.paper_uniform(1.0, [1.0, 2.0, 0.0])
+    noisy = kf.EDMDc(d).fit(kf.add_noise(X, noise, rng=1), U)
+    sens = kf.NoiseSensitivity(noisy, noise, order=2, n_samples=0)
+    ref = semicircle_reference(20.0)
+    pose = np.array([0.31, 0.05, 0.32])
+    u_o = np.array([0.3, 0.35])
+    print(f"Q = {noisy.n_features_}, nz = 5, 3 predicted outputs, 2 inputs")
+    for name, ctrl in (
+        ("Noisy (F)", KoopmanController(noisy)),
+        ("Proposed (F - D)", KoopmanController(noisy, sens)),
+        ("Proposed (online offset)", KoopmanController(noisy, sens.online("all"))),
+    ):
+        tgt = ctrl.target(10, pose, ref)
+        r = median_us(lambda c=ctrl, t=tgt: c.refiner.refine(pose, u_o, t))
+        s = median_us(lambda c=ctrl: c.step(10, pose, ref))
+        ctrl.refiner.refine(pose, u_o, tgt)
+        print(
+            f"{name:26s} refine {r:7.2f} us   controller step {s:7.2f} us   "
+            f"(Gauss-Newton iterations: {ctrl.refiner.last_iterations})"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,500 @@
+"""Side-by-side benchmark: koopfast (Rust core, called from Python) against a vectorized numpy
+implementation of the same computations (``benches/reference_numpy.py``), on the same data in
+one run, with a numerical agreement check for every pair.
+
+Run from the repository root::
+
+    python benches/bench_python.py            # full sizes (M = 200,000)
+    python benches/bench_python.py --quick    # fewer repeats and steps (same sizes)
+
+Cases (targets from the project brief):
+
+1. EDMDc fit, Van der Pol, Q = 20, M = 200,000 (Rust >= 3x faster).
+2. Memory the fit adds beyond its inputs: peak RSS growth in a fresh subprocess (Rust < 16 MB).
+3. Offline sensitivity: second-order noise-mean ``dK`` + a 32-member ensemble ``dK_s B``,
+   Q = 20, M = 200,000 (Rust >= 10x faster).
+4. One online step ``est.step(x, u)`` from Python vs a numpy step, Q = 20 (Van der Pol) and
+   Q = 56 (unicycle robot, 3 states + 2 inputs, synthetic data), 32 ensemble members (>= 5x).
+5. The modal per-step path (Rust, ``online(method="modal")``) vs the paper's per-element formula
+   with its pretrained Q^4 tensors in numpy, Q = 56 (>= 50x).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import koopfast  # noqa: E402
+import reference_numpy as rn  # noqa: E402
+from koopfast import _core  # noqa: E402
+from koopfast.dictionary import Polynomial  # noqa: E402
+from koopfast.edmd import EDMDc  # noqa: E402
+from koopfast.noise import UniformNoise, paper_uniform  # noqa: E402
+from koopfast.sensitivity import NoiseSensitivity  # noqa: E402
+from koopfast.systems.vanderpol import collect_vanderpol  # noqa: E402
+
+SEED = 20210530
+N_SAMPLES = 32
+
+
+# -- data ---------------------------------------------------------------------------------------
+def vanderpol_data(m: int, c: float = 0.2, seed: int = SEED):
+    """One Van der Pol trajectory with ``m`` pairs, states observed with the paper's noise
+    U[0, c |x(0)|]: X (m + 1, 2), U (m + 1, 1), the noise model."""
+    X, U = collect_vanderpol(m, rng=seed)
+    noise = paper_uniform(c, np.abs(X[0]))
+    Xn = X + noise.sample(X.shape[0], np.random.default_rng(seed + 1))
+    return np.ascontiguousarray(Xn), np.ascontiguousarray(U), noise
+
+
+def unicycle_data(n_traj: int = 400, length: int = 50, c: float = 0.25, seed: int = SEED):
+    """Synthetic unicycle trajectories from the origin: commands (v, omega) ~ U[0, 0.5] x
+    U[-1, 1] redrawn every 0.1 s, integrated at 100 Hz; x, y observed with noise U[0, c].
+    Lists of X (length + 1, 3) and U (length + 1, 2), and the noise model."""
+    rng = np.random.default_rng(seed)
+    cmd = np.stack(
+        [rng.uniform(0.0, 0.5, (length + 1, n_traj)), rng.uniform(-1.0, 1.0, (length + 1, n_traj))],
+        axis=-1,
+    )
+    pose = np.zeros((n_traj, 3))
+    X = np.empty((length + 1, n_traj, 3))
+    for t in range(length + 1):
+        X[t] = pose
+        v, w = cmd[t, :, 0], cmd[t, :, 1]
+        for _ in range(10):
+            pose = pose + 0.01 * np.stack(
+                [v * np.cos(pose[:, 2]), v * np.sin(pose[:, 2]), w], axis=1
+            )
+    noise = UniformNoise(np.zeros(3), np.array([c, c, 0.0]))
+    Xn = X + noise.sample(X.shape[:2], rng)
+    xs = [np.ascontiguousarray(Xn[:, k]) for k in range(n_traj)]
+    us = [np.ascontiguousarray(cmd[:, k]) for k in range(n_traj)]
+    return xs, us, noise
+
+
+# -- helpers ------------------------------------------------------------------------------------
+def median_time(fn, repeats: int, number: int = 1) -> float:
+    """Median over ``repeats`` of the mean wall time of ``number`` calls, in seconds."""
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        times.append((time.perf_counter() - t0) / number)
+    return float(np.median(times))
+
+
+def rel(a, b) -> float:
+    """``max |a - b| / max |b|``."""
+    a, b = np.asarray(a), np.asarray(b)
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), np.finfo(float).tiny))
+
+
+def fmt_time(s: float) -> str:
+    if s >= 1.0:
+        return f"{s:.3f} s"
+    if s >= 1e-3:
+        return f"{s * 1e3:.2f} ms"
+    return f"{s * 1e6:.2f} us"
+
+
+def status_kb(field: str) -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise KeyError(field)
+
+
+def config() -> dict:
+    """Thread counts and the BLAS configuration numpy runs on."""
+    info = {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "koopfast": getattr(koopfast, "__version__", "?"),
+        "nproc": os.cpu_count(),
+        "rayon_threads": int(os.environ.get("RAYON_NUM_THREADS") or os.cpu_count()),
+        "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"),
+        "OPENBLAS_L2_SIZE": os.environ.get("OPENBLAS_L2_SIZE"),
+        "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
+    }
+    cpu = "?"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next(
+                line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")
+            )
+    except (OSError, StopIteration):
+        pass
+    info["cpu"] = cpu
+    try:
+        from threadpoolctl import threadpool_info
+
+        info["blas"] = [
+            {
+                k: p.get(k)
+                for k in (
+                    "internal_api",
+                    "version",
+                    "num_threads",
+                    "architecture",
+                    "threading_layer",
+                    "filepath",
+                )
+            }
+            for p in threadpool_info()
+        ]
+    except ImportError:
+        info["blas"] = "threadpoolctl not installed (pip install threadpoolctl)"
+    try:
+        blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+        info["numpy_blas_build"] = f"{blas.get('name')} {blas.get('version')}"
+    except Exception:  # noqa: BLE001 - older numpy: no dict mode
+        info["numpy_blas_build"] = "?"
+    return info
+
+
+# -- case 2: memory (fresh subprocess) ----------------------------------------------------------
+def memory_child(kind: str, m: int) -> None:
+    """Peak RSS growth of one fit beyond its (pre-touched) inputs, printed as JSON."""
+    X, U, _ = vanderpol_data(m)
+    tab = rn.polynomial_tables(3, 3)
+    small = slice(0, 2048)
+    # Warm-up on a small slice: loads code, starts the rayon pool / BLAS threads.
+    if kind == "rust":
+        EDMDc(Polynomial(3)).fit(X[small], U[small])
+    else:
+        rn.fit(tab, [X[small]], [U[small]])
+    gc.collect()
+    try:  # reset the peak (VmHWM) to the current RSS
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        reset = True
+    except OSError:
+        reset = False
+    rss0, hwm0 = status_kb("VmRSS"), status_kb("VmHWM")
+    if kind == "rust":
+        model = EDMDc(Polynomial(3)).fit(X, U)
+        k = model.koopman_operator_
+    else:
+        k = rn.fit(tab, [X], [U]).K
+    hwm1 = status_kb("VmHWM")
+    base = rss0 if reset else max(rss0, hwm0)
+    print(
+        json.dumps(
+            {
+                "kind": kind,
+                "reset": reset,
+                "rss0_kb": rss0,
+                "hwm0_kb": hwm0,
+                "hwm1_kb": hwm1,
+                "growth_kb": hwm1 - base,
+                "inputs_kb": (X.nbytes + U.nbytes) // 1024,
+                "k00": float(k[0, 0]),
+            }
+        )
+    )
+
+
+def memory_case(m: int) -> dict:
+    out = {}
+    for kind in ("rust", "numpy"):
+        r = subprocess.run(
+            [sys.executable, __file__, "--memory-child", kind, "--m", str(m)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        out[kind] = json.loads(r.stdout.strip().splitlines()[-1])
+    return out
+
+
+# -- main ---------------------------------------------------------------------------------------
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and steps")
+    ap.add_argument("--m", type=int, default=200_000, help="snapshot pairs M (default 200,000)")
+    ap.add_argument("--memory-child", choices=("rust", "numpy"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.memory_child:
+        memory_child(args.memory_child, args.m)
+        return
+    warnings.simplefilter("ignore")
+    reps = 3 if args.quick else 7
+    steps = 300 if args.quick else 3000
+    paper_steps = 3 if args.quick else 10
+    m = args.m
+
+    cfg = config()
+    print("# koopfast vs numpy")
+    print(
+        f"date: {time.strftime('%Y-%m-%d %H:%M:%S %Z')}; cpu: {cfg['cpu']}; nproc: {cfg['nproc']}"
+    )
+    print(f"python {cfg['python']}, numpy {cfg['numpy']} ({cfg['numpy_blas_build']})")
+    print(
+        f"rayon threads: {cfg['rayon_threads']} "
+        f"(RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS')})"
+    )
+    print(
+        "env: "
+        + " ".join(
+            f"{v}={cfg[v]}"
+            for v in (
+                "OPENBLAS_CORETYPE",
+                "OPENBLAS_L2_SIZE",
+                "OPENBLAS_NUM_THREADS",
+                "OMP_NUM_THREADS",
+            )
+        )
+    )
+    if isinstance(cfg["blas"], list):
+        for p in cfg["blas"]:
+            print(
+                f"threadpoolctl: {p['internal_api']} {p['version']} num_threads={p['num_threads']} "
+                f"kernel(architecture)={p['architecture']} threading={p['threading_layer']}"
+            )
+    else:
+        print(f"threadpoolctl: {cfg['blas']}")
+    print(f"load average at start: {os.getloadavg()}")
+    rows = []
+
+    # 1. fit ------------------------------------------------------------------------------------
+    X, U, noise = vanderpol_data(m)
+    tab20 = rn.polynomial_tables(3, 3)
+    t_rust = median_time(lambda: EDMDc(Polynomial(3)).fit(X, U), reps)
+    t_np = median_time(lambda: rn.fit(tab20, [X], [U]), reps)
+    model = EDMDc(Polynomial(3)).fit(X, U)
+    ref = rn.fit(tab20, [X], [U])
+    diff = rel(model.koopman_operator_, ref.K)
+    t_np_feat = median_time(lambda: rn.features(tab20, np.hstack([X, U])), reps)
+    rows.append((f"1. fit, Q=20, M={m}", t_rust, t_np, 3.0, f"K: {diff:.1e}"))
+    print(
+        f"\n[1] fit: rust {fmt_time(t_rust)}, numpy {fmt_time(t_np)} (of which features "
+        f"{fmt_time(t_np_feat)}), ratio {t_np / t_rust:.1f}x, max rel diff K {diff:.2e}"
+    )
+
+    # 2. memory ---------------------------------------------------------------------------------
+    mem = memory_case(m)
+    mr, mn = mem["rust"]["growth_kb"] / 1024, mem["numpy"]["growth_kb"] / 1024
+    print(
+        f"[2] peak RSS growth of the fit beyond its inputs "
+        f"({mem['rust']['inputs_kb'] / 1024:.1f} MB, "
+        f"peak reset: {mem['rust']['reset']}): rust {mr:.1f} MB, numpy {mn:.1f} MB"
+    )
+
+    # 3. offline sensitivity --------------------------------------------------------------------
+    nx = 2
+    mu, S = noise.mean, noise.covariance
+
+    def rust_sens():
+        return NoiseSensitivity(model, noise, order=2, n_samples=N_SAMPLES, random_state=SEED)
+
+    def np_sens(draws=None):
+        dk = rn.noise_mean_delta_koopman(tab20, ref, nx, mu, S, order=2)
+        if draws is None:
+            draws = rn.uniform_draws(
+                np.random.default_rng(SEED), noise.low, noise.high, N_SAMPLES, [X.shape[0]]
+            )
+        return dk, rn.noise_ensemble(tab20, ref, nx, draws)
+
+    sreps = max(3, reps // 2)
+    t_rust = median_time(rust_sens, sreps)
+    t_np = median_time(np_sens, sreps)
+    sens = rust_sens()
+    seed = int(np.random.SeedSequence(SEED).generate_state(1, np.uint64)[0])
+    same_draws = rn.koopfast_uniform_draws(seed, noise.low, noise.high, N_SAMPLES, [X.shape[0]])
+    dk_np, ens_np = np_sens(same_draws)
+    d_dk, d_ens = rel(sens.delta_koopman_, dk_np), rel(sens.ensemble_, ens_np)
+    # Sub-steps, for where the time goes.
+    args_core = (
+        model._features(),
+        model.X_train_,
+        model.U_train_,
+        model.gram_,
+        model.cross_,
+        "uniform",
+        np.ascontiguousarray(noise.low),
+        np.ascontiguousarray(noise.high),
+    )
+    t_r_mean = median_time(
+        lambda: _core.noise_mean_delta_koopman(*args_core, 2, rcond=1e-12), sreps
+    )
+    t_r_ens = median_time(
+        lambda: _core.noise_ensemble(*args_core, N_SAMPLES, seed, rcond=1e-12), sreps
+    )
+    t_n_mean = median_time(
+        lambda: rn.noise_mean_delta_koopman(tab20, ref, nx, mu, S, order=2), sreps
+    )
+    t_n_ens = median_time(lambda: rn.noise_ensemble(tab20, ref, nx, same_draws), sreps)
+    rows.append(
+        (
+            f"3. sensitivity, order 2 + {N_SAMPLES} samples, Q=20, M={m}",
+            t_rust,
+            t_np,
+            10.0,
+            f"dK: {d_dk:.1e}, D_s: {d_ens:.1e}",
+        )
+    )
+    print(
+        f"[3] sensitivity (order 2 + {N_SAMPLES} draws): rust {fmt_time(t_rust)}, numpy "
+        f"{fmt_time(t_np)}, ratio {t_np / t_rust:.1f}x; max rel diff dK {d_dk:.2e}, ensemble "
+        f"{d_ens:.2e} (same draws)"
+    )
+    print(
+        f"    parts: rust mean-dK {fmt_time(t_r_mean)}, ensemble {fmt_time(t_r_ens)}; "
+        f"numpy mean-dK {fmt_time(t_n_mean)} ({t_n_mean / t_r_mean:.1f}x), ensemble (draws given) "
+        f"{fmt_time(t_n_ens)} ({t_n_ens / t_r_ens:.1f}x)"
+    )
+
+    # 4. online step ----------------------------------------------------------------------------
+    xs56, us56, noise56 = unicycle_data()
+    tab56 = rn.polynomial_tables(5, 3)
+    model56 = EDMDc(Polynomial(3)).fit(xs56, us56)
+    sens56 = NoiseSensitivity(model56, noise56, order=2, n_samples=N_SAMPLES, random_state=SEED)
+    for name, mdl, sn, tab, xs, us in (
+        ("Q=20 (Van der Pol)", model, sens, tab20, [X], [U]),
+        ("Q=56 (unicycle, nz=5)", model56, sens56, tab56, xs56, us56),
+    ):
+        est = sn.online()
+        sel = mdl.selection_
+        coef = rn.online_coefficients(
+            mdl.koopman_operator_[:, sel], sn.delta_koopman_[:, sel], sn.ensemble_
+        )
+        pts = [(np.array(xs[0][r]), np.array(us[0][r])) for r in range(1, 41, 3)]
+        k = [0]
+
+        def rust_step(est=est, pts=pts, k=k):
+            k[0] = (k[0] + 1) % len(pts)
+            return est.step(*pts[k[0]])
+
+        def np_step(coef=coef, pts=pts, k=k, tab=tab):
+            k[0] = (k[0] + 1) % len(pts)
+            return rn.online_step(tab, coef, *pts[k[0]], N_SAMPLES)
+
+        core = est._core
+
+        def core_step(core=core, pts=pts, k=k):
+            k[0] = (k[0] + 1) % len(pts)
+            return core.step(*pts[k[0]])
+
+        t_rust = median_time(rust_step, reps, steps)
+        t_np = median_time(np_step, reps, steps)
+        t_core = median_time(core_step, reps, steps)
+        worst = max(
+            rel(
+                np.concatenate(est.step(x, u)),
+                np.concatenate(rn.online_step(tab, coef, x, u, N_SAMPLES)),
+            )
+            for x, u in pts
+        )
+        rows.append(
+            (
+                f"4. online step, {name}, S={N_SAMPLES}",
+                t_rust,
+                t_np,
+                5.0,
+                f"pred/err/std: {worst:.1e}",
+            )
+        )
+        print(
+            f"[4] step {name}: rust est.step {fmt_time(t_rust)} "
+            f"(raw _core.step {fmt_time(t_core)}), "
+            f"numpy {fmt_time(t_np)}, ratio {t_np / t_rust:.1f}x; max rel diff {worst:.2e}"
+        )
+
+    # 5. modal per-step path vs the paper's per-element formula ---------------------------------
+    q56 = model56.n_features_
+    t0 = time.perf_counter()
+    est_modal = sens56.online(method="modal")
+    t_modal_pre = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    c_lambda, c_xi, c_w = sens56.eigen_tensors(max_q=q56)
+    t_tensors = time.perf_counter() - t0
+    sel = model56.selection_
+    cols = sel[: model56.nx_]
+    c_w_B = np.ascontiguousarray(c_w[..., cols])  # pretrained with B, like c_lambda and c_xi
+    del c_w
+    lam, Xi, W = model56.eigenvalues_, model56.eigenvectors_, model56.left_eigenvectors_
+    dK = sens56.delta_koopman_
+    pts = [(np.array(xs56[0][r]), np.array(us56[0][r])) for r in range(1, 41, 3)]
+    k = [0]
+
+    def modal_step():
+        k[0] = (k[0] + 1) % len(pts)
+        return est_modal.step(*pts[k[0]])
+
+    def paper():
+        k[0] = (k[0] + 1) % len(pts)
+        return rn.paper_step(
+            tab56, np.concatenate(pts[k[0]]), dK, lam, Xi, W, c_lambda, c_xi, c_w_B, cols
+        )
+
+    t_rust = median_time(modal_step, reps, steps)
+    t_np = median_time(paper, max(3, reps // 2), paper_steps)
+    worst = max(
+        rel(
+            est_modal.step(x, u)[1],
+            rn.paper_step(
+                tab56, np.concatenate([x, u]), dK, lam, Xi, W, c_lambda, c_xi, c_w_B, cols
+            ),
+        )
+        for x, u in pts[:4]
+    )
+    rows.append(
+        (f"5. modal step vs paper per-element, Q={q56}", t_rust, t_np, 50.0, f"err: {worst:.1e}")
+    )
+    print(
+        f"[5] Q={q56}: rust modal est.step {fmt_time(t_rust)}, numpy paper per-element "
+        f"{fmt_time(t_np)}, ratio {t_np / t_rust:.0f}x; max rel diff {worst:.2e}"
+    )
+    print(
+        f"    one-off: rust modal precompute (spectrum + D_modal + estimator) "
+        f"{fmt_time(t_modal_pre)}, "
+        f"paper tensors (Q^4, {2 * c_xi.nbytes / 2**20:.0f} MB) {fmt_time(t_tensors)}"
+    )
+
+    # summary -----------------------------------------------------------------------------------
+    print("\n## Summary (median wall times; ratio = numpy / Rust)\n")
+    print(
+        f"rayon threads {cfg['rayon_threads']}, BLAS "
+        + (
+            ", ".join(
+                f"{p['internal_api']} {p['version']} {p['architecture']} x{p['num_threads']}"
+                for p in cfg["blas"]
+            )
+            if isinstance(cfg["blas"], list)
+            else "?"
+        )
+        + f", OPENBLAS_CORETYPE={cfg['OPENBLAS_CORETYPE']}, "
+        f"OPENBLAS_L2_SIZE={cfg['OPENBLAS_L2_SIZE']}\n"
+    )
+    print("| case | Rust | numpy | ratio | target | met | max rel diff |")
+    print("|---|---|---|---|---|---|---|")
+    for name, tr, tn, target, agree in rows:
+        ratio = tn / tr
+        print(
+            f"| {name} | {fmt_time(tr)} | {fmt_time(tn)} | {ratio:.1f}x | >= {target:g}x | "
+            f"{'yes' if ratio >= target else 'NO'} | {agree} |"
+        )
+    print(
+        f"| 2. fit peak RSS growth, M={m} | {mr:.1f} MB | {mn:.1f} MB | - | Rust < 16 MB | "
+        f"{'yes' if mr < 16 else 'NO'} | - |"
+    )
+
+
+if __name__ == "__main__":
+    main()

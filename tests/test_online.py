@@ -1,0 +1,110 @@
+"""The per-step online estimator against the offline model and NoiseSensitivity."""
+
+from __future__ import annotations
+
+import warnings
+
+import koopfast as kf
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module", params=["poly3", "trig", "gaussian"])
+def sens(request, vdp_trajs):
+    from conftest import CASES
+
+    xs, us = vdp_trajs
+    m = kf.EDMDc(CASES[request.param][0]).fit(xs, us)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kf.RankChangeWarning)
+        return kf.NoiseSensitivity(m, kf.paper_uniform(0.2, np.abs(xs[0][0])), order=2,
+                                   n_samples=24, random_state=3)
+
+
+def _close(a, b):
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(b).max()))
+
+
+def test_step_equals_offline(sens, test_points):
+    m = sens.model
+    est = sens.online()
+    assert isinstance(est, kf.OnlineEstimator)
+    assert est.n_samples == 24
+    x, u = test_points
+    for i in range(5):
+        pred, err, std = est.step(x[i], u[i])
+        assert pred.shape == err.shape == std.shape == (2,)
+        _close(pred, m.predict(x[i], u[i]))
+        _close(err, sens.prediction_error(x[i], u[i]))
+        _close(std, sens.prediction_std(x[i], u[i]))
+
+
+def test_step_batch_equals_repeated_step(sens, test_points):
+    est = sens.online()
+    x, u = test_points
+    pred, err, std = est.step_batch(x, u)
+    assert pred.shape == err.shape == std.shape == (len(x), 2)
+    for i in range(len(x)):
+        p, e, s = est.step(x[i], u[i])
+        _close(pred[i], p)
+        _close(err[i], e)
+        _close(std[i], s)
+    _close(pred, sens.model.predict(x, u))
+
+
+def test_corrected(sens, test_points):
+    est = sens.online()
+    x, u = test_points
+    for i in range(3):
+        pred, err, _ = est.step(x[i], u[i])
+        _close(est.corrected(x[i], u[i]), pred - err)
+        _close(est.corrected(x[i], u[i]), sens.corrected_model().predict(x[i], u[i]))
+
+
+def test_outputs_all(sens, test_points):
+    m = sens.model
+    est = sens.online(outputs="all")
+    x, u = test_points
+    pred, err, std = est.step(x[0], u[0])
+    assert pred.shape == err.shape == std.shape == (3,)
+    _close(pred, m.predict_lifted(x[0], u[0]))
+    _close(pred[2:], m.predict_input(x[0], u[0]))
+    _close(err, m.transform(x[0], u[0]) @ sens.error_matrix())
+    psi = m.transform(x[0], u[0])
+    ens = np.einsum("q,sqk->sk", psi, sens.ensemble_)
+    _close(std, np.sqrt(np.mean(ens**2, axis=0)))
+    pb, eb, sb = est.step_batch(x, u)
+    assert pb.shape == (len(x), 3)
+
+
+def test_modal_truncated_online(sens, test_points):
+    m = sens.model
+    est = sens.online(method="modal", n_modes=4)
+    x, u = test_points
+    _, err, _ = est.step(x[1], u[1])
+    _close(err, sens.prediction_error(x[1], u[1], method="modal", n_modes=4))
+    assert m.n_features_ > 4
+
+
+def test_no_samples(vdp_one):
+    X, U = vdp_one
+    m = kf.EDMDc(kf.Polynomial(2)).fit(X, U)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kf.RankChangeWarning)
+        s = kf.NoiseSensitivity(m, kf.UniformNoise(0.0, 0.01), n_samples=0)
+    pred, err, std = s.online().step(X[3], U[3])
+    np.testing.assert_array_equal(std, 0.0)
+    _close(pred, m.predict(X[3], U[3]))
+
+
+def test_custom_dictionary_is_refused(vdp_one):
+    import reference as ref
+
+    X, U = vdp_one
+    d = kf.CustomDictionary(lambda Z: (ref.polynomial(Z, 2), ref.polynomial_jacobian(Z, 2)))
+    m = kf.EDMDc(d).fit(X, U)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kf.RankChangeWarning)
+        s = kf.NoiseSensitivity(m, kf.UniformNoise(0.0, 0.01), order=1, n_samples=0)
+    with pytest.raises(kf.KoopfastError, match="built-in"):
+        s.online()
