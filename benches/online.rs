@@ -10,6 +10,8 @@
 //!
 //! Run: `cargo bench --bench online`.
 
+#![allow(clippy::needless_range_loop)] // the slow reference mirrors the paper's index notation
+
 use std::hint::black_box;
 use std::time::Duration;
 
@@ -25,61 +27,8 @@ use koopfast::online::OnlineEstimator;
 use koopfast::sensitivity::{noise_ensemble, noise_mean_delta_koopman, Order};
 use koopfast::spectrum::Spectrum;
 
-/// Tiny deterministic LCG (Knuth's MMIX constants); uniform on [0, 1) from the top 53 bits.
-struct Lcg(u64);
-
-impl Lcg {
-    fn next_f64(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6_364_136_223_846_793_005)
-            .wrapping_add(1_442_695_040_888_963_407);
-        (self.0 >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-    fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.next_f64()
-    }
-}
-
-/// Van der Pol vector field `x1' = 2 x2`, `x2' = -0.8 x1 + 2 x2 - 10 x1^2 x2 + u`.
-fn vdp(x: [f64; 2], u: f64) -> [f64; 2] {
-    [
-        2.0 * x[1],
-        -0.8 * x[0] + 2.0 * x[1] - 10.0 * x[0] * x[0] * x[1] + u,
-    ]
-}
-
-/// One RK4 step of length `h`, input held.
-fn rk4(x: [f64; 2], u: f64, h: f64) -> [f64; 2] {
-    let add = |a: [f64; 2], k: [f64; 2], s: f64| [a[0] + s * k[0], a[1] + s * k[1]];
-    let k1 = vdp(x, u);
-    let k2 = vdp(add(x, k1, 0.5 * h), u);
-    let k3 = vdp(add(x, k2, 0.5 * h), u);
-    let k4 = vdp(add(x, k3, h), u);
-    [
-        x[0] + h / 6.0 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
-        x[1] + h / 6.0 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
-    ]
-}
-
-/// One Van der Pol trajectory with `n_pairs` pairs: states (n_pairs + 1) x 2 with the paper's
-/// noise U[0, c |x(0)|] added, inputs (n_pairs + 1) x 1 (the last one a filler), row-major.
-fn vanderpol(n_pairs: usize, c: f64, seed: u64) -> (Vec<f64>, Vec<f64>) {
-    let mut rng = Lcg(seed);
-    let mut x = [rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0)];
-    let scale = [c * x[0].abs(), c * x[1].abs()];
-    let n = n_pairs + 1;
-    let mut xs = Vec::with_capacity(2 * n);
-    let mut us = Vec::with_capacity(n);
-    for _ in 0..n {
-        let u = rng.uniform(-1.0, 1.0);
-        xs.push(x[0] + scale[0] * rng.next_f64());
-        xs.push(x[1] + scale[1] * rng.next_f64());
-        us.push(u);
-        x = rk4(x, u, 0.01);
-    }
-    (xs, us)
-}
+mod common;
+use common::{vanderpol, Lcg};
 
 /// Synthetic unicycle data: `n_traj` trajectories of `len` pairs from the origin, commands
 /// (v, omega) ~ U[0, 0.5] x U[-1, 1] redrawn every 0.1 s (chattering) and integrated at 100 Hz;

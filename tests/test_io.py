@@ -5,7 +5,6 @@ from __future__ import annotations
 import importlib
 import inspect
 import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -18,23 +17,7 @@ from rosbags.rosbag2 import StoragePlugin  # noqa: E402
 from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
-
-def _load(name: str):
-    """Import ``koopfast.<name>`` even if the package's compiled core is not built."""
-    try:
-        return importlib.import_module(f"koopfast.{name}")
-    except ImportError:
-        src = Path(__file__).resolve().parents[1] / "python"
-        if str(src) not in sys.path:
-            sys.path.insert(0, str(src))
-        if "koopfast" not in sys.modules:
-            pkg = types.ModuleType("koopfast")
-            pkg.__path__ = [str(src / "koopfast")]
-            sys.modules["koopfast"] = pkg
-        return importlib.import_module(f"koopfast.{name}")
-
-
-kio = _load("io")
+kio = importlib.import_module("koopfast.io")
 
 T0_NS = 1_700_000_000 * 10**9  # absolute bag times, like a real recording
 W = 0.5  # rad/s, circle of radius 1 travelled at 0.5 m/s

@@ -4,30 +4,11 @@ from __future__ import annotations
 
 import importlib
 import math
-import sys
-import types
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-
-def _load(name: str):
-    """Import ``koopfast.<name>`` even if the package's compiled core is not built."""
-    try:
-        return importlib.import_module(f"koopfast.{name}")
-    except ImportError:
-        src = Path(__file__).resolve().parents[1] / "python"
-        if str(src) not in sys.path:
-            sys.path.insert(0, str(src))
-        if "koopfast" not in sys.modules:
-            pkg = types.ModuleType("koopfast")
-            pkg.__path__ = [str(src / "koopfast")]
-            sys.modules["koopfast"] = pkg
-        return importlib.import_module(f"koopfast.{name}")
-
-
-S = _load("systems")
+S = importlib.import_module("koopfast.systems")
 VanderPol = S.VanderPol
 RosbotParams = S.RosbotParams
 Rosbot = S.Rosbot

@@ -115,8 +115,14 @@ impl<'a> Data<'a> {
         let nz = nx + nu;
         for r in 0..=b.pairs {
             let row = b.start + r;
-            z[r * nz..r * nz + nx].copy_from_slice(&t.x[row * nx..(row + 1) * nx]);
-            z[r * nz + nx..(r + 1) * nz].copy_from_slice(&t.u[row * nu..(row + 1) * nu]);
+            // Element loops, not copy_from_slice: a memmove of a few bytes followed by scalar
+            // loads of the same bytes stalls store forwarding in the dictionary right after.
+            for i in 0..nx {
+                z[r * nz + i] = t.x[row * nx + i];
+            }
+            for i in 0..nu {
+                z[r * nz + nx + i] = t.u[row * nu + i];
+            }
         }
     }
 }

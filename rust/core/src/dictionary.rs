@@ -22,6 +22,20 @@ pub trait Dictionary: Send + Sync {
     ///
     /// Buffers are overwritten, never accumulated into. `z` is assumed finite (checked upstream).
     fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>);
+
+    /// Values only at `rows` points: `z` is rows x nz and `psi` rows x Q, row-major. The fit's hot
+    /// loop; dictionaries may override it with a tighter loop than per-point `eval`.
+    fn eval_values(&self, z: &[f64], rows: usize, psi: &mut [f64]) {
+        let (q, nz) = (self.n_features(), self.dim_z());
+        for r in 0..rows {
+            self.eval(
+                &z[r * nz..(r + 1) * nz],
+                &mut psi[r * q..(r + 1) * q],
+                None,
+                None,
+            );
+        }
+    }
 }
 
 /// Upper bound on the number of features of a [`Polynomial`], so that a typo in `nz` or `degree`
@@ -72,7 +86,12 @@ fn eval_full<D: Extras>(
     assert_eq!(z.len(), nz, "z must have length nz = {nz}");
     assert_eq!(psi.len(), q, "psi must have length Q = {q}");
     psi[0] = 1.0;
-    psi[1..=nz].copy_from_slice(z);
+    // An element loop, not copy_from_slice: the extras read these entries back at once, and a
+    // vector memmove followed by scalar loads of the same bytes defeats store forwarding.
+    #[allow(clippy::manual_memcpy)]
+    for i in 0..nz {
+        psi[1 + i] = z[i];
+    }
     if let Some(j) = jac.as_deref_mut() {
         assert_eq!(j.len(), q * nz, "jac must have length Q * nz = {}", q * nz);
         j[..(1 + nz) * nz].fill(0.0);
@@ -137,6 +156,8 @@ pub struct Polynomial {
     /// For extra `k`: (parent, var). Parent is a full index for `k < n_deg2` (a base feature) and an
     /// extras-relative index otherwise.
     recipe: Vec<(u32, u32)>,
+    /// For feature `q` (full index, all extras): (q, full parent index, var), for `eval_values`.
+    full_recipe: Vec<(u32, u32, u32)>,
     jac_entries: Vec<JacEntry>,
     hess_entries: Vec<HessEntry>,
 }
@@ -249,12 +270,25 @@ impl Polynomial {
                 }
             }
         }
+        let full_recipe = recipe
+            .iter()
+            .enumerate()
+            .map(|(k, &(p, v))| {
+                let parent = if k < n_deg2 {
+                    p
+                } else {
+                    (base + p as usize) as u32
+                };
+                ((base + k) as u32, parent, v)
+            })
+            .collect();
         Ok(Polynomial {
             nz,
             degree,
             exponents,
             n_deg2,
             recipe,
+            full_recipe,
             jac_entries,
             hess_entries,
         })
@@ -325,6 +359,22 @@ impl Extras for Polynomial {
 }
 
 impl Dictionary for Polynomial {
+    /// One multiply per monomial, each from its parent, over all rows.
+    fn eval_values(&self, z: &[f64], rows: usize, psi: &mut [f64]) {
+        let (nz, q) = (self.nz, self.n_features());
+        for (zr, pr) in z.chunks_exact(nz).zip(psi.chunks_exact_mut(q)).take(rows) {
+            pr[0] = 1.0;
+            // Element copy, not memmove (store forwarding, see `eval_full`).
+            #[allow(clippy::manual_memcpy)]
+            for i in 0..nz {
+                pr[1 + i] = zr[i];
+            }
+            for &(k, p, v) in &self.full_recipe {
+                pr[k as usize] = pr[p as usize] * zr[v as usize];
+            }
+        }
+    }
+
     fn n_features(&self) -> usize {
         1 + self.nz + self.recipe.len()
     }
@@ -812,6 +862,9 @@ impl Dictionary for AnyDictionary {
     }
     fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>) {
         delegate!(self, d => d.eval(z, psi, jac, hess))
+    }
+    fn eval_values(&self, z: &[f64], rows: usize, psi: &mut [f64]) {
+        delegate!(self, d => d.eval_values(z, rows, psi))
     }
 }
 

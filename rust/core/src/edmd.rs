@@ -55,6 +55,18 @@ impl Scratch {
     }
 }
 
+/// `[PsiX | PsiY]` (p x 2Q) of a block whose `p + 1` feature rows are `psi` (row-major), without a
+/// copy: row r is `[psi_r, psi_r+1]`, which are 2Q consecutive values, so the view's rows overlap.
+pub(crate) fn pair_rows(psi: &[f64], p: usize, q: usize) -> MatRef<'_, f64> {
+    assert!(
+        psi.len() >= (p + 1) * q,
+        "pair_rows: psi holds fewer than p + 1 rows"
+    );
+    // SAFETY: every element (r, c), r < p, c < 2Q, sits at offset r Q + c < (p + 1) Q <= len,
+    // inside the borrowed slice; the view is read-only, so overlapping rows alias only reads.
+    unsafe { MatRef::from_raw_parts(psi.as_ptr(), p, 2 * q, q as isize, 1) }
+}
+
 /// Checks that the feature map fits the data.
 pub fn check_features(fm: &dyn FeatureMap, data: &Data) -> Result<()> {
     if fm.dim_z() != data.nz() {
@@ -154,7 +166,6 @@ impl GramAccumulator {
             ga: Mat<f64>,
             n: usize,
             s: Scratch,
-            w: Vec<f64>,
         }
         let part = map_tasks(
             data,
@@ -162,16 +173,11 @@ impl GramAccumulator {
                 ga: Mat::zeros(q, 2 * q),
                 n: 0,
                 s: Scratch::new(nz, q, false, false),
-                w: vec![0.0; BLOCK_PAIRS * 2 * q],
             },
             |acc, b| {
                 acc.s.eval(fm, data, b, false, false);
                 let p = b.pairs;
-                for r in 0..p {
-                    acc.w[r * 2 * q..r * 2 * q + 2 * q]
-                        .copy_from_slice(&acc.s.psi[r * q..(r + 2) * q]);
-                }
-                let w = MatRef::from_row_major_slice(&acc.w[..p * 2 * q], p, 2 * q);
+                let w = pair_rows(&acc.s.psi, p, q);
                 matmul(
                     acc.ga.as_mut(),
                     Accum::Add,

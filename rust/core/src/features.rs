@@ -46,6 +46,9 @@ impl FeatureMap for AnyDictionary {
     ) {
         let q = Dictionary::n_features(self);
         let nz = Dictionary::dim_z(self);
+        if jac.is_none() && hess.is_none() {
+            return self.eval_values(z, b.pairs + 1, psi);
+        }
         for r in 0..=b.pairs {
             let j = jac
                 .as_deref_mut()

@@ -76,14 +76,7 @@ impl OnlineEstimator {
     pub fn step(&mut self, z: &[f64], pred: &mut [f64], err: &mut [f64], std: &mut [f64]) {
         let (q, nz, w) = (self.q, self.nz, self.width);
         self.dict.eval(z, &mut self.psi, None, None);
-        self.out.fill(0.0);
-        for r in 0..q {
-            let p = self.psi[r];
-            let row = &self.coef[r * w..(r + 1) * w];
-            for (o, c) in self.out.iter_mut().zip(row) {
-                *o += p * c;
-            }
-        }
+        row_times_matrix(&self.psi[..q], &self.coef, w, &mut self.out);
         let n = pred.len().min(nz);
         pred[..n].copy_from_slice(&self.out[..n]);
         err[..n].copy_from_slice(&self.out[nz..nz + n]);
@@ -100,4 +93,68 @@ impl OnlineEstimator {
             };
         }
     }
+}
+
+/// `out = psi^T C` for `C` (Q x w, row-major): columns in register-sized chunks, each accumulated
+/// over all rows before it is stored, in the same order of summation as the plain loop.
+/// `FUSED` uses fused multiply-adds (only where the CPU has FMA: elsewhere `mul_add` is a slow
+/// library call).
+#[inline(always)]
+fn row_times_matrix_generic<const FUSED: bool>(
+    psi: &[f64],
+    coef: &[f64],
+    w: usize,
+    out: &mut [f64],
+) {
+    const C: usize = 32;
+    let mut j0 = 0;
+    while j0 < w {
+        let c = C.min(w - j0);
+        let mut acc = [0.0f64; C];
+        if c == C {
+            for (r, &p) in psi.iter().enumerate() {
+                let row = &coef[r * w + j0..r * w + j0 + C];
+                for t in 0..C {
+                    acc[t] = if FUSED {
+                        p.mul_add(row[t], acc[t])
+                    } else {
+                        acc[t] + p * row[t]
+                    };
+                }
+            }
+        } else {
+            for (r, &p) in psi.iter().enumerate() {
+                let row = &coef[r * w + j0..r * w + j0 + c];
+                for t in 0..c {
+                    acc[t] = if FUSED {
+                        p.mul_add(row[t], acc[t])
+                    } else {
+                        acc[t] + p * row[t]
+                    };
+                }
+            }
+        }
+        out[j0..j0 + c].copy_from_slice(&acc[..c]);
+        j0 += c;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn row_times_matrix_avx2(psi: &[f64], coef: &[f64], w: usize, out: &mut [f64]) {
+    row_times_matrix_generic::<true>(psi, coef, w, out)
+}
+
+/// The per-step product, on 4-wide AVX2 lanes with FMA where the CPU has them (the crate is built
+/// for baseline x86-64, whose SSE2 lanes are 2 wide).
+fn row_times_matrix(psi: &[f64], coef: &[f64], w: usize, out: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports AVX2 and FMA (checked just above; std caches the check).
+            return unsafe { row_times_matrix_avx2(psi, coef, w, out) };
+        }
+    }
+    row_times_matrix_generic::<false>(psi, coef, w, out)
 }
