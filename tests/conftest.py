@@ -25,20 +25,32 @@ def _cases() -> dict:
     return {
         "poly2": (kf.Polynomial(2), lambda Z: ref.polynomial(Z, 2)),
         "poly3": (kf.Polynomial(3), lambda Z: ref.polynomial(Z, 3)),
-        "trig": (kf.Trigonometric(angles=[0, 1], multipliers=[2]),
-                 lambda Z: ref.trigonometric(Z, [0, 1], [2])),
-        "thin_plate": (kf.RadialBasis(c, kind="thin_plate"),
-                       lambda Z: ref.radial_basis(Z, c, "thin_plate")),
-        "gaussian": (kf.RadialBasis(c, kind="gaussian", epsilon=0.7),
-                     lambda Z: ref.radial_basis(Z, c, "gaussian", 0.7)),
+        "trig": (
+            kf.Trigonometric(angles=[0, 1], multipliers=[2]),
+            lambda Z: ref.trigonometric(Z, [0, 1], [2]),
+        ),
+        "thin_plate": (
+            kf.RadialBasis(c, kind="thin_plate"),
+            lambda Z: ref.radial_basis(Z, c, "thin_plate"),
+        ),
+        "gaussian": (
+            kf.RadialBasis(c, kind="gaussian", epsilon=0.7),
+            lambda Z: ref.radial_basis(Z, c, "gaussian", 0.7),
+        ),
         "concat": (
-            kf.Concat(kf.Polynomial(2), kf.Trigonometric(angles=[1], multipliers=[2]),
-                      kf.RadialBasis(c[:2], kind="gaussian", epsilon=1.3)),
-            lambda Z: ref.concat(Z, [
-                lambda W: ref.polynomial(W, 2),
-                lambda W: ref.trigonometric(W, [1], [2]),
-                lambda W: ref.radial_basis(W, c[:2], "gaussian", 1.3),
-            ]),
+            kf.Concat(
+                kf.Polynomial(2),
+                kf.Trigonometric(angles=[1], multipliers=[2]),
+                kf.RadialBasis(c[:2], kind="gaussian", epsilon=1.3),
+            ),
+            lambda Z: ref.concat(
+                Z,
+                [
+                    lambda W: ref.polynomial(W, 2),
+                    lambda W: ref.trigonometric(W, [1], [2]),
+                    lambda W: ref.radial_basis(W, c[:2], "gaussian", 1.3),
+                ],
+            ),
         ),
     }
 

@@ -123,8 +123,10 @@ def fd_hessian(f: FeatureFn, Z: np.ndarray, h: float = 1e-4) -> np.ndarray:
     for k in range(nz):
         for m in range(nz):
             out[:, :, k, m] = (
-                f(Z + eye[k] + eye[m]) - f(Z + eye[k] - eye[m])
-                - f(Z - eye[k] + eye[m]) + f(Z - eye[k] - eye[m])
+                f(Z + eye[k] + eye[m])
+                - f(Z + eye[k] - eye[m])
+                - f(Z - eye[k] + eye[m])
+                + f(Z - eye[k] - eye[m])
             ) / (4 * h * h)
     return out
 
@@ -223,12 +225,12 @@ def pinv_derivative(G: np.ndarray, dG: np.ndarray, rcond: float = 1e-12) -> np.n
     ``-G+ dG G+ + G+ G+^T dG^T (I - G G+) + (I - G+ G) dG^T G+^T G+``."""
     Gp = np.linalg.pinv(G, rtol=rcond)
     eye = np.eye(len(G))
-    return (-Gp @ dG @ Gp + Gp @ Gp.T @ dG.T @ (eye - G @ Gp)
-            + (eye - Gp @ G) @ dG.T @ Gp.T @ Gp)
+    return -Gp @ dG @ Gp + Gp @ Gp.T @ dG.T @ (eye - G @ Gp) + (eye - Gp @ G) @ dG.T @ Gp.T @ Gp
 
 
-def noise_mean_delta_koopman(feat: FeatureFn, jac, hess, xs, us, mu, S, order: int = 2,
-                             rcond: float = 1e-12) -> np.ndarray:
+def noise_mean_delta_koopman(
+    feat: FeatureFn, jac, hess, xs, us, mu, S, order: int = 2, rcond: float = 1e-12
+) -> np.ndarray:
     """method.md's ``E[dK]`` at the (noisy) training data for noise with per-state mean ``mu``
     (nx,) and covariance ``S`` (nx, nx), independent across snapshots, on the states only.
 

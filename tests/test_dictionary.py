@@ -70,8 +70,9 @@ def test_trigonometric_unicycle_layout():
     z = np.array([[0.3, -0.2, 0.7, 1.5, -0.4]])
     psi = d.evaluate(z)["values"][0]
     s, c = np.sin(0.7), np.cos(0.7)
-    np.testing.assert_allclose(psi, [1, *z[0], s, c, s * 1.5, c * 1.5, s * -0.4, c * -0.4],
-                               rtol=1e-15)
+    np.testing.assert_allclose(
+        psi, [1, *z[0], s, c, s * 1.5, c * 1.5, s * -0.4, c * -0.4], rtol=1e-15
+    )
 
 
 def test_trigonometric_multiplier_that_is_an_angle(Z):
@@ -129,7 +130,9 @@ def test_reference_polynomial_derivatives_are_right():
     """The reference's analytic polynomial derivatives (used by CustomDictionary tests) vs FD."""
     Z = np.random.default_rng(0).normal(size=(7, 3))
     f = lambda W: ref.polynomial(W, 3)  # noqa: E731
-    np.testing.assert_allclose(ref.polynomial_jacobian(Z, 3), ref.fd_jacobian(f, Z),
-                               rtol=1e-7, atol=1e-7)
-    np.testing.assert_allclose(ref.polynomial_hessian(Z, 3), ref.fd_hessian(f, Z),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        ref.polynomial_jacobian(Z, 3), ref.fd_jacobian(f, Z), rtol=1e-7, atol=1e-7
+    )
+    np.testing.assert_allclose(
+        ref.polynomial_hessian(Z, 3), ref.fd_hessian(f, Z), rtol=1e-5, atol=1e-5
+    )

@@ -29,8 +29,12 @@ def test_fit_matches_reference(case, vdp_trajs):
     assert _rel(m.gram_, G) < 1e-13
     assert _rel(m.cross_, A) < 1e-13
     assert m.rank_ == G.shape[0]
-    np.testing.assert_allclose(m.singular_values_, np.linalg.svd(G, compute_uv=False),
-                               rtol=1e-9, atol=1e-14 * np.abs(G).max())
+    np.testing.assert_allclose(
+        m.singular_values_,
+        np.linalg.svd(G, compute_uv=False),
+        rtol=1e-9,
+        atol=1e-14 * np.abs(G).max(),
+    )
     # K inherits the conditioning of G: allow a few ulps times cond(G)
     assert _rel(m.koopman_operator_, ref.koopman(G, A)) < 1e-15 * np.linalg.cond(G) + 1e-12, name
     np.testing.assert_array_equal(m.selection_, [1, 2, 3])
@@ -161,8 +165,9 @@ def test_predictions_match_reference(case, vdp_trajs, test_points):
     np.testing.assert_allclose(m.predict(x, u[:, 0]), p, rtol=1e-15)
     # with another K
     K2 = K * 0.9
-    np.testing.assert_allclose(m.predict_lifted(x, u, koopman_operator=K2), 0.9 * lifted,
-                               rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(
+        m.predict_lifted(x, u, koopman_operator=K2), 0.9 * lifted, rtol=1e-12, atol=1e-12
+    )
 
 
 def test_simulate_matches_reference(fitted, vdp_trajs):
@@ -171,8 +176,12 @@ def test_simulate_matches_reference(fitted, vdp_trajs):
     U = np.random.default_rng(5).uniform(-1, 1, (40, 1))
     sim = fitted.simulate([0.3, -0.2], U)
     assert sim.shape == (41, 2)
-    np.testing.assert_allclose(sim, ref.simulate(K, lambda Z: ref.polynomial(Z, 3), [0.3, -0.2], U,
-                                                 [1, 2, 3]), rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(
+        sim,
+        ref.simulate(K, lambda Z: ref.polynomial(Z, 3), [0.3, -0.2], U, [1, 2, 3]),
+        rtol=1e-8,
+        atol=1e-10,
+    )
     # consistency with predict
     np.testing.assert_allclose(sim[1:], fitted.predict(sim[:-1], U), rtol=1e-13, atol=1e-14)
 
@@ -263,8 +272,9 @@ def test_custom_dictionary_equals_builtin(vdp_trajs, test_points):
     sc = kf.NoiseSensitivity(mc, noise, order=2, n_samples=0)
     sb = kf.NoiseSensitivity(mb, noise, order=2, n_samples=0)
     assert _rel(sc.delta_koopman_, sb.delta_koopman_) < 1e-9
-    np.testing.assert_allclose(sc.prediction_error(x, u), sb.prediction_error(x, u),
-                               rtol=1e-8, atol=1e-14)
+    np.testing.assert_allclose(
+        sc.prediction_error(x, u), sb.prediction_error(x, u), rtol=1e-8, atol=1e-14
+    )
 
 
 def test_custom_dictionary_pickles_with_module_level_functions(vdp_one):

@@ -35,22 +35,30 @@ def _raises(exc, match):
 
 
 def test_exception_hierarchy():
-    for e in (kf.ShapeError, kf.NonFiniteError, kf.NotEnoughDataError,
-              kf.NearRepeatedEigenvaluesError, kf.NumericalError):
+    for e in (
+        kf.ShapeError,
+        kf.NonFiniteError,
+        kf.NotEnoughDataError,
+        kf.NearRepeatedEigenvaluesError,
+        kf.NumericalError,
+    ):
         assert issubclass(e, kf.KoopfastError)
     assert issubclass(kf.KoopfastError, ValueError)
 
 
 # -- shapes and lengths --------------------------------------------------------------------------
-@pytest.mark.parametrize("make,match", [
-    (lambda X, U: (X[:, 0], U), r"X must be a 2-D array"),
-    (lambda X, U: (X[None], U), r"X must be a 2-D array"),
-    (lambda X, U: (X, U[:-1]), r"120 snapshots but U has 119"),
-    (lambda X, U: ([X, X], [U]), r"2 state trajectories but 1 input"),
-    (lambda X, U: ([X, X[:, :1]], [U, U]), r"X\[1\] has 1 states"),
-    (lambda X, U: ([X, X], [U, np.hstack([U, U])]), r"U\[1\] has 2 inputs"),
-    (lambda X, U: ([], []), r"no trajectory"),
-])
+@pytest.mark.parametrize(
+    "make,match",
+    [
+        (lambda X, U: (X[:, 0], U), r"X must be a 2-D array"),
+        (lambda X, U: (X[None], U), r"X must be a 2-D array"),
+        (lambda X, U: (X, U[:-1]), r"120 snapshots but U has 119"),
+        (lambda X, U: ([X, X], [U]), r"2 state trajectories but 1 input"),
+        (lambda X, U: ([X, X[:, :1]], [U, U]), r"X\[1\] has 1 states"),
+        (lambda X, U: ([X, X], [U, np.hstack([U, U])]), r"U\[1\] has 2 inputs"),
+        (lambda X, U: ([], []), r"no trajectory"),
+    ],
+)
 def test_fit_shapes(make, match, data):
     with _raises(kf.ShapeError, match):
         kf.EDMDc(kf.Polynomial(2)).fit(*make(*data))
@@ -90,25 +98,40 @@ def test_a_single_short_trajectory_among_others_is_fine(data):
 
 
 # -- dictionary options --------------------------------------------------------------------------
-@pytest.mark.parametrize("d,exc,match", [
-    (kf.RadialBasis(np.zeros((2, 3)), kind="multiquadric"), kf.KoopfastError, r"unknown RBF kind"),
-    (kf.RadialBasis(np.zeros((2, 2))), kf.ShapeError, r"centers must be \(n_centers, 3\)"),
-    (kf.RadialBasis(np.zeros((2, 3)), kind="gaussian", epsilon=-1.0), kf.KoopfastError, r"epsilon"),
-    (kf.RadialBasis(np.zeros((2, 3)), kind="gaussian", epsilon=np.nan), kf.KoopfastError,
-     r"epsilon"),
-    (kf.RadialBasis(np.full((2, 3), np.nan)), kf.KoopfastError, r"centers has a NaN"),
-    (kf.Polynomial(0), kf.KoopfastError, r"degree must be (an integer )?>= 1"),
-    (kf.Trigonometric(angles=[3]), kf.KoopfastError, r"angles\[0\] = 3 is out of range"),
-    (kf.Trigonometric(angles=[0], multipliers=[5]), kf.KoopfastError, r"multipliers\[0\] = 5"),
-    (kf.Trigonometric(angles=[]), kf.KoopfastError, r"angles"),
-])
+@pytest.mark.parametrize(
+    "d,exc,match",
+    [
+        (
+            kf.RadialBasis(np.zeros((2, 3)), kind="multiquadric"),
+            kf.KoopfastError,
+            r"unknown RBF kind",
+        ),
+        (kf.RadialBasis(np.zeros((2, 2))), kf.ShapeError, r"centers must be \(n_centers, 3\)"),
+        (
+            kf.RadialBasis(np.zeros((2, 3)), kind="gaussian", epsilon=-1.0),
+            kf.KoopfastError,
+            r"epsilon",
+        ),
+        (
+            kf.RadialBasis(np.zeros((2, 3)), kind="gaussian", epsilon=np.nan),
+            kf.KoopfastError,
+            r"epsilon",
+        ),
+        (kf.RadialBasis(np.full((2, 3), np.nan)), kf.KoopfastError, r"centers has a NaN"),
+        (kf.Polynomial(0), kf.KoopfastError, r"degree must be (an integer )?>= 1"),
+        (kf.Trigonometric(angles=[3]), kf.KoopfastError, r"angles\[0\] = 3 is out of range"),
+        (kf.Trigonometric(angles=[0], multipliers=[5]), kf.KoopfastError, r"multipliers\[0\] = 5"),
+        (kf.Trigonometric(angles=[]), kf.KoopfastError, r"angles"),
+    ],
+)
 def test_bad_dictionary_options(d, exc, match, data):
     with _raises(exc, match):
         kf.EDMDc(d).fit(*data)
 
 
-@pytest.mark.parametrize("d", [kf.Polynomial(-1), kf.Trigonometric(angles=[-1])],
-                         ids=["degree", "angle"])
+@pytest.mark.parametrize(
+    "d", [kf.Polynomial(-1), kf.Trigonometric(angles=[-1])], ids=["degree", "angle"]
+)
 def test_negative_dictionary_options(d, data):
     with pytest.raises(kf.KoopfastError):
         kf.EDMDc(d).fit(*data)
@@ -138,39 +161,51 @@ def test_custom_dictionary_bad_output(data):
 
 def test_custom_dictionary_without_hessian_at_order_2(data):
     eye = np.vstack([np.zeros((1, 3)), np.eye(3)])
-    d = kf.CustomDictionary(lambda Z: (np.hstack([np.ones((len(Z), 1)), Z]),
-                                       np.broadcast_to(eye, (len(Z), 4, 3))))
+    d = kf.CustomDictionary(
+        lambda Z: (np.hstack([np.ones((len(Z), 1)), Z]), np.broadcast_to(eye, (len(Z), 4, 3)))
+    )
     m = kf.EDMDc(d).fit(*data)
     with _raises(kf.KoopfastError, r"second derivatives"):
         kf.NoiseSensitivity(m, kf.UniformNoise(0, 0.1), order=2)
 
 
 # -- regularization ------------------------------------------------------------------------------
-@pytest.mark.parametrize("kw,match", [
-    ({"rcond": -1.0}, r"rcond must be in \[0, 1\)"),
-    ({"rcond": 1.0}, r"rcond must be in \[0, 1\)"),
-    ({"rcond": np.nan}, r"rcond must be in \[0, 1\)"),
-    ({"alpha": 0.0}, r"alpha must be a positive number"),
-    ({"alpha": -1e-3}, r"alpha must be a positive number"),
-    ({"alpha": np.inf}, r"alpha must be a positive number"),
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"rcond": -1.0}, r"rcond must be in \[0, 1\)"),
+        ({"rcond": 1.0}, r"rcond must be in \[0, 1\)"),
+        ({"rcond": np.nan}, r"rcond must be in \[0, 1\)"),
+        ({"alpha": 0.0}, r"alpha must be a positive number"),
+        ({"alpha": -1e-3}, r"alpha must be a positive number"),
+        ({"alpha": np.inf}, r"alpha must be a positive number"),
+    ],
+)
 def test_bad_regularization(kw, match, data):
     with _raises(kf.KoopfastError, match):
         kf.EDMDc(kf.Polynomial(2), **kw).fit(*data)
 
 
 # -- prediction inputs ---------------------------------------------------------------------------
-@pytest.mark.parametrize("x,u,exc,match", [
-    ([np.nan, 0.0], [0.0], kf.NonFiniteError, r"NaN or infinite"),
-    ([0.0, 0.0], [np.inf], kf.NonFiniteError, r"NaN or infinite"),
-    ([0.0, 0.0, 0.0], [0.0], kf.ShapeError, r"x must be \(2,\) or \(n, 2\)"),
-    ([0.0, 0.0], [0.0, 0.0], kf.ShapeError, r"u must be \(1,\) or \(n, 1\)"),
-    ([0.0, 0.0], None, kf.ShapeError, r"u must be"),
-    (np.zeros((3, 2)), np.zeros((2, 1)), kf.ShapeError, r"u must be .* matching x"),
-])
+@pytest.mark.parametrize(
+    "x,u,exc,match",
+    [
+        ([np.nan, 0.0], [0.0], kf.NonFiniteError, r"NaN or infinite"),
+        ([0.0, 0.0], [np.inf], kf.NonFiniteError, r"NaN or infinite"),
+        ([0.0, 0.0, 0.0], [0.0], kf.ShapeError, r"x must be \(2,\) or \(n, 2\)"),
+        ([0.0, 0.0], [0.0, 0.0], kf.ShapeError, r"u must be \(1,\) or \(n, 1\)"),
+        ([0.0, 0.0], None, kf.ShapeError, r"u must be"),
+        (np.zeros((3, 2)), np.zeros((2, 1)), kf.ShapeError, r"u must be .* matching x"),
+    ],
+)
 def test_predict_inputs(x, u, exc, match, model, sens):
-    for f in (model.predict, model.predict_input, model.transform, sens.prediction_error,
-              sens.prediction_std):
+    for f in (
+        model.predict,
+        model.predict_input,
+        model.transform,
+        sens.prediction_error,
+        sens.prediction_std,
+    ):
         with _raises(exc, match):
             f(x, u)
 
@@ -200,28 +235,44 @@ def test_with_koopman_operator_errors(model):
 
 
 # -- unfitted models -----------------------------------------------------------------------------
-@pytest.mark.parametrize("use", [
-    lambda m, X, U: m.eigenvalues_,
-    lambda m, X, U: m.modes_,
-    lambda m, X, U: m.transform(X[0], U[0]),
-    lambda m, X, U: m.eigenfunctions(X[0], U[0]),
-    lambda m, X, U: m.simulate(X[0], U[:3]),
-    lambda m, X, U: m.with_koopman_operator(np.eye(10)),
-    lambda m, X, U: kf.delta_koopman(m, X),
-    lambda m, X, U: kf.NoiseSensitivity(m, kf.UniformNoise(0, 0.1)),
-], ids=["eigenvalues", "modes", "transform", "eigenfunctions", "simulate", "with_K",
-        "delta_koopman", "sensitivity"])
+@pytest.mark.parametrize(
+    "use",
+    [
+        lambda m, X, U: m.eigenvalues_,
+        lambda m, X, U: m.modes_,
+        lambda m, X, U: m.transform(X[0], U[0]),
+        lambda m, X, U: m.eigenfunctions(X[0], U[0]),
+        lambda m, X, U: m.simulate(X[0], U[:3]),
+        lambda m, X, U: m.with_koopman_operator(np.eye(10)),
+        lambda m, X, U: kf.delta_koopman(m, X),
+        lambda m, X, U: kf.NoiseSensitivity(m, kf.UniformNoise(0, 0.1)),
+    ],
+    ids=[
+        "eigenvalues",
+        "modes",
+        "transform",
+        "eigenfunctions",
+        "simulate",
+        "with_K",
+        "delta_koopman",
+        "sensitivity",
+    ],
+)
 def test_unfitted(use, data):
     with _raises(kf.KoopfastError, r"not fitted yet: call fit"):
         use(kf.EDMDc(), *data)
 
 
-@pytest.mark.parametrize("use", [
-    lambda m, X, U: m.predict(X[0], U[0]),
-    lambda m, X, U: m.predict_input(X[0], U[0]),
-    lambda m, X, U: m.predict_lifted(X[0], U[0]),
-    lambda m, X, U: m.B_,
-], ids=["predict", "predict_input", "predict_lifted", "B_"])
+@pytest.mark.parametrize(
+    "use",
+    [
+        lambda m, X, U: m.predict(X[0], U[0]),
+        lambda m, X, U: m.predict_input(X[0], U[0]),
+        lambda m, X, U: m.predict_lifted(X[0], U[0]),
+        lambda m, X, U: m.B_,
+    ],
+    ids=["predict", "predict_input", "predict_lifted", "B_"],
+)
 def test_unfitted_predict(use, data):
     with pytest.raises(kf.KoopfastError, match="not fitted"):
         use(kf.EDMDc(), *data)
@@ -250,12 +301,15 @@ def test_gram_accumulator_errors(data):
 
 
 # -- sensitivity arguments -----------------------------------------------------------------------
-@pytest.mark.parametrize("make,match", [
-    (lambda X: X[:-1], r"dX\[0\] must have the shape.*\(120, 2\).*\(119, 2\)"),
-    (lambda X: X[:, :1], r"dX\[0\] must have 2 columns"),
-    (lambda X: np.hstack([X, X[:, :1]]), r"dX\[0\] must have 2 columns"),
-    (lambda X: [X, X], r"one array per training trajectory: got 2"),
-])
+@pytest.mark.parametrize(
+    "make,match",
+    [
+        (lambda X: X[:-1], r"dX\[0\] must have the shape.*\(120, 2\).*\(119, 2\)"),
+        (lambda X: X[:, :1], r"dX\[0\] must have 2 columns"),
+        (lambda X: np.hstack([X, X[:, :1]]), r"dX\[0\] must have 2 columns"),
+        (lambda X: [X, X], r"one array per training trajectory: got 2"),
+    ],
+)
 def test_bad_dX(make, match, model, data):
     with _raises(kf.ShapeError, match):
         kf.delta_koopman(model, make(data[0]))
@@ -266,11 +320,15 @@ def test_non_finite_dX(model, data):
         kf.delta_koopman(model, data[0] * np.nan)
 
 
-@pytest.mark.parametrize("noise", [
-    kf.UniformNoise([0, 0, 0], [1, 1, 1]),
-    kf.GaussianNoise([0, 0, 0], [1, 1, 1]),
-    kf.SampledNoise(np.zeros((4, 3))),
-], ids=["uniform", "gaussian", "sampled"])
+@pytest.mark.parametrize(
+    "noise",
+    [
+        kf.UniformNoise([0, 0, 0], [1, 1, 1]),
+        kf.GaussianNoise([0, 0, 0], [1, 1, 1]),
+        kf.SampledNoise(np.zeros((4, 3))),
+    ],
+    ids=["uniform", "gaussian", "sampled"],
+)
 def test_noise_with_wrong_nx_is_a_value_error(noise, model):
     with pytest.raises(ValueError, match=r"3 states"):
         kf.NoiseSensitivity(model, noise)

@@ -17,8 +17,9 @@ def sens(request, vdp_trajs):
     m = kf.EDMDc(CASES[request.param][0]).fit(xs, us)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", kf.RankChangeWarning)
-        return kf.NoiseSensitivity(m, kf.paper_uniform(0.2, np.abs(xs[0][0])), order=2,
-                                   n_samples=24, random_state=3)
+        return kf.NoiseSensitivity(
+            m, kf.paper_uniform(0.2, np.abs(xs[0][0])), order=2, n_samples=24, random_state=3
+        )
 
 
 def _close(a, b):

@@ -40,7 +40,8 @@ def test_delta_koopman_vs_refits(setup):
     dK = kf.delta_koopman(m, dX)
     assert dK.shape == m.koopman_operator_.shape
     fd = ref.central_difference(
-        lambda e: ref.fit(f, [x + e * d for x, d in zip(xs, dX, strict=True)], us), 1e-3)
+        lambda e: ref.fit(f, [x + e * d for x, d in zip(xs, dX, strict=True)], us), 1e-3
+    )
     assert rel(dK, fd) < 1e-5, name
 
 
@@ -63,8 +64,8 @@ def test_delta_koopman_tikhonov(vdp_trajs):
     m = kf.EDMDc(kf.Polynomial(2), alpha=1e-3).fit(xs, us)
     dX = _small_dX(xs, 2)
     fd = ref.central_difference(
-        lambda e: ref.fit(f, [x + e * d for x, d in zip(xs, dX, strict=True)], us,
-                          alpha=1e-3), 1e-3)
+        lambda e: ref.fit(f, [x + e * d for x, d in zip(xs, dX, strict=True)], us, alpha=1e-3), 1e-3
+    )
     assert rel(kf.delta_koopman(m, dX), fd) < 1e-5
 
 
@@ -72,8 +73,11 @@ def test_delta_koopman_tikhonov(vdp_trajs):
 def test_order1_equals_delta_koopman_of_the_mean(noise_kind, vdp_trajs):
     xs, us = vdp_trajs
     m = kf.EDMDc(kf.Polynomial(3)).fit(xs, us)
-    noise = {"paper": _noise(xs), "gaussian": kf.GaussianNoise([0.02, -0.01], [0.05, 0.03]),
-             "scalar": kf.UniformNoise(0.0, 0.04)}[noise_kind]
+    noise = {
+        "paper": _noise(xs),
+        "gaussian": kf.GaussianNoise([0.02, -0.01], [0.05, 0.03]),
+        "scalar": kf.UniformNoise(0.0, 0.04),
+    }[noise_kind]
     mu = noise.expand(2).mean
     s = kf.NoiseSensitivity(m, noise, order=1, n_samples=0)
     dK = kf.delta_koopman(m, [np.broadcast_to(mu, x.shape) for x in xs])
@@ -96,13 +100,21 @@ def test_noise_mean_matches_method_md_formula(order, noise_kind, vdp_trajs):
         "paper": _noise(xs),
         "gaussian": kf.GaussianNoise([0.02, -0.01], [0.05, 0.03]),
         # correlated between the two states
-        "sampled": kf.SampledNoise(rng.normal(size=(50, 2)) @ np.array([[0.03, 0.01], [0.0, 0.02]])
-                                   + [0.01, 0.0]),
+        "sampled": kf.SampledNoise(
+            rng.normal(size=(50, 2)) @ np.array([[0.03, 0.01], [0.0, 0.02]]) + [0.01, 0.0]
+        ),
     }[noise_kind]
     s = kf.NoiseSensitivity(m, noise, order=order, n_samples=0)
     expected = ref.noise_mean_delta_koopman(
-        lambda Z: ref.polynomial(Z, 3), lambda Z: ref.polynomial_jacobian(Z, 3),
-        lambda Z: ref.polynomial_hessian(Z, 3), xs, us, noise.mean, noise.covariance, order)
+        lambda Z: ref.polynomial(Z, 3),
+        lambda Z: ref.polynomial_jacobian(Z, 3),
+        lambda Z: ref.polynomial_hessian(Z, 3),
+        xs,
+        us,
+        noise.mean,
+        noise.covariance,
+        order,
+    )
     # the pinv derivative carries cond(G)^2 ~ 2e8 times the rounding of G
     assert rel(s.delta_koopman_, expected) < 1e-6
 
@@ -120,8 +132,9 @@ def test_corrected_model(setup):
     c = s.corrected_model()
     np.testing.assert_array_equal(c.koopman_operator_, m.koopman_operator_ - s.delta_koopman_)
     x, u = np.array([[0.2, -0.1]]), np.array([[0.3]])
-    np.testing.assert_allclose(c.predict(x, u), m.predict(x, u) - s.prediction_error(x, u),
-                               rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(
+        c.predict(x, u), m.predict(x, u) - s.prediction_error(x, u), rtol=1e-12, atol=1e-14
+    )
 
 
 # -- spectrum ------------------------------------------------------------------------------------
@@ -151,8 +164,9 @@ def test_spectral_margin(setup):
     lam, d = m.eigenvalues_, s.delta_eigenvalues_
     np.testing.assert_allclose(sm["fitted"], np.abs(lam))
     np.testing.assert_allclose(sm["clean_estimate"], np.abs(lam - d))
-    np.testing.assert_array_equal(sm["crosses_unit_circle"],
-                                  (np.abs(lam) > 1) != (np.abs(lam - d) > 1))
+    np.testing.assert_array_equal(
+        sm["crosses_unit_circle"], (np.abs(lam) > 1) != (np.abs(lam - d) > 1)
+    )
 
 
 # -- prediction errors ---------------------------------------------------------------------------
@@ -166,8 +180,12 @@ def test_modal_all_modes_equals_direct(setup, test_points):
     np.testing.assert_allclose(s.error_matrix(), s.delta_koopman_[:, m.selection_], rtol=0, atol=0)
     assert direct.shape == (len(x), 2)
     assert s.prediction_error(x[0], u[0]).shape == (2,)
-    np.testing.assert_allclose(direct, m.transform(x, u) @ s.delta_koopman_[:, [1, 2]],
-                               rtol=1e-12, atol=1e-12 * np.abs(direct).max())
+    np.testing.assert_allclose(
+        direct,
+        m.transform(x, u) @ s.delta_koopman_[:, [1, 2]],
+        rtol=1e-12,
+        atol=1e-12 * np.abs(direct).max(),
+    )
 
 
 @pytest.mark.parametrize("n_modes", [1, 2, 3, 4, 6])
@@ -182,14 +200,25 @@ def test_truncated_modal_is_the_derivative_of_the_truncated_prediction(n_modes, 
     assert D.shape == B.shape
     assert rel(D, fd.real) < 1e-5, (name, n_modes, kept)
     x, u = test_points
-    np.testing.assert_allclose(s.prediction_error(x, u, method="modal", n_modes=n_modes),
-                               m.transform(x, u) @ D[:, :2], rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(
+        s.prediction_error(x, u, method="modal", n_modes=n_modes),
+        m.transform(x, u) @ D[:, :2],
+        rtol=1e-13,
+        atol=1e-15,
+    )
 
 
-@pytest.mark.parametrize("method,horizon", [
-    ("modal", 1), ("modal", 3), ("modal", 10), ("direct", 1),
-    ("direct", 3), ("direct", 10),
-])
+@pytest.mark.parametrize(
+    "method,horizon",
+    [
+        ("modal", 1),
+        ("modal", 3),
+        ("modal", 10),
+        ("direct", 1),
+        ("direct", 3),
+        ("direct", 10),
+    ],
+)
 def test_horizon_error_vs_fd_of_powers(method, horizon, setup, test_points):
     name, m, _, _, _, s = setup
     K, dK, B = m.koopman_operator_, s.delta_koopman_, m.B_
@@ -197,9 +226,12 @@ def test_horizon_error_vs_fd_of_powers(method, horizon, setup, test_points):
     D = s.error_matrix(method, horizon=horizon)
     assert rel(D, fd) < 1e-6, (name, method, horizon)
     x, u = test_points
-    np.testing.assert_allclose(s.prediction_error(x, u, method=method, horizon=horizon),
-                               m.transform(x, u) @ fd[:, :2], rtol=1e-5,
-                               atol=1e-8 * np.abs(fd).max())
+    np.testing.assert_allclose(
+        s.prediction_error(x, u, method=method, horizon=horizon),
+        m.transform(x, u) @ fd[:, :2],
+        rtol=1e-5,
+        atol=1e-8 * np.abs(fd).max(),
+    )
 
 
 # -- second order vs Monte Carlo -----------------------------------------------------------------
@@ -214,8 +246,14 @@ def _mc_mean(model, X, U, mu, draws):
     returns the mean and its standard error (Q, Q)."""
     fit = kf.EDMDc(model.dictionary)
     K0 = model.koopman_operator_
-    d = np.array([0.5 * (fit.fit(X + mu + e, U).koopman_operator_
-                         + fit.fit(X + mu - e, U).koopman_operator_) - K0 for e in draws])
+    d = np.array(
+        [
+            0.5
+            * (fit.fit(X + mu + e, U).koopman_operator_ + fit.fit(X + mu - e, U).koopman_operator_)
+            - K0
+            for e in draws
+        ]
+    )
     return d.mean(0), d.std(0) / np.sqrt(len(d))
 
 
@@ -233,8 +271,10 @@ def test_second_order_mean_vs_monte_carlo_zero_mean(mc_problem):
         assert np.abs(s1).max() == 0.0
         assert np.linalg.norm(se) < 0.02 * np.linalg.norm(mc)  # the MC mean is well resolved
         gaps[sd] = rel(s2, mc)
-        print(f"sd={sd}: |MC mean|={np.linalg.norm(mc):.4g} |MC se|={np.linalg.norm(se):.3g} "
-              f"rel gap order2={gaps[sd]:.4f}")
+        print(
+            f"sd={sd}: |MC mean|={np.linalg.norm(mc):.4g} |MC se|={np.linalg.norm(se):.3g} "
+            f"rel gap order2={gaps[sd]:.4f}"
+        )
     assert gaps[0.01] < 0.06
     assert gaps[0.02] > 2.0 * gaps[0.01]
 
@@ -250,8 +290,10 @@ def test_second_order_mean_vs_monte_carlo_paper_noise(mc_problem):
     s1 = kf.NoiseSensitivity(m, noise, order=1, n_samples=0).delta_koopman_
     s2 = kf.NoiseSensitivity(m, noise, order=2, n_samples=0).delta_koopman_
     g1, g2 = rel(s1, mc), rel(s2, mc)
-    print(f"|MC mean|={np.linalg.norm(mc):.4g} |MC se|={np.linalg.norm(se):.3g} "
-          f"rel gap order1={g1:.4f} order2={g2:.4f}")
+    print(
+        f"|MC mean|={np.linalg.norm(mc):.4g} |MC se|={np.linalg.norm(se):.3g} "
+        f"rel gap order1={g1:.4f} order2={g2:.4f}"
+    )
     assert np.linalg.norm(se) < 0.05 * np.linalg.norm(mc)
     assert g2 < 0.25 * g1
 
@@ -342,7 +384,8 @@ def test_vanderpol_reduced_grid():
             rows.append((c, M, r1, r2, float(np.median([x[2] for x in r]))))
             if r2 > 1.25 * TABLE_ORDER2[(c, M)] + 0.02:
                 failures.append(
-                    f"order 2, c={c}, M={M}: {r2:.3f} > 1.25 x {TABLE_ORDER2[(c, M)]} + 0.02")
+                    f"order 2, c={c}, M={M}: {r2:.3f} > 1.25 x {TABLE_ORDER2[(c, M)]} + 0.02"
+                )
             if not 0.4 <= r1 <= 1.6:
                 failures.append(f"order 1, c={c}, M={M}: {r1:.3f} not in [0.4, 1.6]")
             if not r2 < r1:

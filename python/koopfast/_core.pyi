@@ -119,7 +119,8 @@ def horizon_error_matrix(
 def paper_tensors(k: F64, max_q: int = 24) -> tuple[C128, C128, C128]: ...
 
 class KoopmanRefiner:
-    """Per-step input refinement: argmin_u sum w_i (pred_i(x, u) - target_i)^2 + sum rho_j (u_j - u_o_j)^2."""
+    """Per-step input refinement:
+    argmin_u sum w_i (pred_i(x, u) - target_i)^2 + sum rho_j (u_j - u_o_j)^2."""
 
     def __init__(
         self,

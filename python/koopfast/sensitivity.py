@@ -32,7 +32,9 @@ def _noise_args(noise, nx: int) -> tuple[str, np.ndarray, np.ndarray | None]:
         try:
             noise = noise.expand(nx)
         except ValueError as e:
-            raise _core.ShapeError(f"the noise model does not fit {nx} noisy coordinates: {e}") from e
+            raise _core.ShapeError(
+                f"the noise model does not fit {nx} noisy coordinates: {e}"
+            ) from e
     if isinstance(noise, UniformNoise):
         return (
             "uniform",
