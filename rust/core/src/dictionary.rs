@@ -23,17 +23,17 @@ pub trait Dictionary: Send + Sync {
     /// Buffers are overwritten, never accumulated into. `z` is assumed finite (checked upstream).
     fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>);
 
-    /// Values only at `rows` points: `z` is rows x nz and `psi` rows x Q, row-major. The fit's hot
-    /// loop; dictionaries may override it with a tighter loop than per-point `eval`.
-    fn eval_values(&self, z: &[f64], rows: usize, psi: &mut [f64]) {
+    /// Values only at `rows` points, feature by feature: `z` is rows x nz (row-major) and feature
+    /// `f` of row `r` goes to `psi[f * ld + r]` (column-major, leading dimension `ld >= rows`).
+    /// The fit's hot loop; dictionaries may override it with a loop that runs down the rows.
+    fn eval_columns(&self, z: &[f64], rows: usize, psi: &mut [f64], ld: usize) {
         let (q, nz) = (self.n_features(), self.dim_z());
+        let mut row = vec![0.0; q];
         for r in 0..rows {
-            self.eval(
-                &z[r * nz..(r + 1) * nz],
-                &mut psi[r * q..(r + 1) * q],
-                None,
-                None,
-            );
+            self.eval(&z[r * nz..(r + 1) * nz], &mut row, None, None);
+            for (f, v) in row.iter().enumerate() {
+                psi[f * ld + r] = *v;
+            }
         }
     }
 }
@@ -358,21 +358,51 @@ impl Extras for Polynomial {
     }
 }
 
+#[inline(always)]
+fn polynomial_columns(d: &Polynomial, z: &[f64], rows: usize, psi: &mut [f64], ld: usize) {
+    let nz = d.nz;
+    psi[..rows].fill(1.0);
+    for i in 0..nz {
+        let col = &mut psi[(1 + i) * ld..(1 + i) * ld + rows];
+        for (r, v) in col.iter_mut().enumerate() {
+            *v = z[r * nz + i];
+        }
+    }
+    for &(k, p, v) in &d.full_recipe {
+        let (k, p, v) = (k as usize, p as usize, 1 + v as usize);
+        // Parents and coordinates come before the feature itself in the order.
+        let (done, rest) = psi.split_at_mut(k * ld);
+        let (pc, vc) = (&done[p * ld..p * ld + rows], &done[v * ld..v * ld + rows]);
+        for ((o, a), b) in rest[..rows].iter_mut().zip(pc).zip(vc) {
+            *o = a * b;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn polynomial_columns_avx2(
+    d: &Polynomial,
+    z: &[f64],
+    rows: usize,
+    psi: &mut [f64],
+    ld: usize,
+) {
+    polynomial_columns(d, z, rows, psi, ld)
+}
+
 impl Dictionary for Polynomial {
-    /// One multiply per monomial, each from its parent, over all rows.
-    fn eval_values(&self, z: &[f64], rows: usize, psi: &mut [f64]) {
-        let (nz, q) = (self.nz, self.n_features());
-        for (zr, pr) in z.chunks_exact(nz).zip(psi.chunks_exact_mut(q)).take(rows) {
-            pr[0] = 1.0;
-            // Element copy, not memmove (store forwarding, see `eval_full`).
-            #[allow(clippy::manual_memcpy)]
-            for i in 0..nz {
-                pr[1 + i] = zr[i];
-            }
-            for &(k, p, v) in &self.full_recipe {
-                pr[k as usize] = pr[p as usize] * zr[v as usize];
+    /// Each monomial column is its parent column times a coordinate column: one vector multiply
+    /// per feature, running down the rows (on AVX2 lanes where the CPU has them).
+    fn eval_columns(&self, z: &[f64], rows: usize, psi: &mut [f64], ld: usize) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above; std caches the check).
+                return unsafe { polynomial_columns_avx2(self, z, rows, psi, ld) };
             }
         }
+        polynomial_columns(self, z, rows, psi, ld)
     }
 
     fn n_features(&self) -> usize {
@@ -863,8 +893,8 @@ impl Dictionary for AnyDictionary {
     fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>) {
         delegate!(self, d => d.eval(z, psi, jac, hess))
     }
-    fn eval_values(&self, z: &[f64], rows: usize, psi: &mut [f64]) {
-        delegate!(self, d => d.eval_values(z, rows, psi))
+    fn eval_columns(&self, z: &[f64], rows: usize, psi: &mut [f64], ld: usize) {
+        delegate!(self, d => d.eval_columns(z, rows, psi, ld))
     }
 }
 

@@ -2,6 +2,7 @@
 //! mergeable partial sums, then `K = pinv(G) A`.
 
 use faer::linalg::matmul::matmul;
+use faer::reborrow::ReborrowMut;
 use faer::{Accum, Mat, MatRef, Par};
 use rayon::prelude::*;
 
@@ -53,18 +54,6 @@ impl Scratch {
         let h = if hess { Some(&mut self.hess[..]) } else { None };
         fm.eval_block(b, &self.z, &mut self.psi, j, h);
     }
-}
-
-/// `[PsiX | PsiY]` (p x 2Q) of a block whose `p + 1` feature rows are `psi` (row-major), without a
-/// copy: row r is `[psi_r, psi_r+1]`, which are 2Q consecutive values, so the view's rows overlap.
-pub(crate) fn pair_rows(psi: &[f64], p: usize, q: usize) -> MatRef<'_, f64> {
-    assert!(
-        psi.len() >= (p + 1) * q,
-        "pair_rows: psi holds fewer than p + 1 rows"
-    );
-    // SAFETY: every element (r, c), r < p, c < 2Q, sits at offset r Q + c < (p + 1) Q <= len,
-    // inside the borrowed slice; the view is read-only, so overlapping rows alias only reads.
-    unsafe { MatRef::from_raw_parts(psi.as_ptr(), p, 2 * q, q as isize, 1) }
 }
 
 /// Checks that the feature map fits the data.
@@ -161,31 +150,32 @@ impl GramAccumulator {
             )));
         }
         let nz = data.nz();
-        // Per task: [G | A] sums (Q x 2Q) from one product PsiX^T [PsiX | PsiY] per block.
+        // Per task: [G | A] sums (Q x 2Q). Features are evaluated column-major, feature by
+        // feature down the rows of a block, and PsiY is PsiX shifted by one row.
+        let ld = BLOCK_PAIRS + 1;
         struct Acc {
             ga: Mat<f64>,
             n: usize,
-            s: Scratch,
+            z: Vec<f64>,
+            psi: Vec<f64>,
         }
         let part = map_tasks(
             data,
             || Acc {
                 ga: Mat::zeros(q, 2 * q),
                 n: 0,
-                s: Scratch::new(nz, q, false, false),
+                z: vec![0.0; ld * nz],
+                psi: vec![0.0; ld * q],
             },
             |acc, b| {
-                acc.s.eval(fm, data, b, false, false);
+                data.gather_z(b, &mut acc.z);
+                fm.eval_block_columns(b, &acc.z, &mut acc.psi, ld);
                 let p = b.pairs;
-                let w = pair_rows(&acc.s.psi, p, q);
-                matmul(
-                    acc.ga.as_mut(),
-                    Accum::Add,
-                    w.subcols(0, q).transpose(),
-                    w,
-                    1.0,
-                    Par::Seq,
-                );
+                let psi = MatRef::from_column_major_slice_with_stride(&acc.psi, p + 1, q, ld);
+                let (x, y) = (psi.subrows(0, p), psi.subrows(1, p));
+                let (mut g, mut a) = acc.ga.as_mut().split_at_col_mut(q);
+                matmul(g.rb_mut(), Accum::Add, x.transpose(), x, 1.0, Par::Seq);
+                matmul(a.rb_mut(), Accum::Add, x.transpose(), y, 1.0, Par::Seq);
                 acc.n += p;
             },
             |a, b| {

@@ -14,6 +14,9 @@ pub trait FeatureMap: Sync {
     fn has_hessian(&self) -> bool {
         true
     }
+    /// Feature values only, column-major (feature `f` of row `r` at `psi[f * ld + r]`), of the
+    /// `b.pairs + 1` rows of block `b`: the fit's layout.
+    fn eval_block_columns(&self, b: &Block, z: &[f64], psi: &mut [f64], ld: usize);
     /// Features of the `b.pairs + 1` rows of block `b`, whose `z` values are in `z` (row-major).
     /// `psi` is rows x Q, `jac` rows x Q x nz, `hess` rows x Q x nz x nz, all row-major.
     fn eval_block(
@@ -27,6 +30,9 @@ pub trait FeatureMap: Sync {
 }
 
 impl FeatureMap for AnyDictionary {
+    fn eval_block_columns(&self, b: &Block, z: &[f64], psi: &mut [f64], ld: usize) {
+        self.eval_columns(z, b.pairs + 1, psi, ld)
+    }
     fn n_features(&self) -> usize {
         Dictionary::n_features(self)
     }
@@ -46,9 +52,6 @@ impl FeatureMap for AnyDictionary {
     ) {
         let q = Dictionary::n_features(self);
         let nz = Dictionary::dim_z(self);
-        if jac.is_none() && hess.is_none() {
-            return self.eval_values(z, b.pairs + 1, psi);
-        }
         for r in 0..=b.pairs {
             let j = jac
                 .as_deref_mut()
@@ -131,6 +134,14 @@ impl Precomputed {
 }
 
 impl FeatureMap for Precomputed {
+    fn eval_block_columns(&self, b: &Block, _z: &[f64], psi: &mut [f64], ld: usize) {
+        let (q, k) = (self.q, b.trajectory);
+        for r in 0..=b.pairs {
+            for f in 0..q {
+                psi[f * ld + r] = self.psi[k][(b.start + r) * q + f];
+            }
+        }
+    }
     fn n_features(&self) -> usize {
         self.q
     }

@@ -19,6 +19,9 @@ use crate::noise::{psd_sqrt, row_block_stream, NoiseModel};
 pub struct DeltaGram {
     pub dg: Mat<f64>,
     pub da: Mat<f64>,
+    /// `dPsiX^T dPsiX / M`: with it `G + dG + dPP` is the (PSD) Gram matrix of the perturbed
+    /// features to first order in `dPsi`, whose rank is the one to compare with `G`'s.
+    pub dpp: Mat<f64>,
 }
 
 /// `dK` with what a user needs to trust it.
@@ -27,8 +30,9 @@ pub struct DeltaKoopman {
     pub dk: Mat<f64>,
     pub dg: Mat<f64>,
     pub da: Mat<f64>,
-    /// Rank of `G + dG` under the fit's truncation rule; differs from the fit's rank when the
-    /// perturbation changes the numerical rank (the first-order formula then does not hold).
+    /// Rank of the perturbed features' Gram matrix `G + dG + dPsiX^T dPsiX / M` under the fit's
+    /// truncation rule; differs from the fit's rank when the perturbation changes the numerical
+    /// rank (the first-order formula then does not hold).
     pub perturbed_rank: usize,
 }
 
@@ -63,6 +67,7 @@ where
     struct Acc {
         dg: Mat<f64>,
         da: Mat<f64>,
+        dpp: Mat<f64>,
         s: Scratch,
         dp: Vec<f64>,
         l: Vec<f64>,
@@ -72,6 +77,7 @@ where
     let init = || Acc {
         dg: Mat::zeros(q, q),
         da: Mat::zeros(q, q),
+        dpp: Mat::zeros(q, q),
         s: Scratch::new(nz, q, true, need_hess),
         dp: vec![0.0; (crate::data::BLOCK_PAIRS + 1) * q],
         l: vec![0.0; crate::data::BLOCK_PAIRS * nx * q],
@@ -141,17 +147,20 @@ where
             } else {
                 add_stacked_at_b(&mut acc.dg, &[(dp, psi, p)], q, q, &mut acc.bl, &mut acc.br);
             }
+            add_stacked_at_b(&mut acc.dpp, &[(dp, dp, p)], q, q, &mut acc.bl, &mut acc.br);
         },
         |a, b| {
             a.dg += &b.dg;
             a.da += &b.da;
+            a.dpp += &b.dpp;
         },
     )
     .ok_or_else(|| KoopError::NotEnoughData("no snapshot pair".into()))?;
     let inv = 1.0 / data.n_pairs() as f64;
     let dg = (&total.dg + total.dg.transpose()) * faer::Scale(inv);
     let da = &total.da * faer::Scale(inv);
-    Ok(DeltaGram { dg, da })
+    let dpp = &total.dpp * faer::Scale(inv);
+    Ok(DeltaGram { dg, da, dpp })
 }
 
 /// How many leading coordinates of `z` the noise perturbs: the states (`nx`), or all of `z` when
@@ -172,7 +181,7 @@ fn noisy_coordinates(noise: &NoiseModel, data: &Data) -> Result<usize> {
 /// `dK = d(pinv G)[dG] A + pinv(G) dA`.
 pub fn delta_koopman_from_gram(fit: &EdmdFit, d: DeltaGram) -> Result<DeltaKoopman> {
     let dk = fit.inverse.derivative(d.dg.as_ref()) * &fit.a + &fit.inverse.h * &d.da;
-    let perturbed = &fit.g + &d.dg;
+    let perturbed = &fit.g + &d.dg + &d.dpp;
     let perturbed_rank = GramInverse::rank_of(perturbed.as_ref(), fit.inverse.regularization)?;
     Ok(DeltaKoopman {
         dk,
