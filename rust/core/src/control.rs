@@ -11,9 +11,11 @@
 //!
 //! Solved by projected Gauss-Newton: the Jacobian `d pred / du = J_Psi[:, nx..]^T F` comes from the
 //! dictionary's analytic Jacobian; each iteration solves the `nu x nu` normal equations on the
-//! variables not held at a bound (Cholesky, with Levenberg damping if they are singular), projects
+//! variables not held at a bound (nalgebra's Cholesky, a singular pivot substituted), projects
 //! the step onto the box and backtracks (Armijo) until the cost decreases. Every buffer lives in
 //! the struct: a call allocates nothing.
+
+use nalgebra::{Cholesky, DMatrix, DVector};
 
 use crate::dictionary::{AnyDictionary, Dictionary};
 use crate::error::{check_finite, KoopError, Result};
@@ -51,7 +53,9 @@ pub struct KoopmanRefiner {
     dp: Vec<f64>,
     grad: Vec<f64>,
     hess: Vec<f64>,
-    chol: Vec<f64>,
+    /// The `nu x nu` normal-equation matrix, factorized in place.
+    normal: DMatrix<f64>,
+    rhs: DVector<f64>,
     step: Vec<f64>,
     trial: Vec<f64>,
     free: Vec<usize>,
@@ -147,7 +151,8 @@ impl KoopmanRefiner {
             dp: vec![0.0; n_out * nu],
             grad: vec![0.0; nu],
             hess: vec![0.0; nu * nu],
-            chol: vec![0.0; nu * nu],
+            normal: DMatrix::zeros(nu, nu),
+            rhs: DVector::zeros(nu),
             step: vec![0.0; nu],
             trial: vec![0.0; nu],
             free: Vec::with_capacity(nu),
@@ -351,71 +356,43 @@ impl KoopmanRefiner {
         Ok(RefineInfo { iterations, cost })
     }
 
-    /// Solves `H_ff step_f = -grad_f` on the free variables (step = 0 elsewhere), Cholesky with
-    /// Levenberg damping added until the factorization succeeds.
+    /// Solves `H_ff step_f = -grad_f` on the free variables, step 0 on the others: the fixed
+    /// variables' rows and columns are replaced by the identity (and their gradient by 0), so the
+    /// system keeps its `nu x nu` size and nalgebra's Cholesky runs on the struct's own buffer.
+    /// A zero or negative pivot (a singular Gauss-Newton matrix with `rho = 0`) is replaced by a
+    /// tiny positive one; the projected line search then guards the step.
     fn solve_free(&mut self) {
         let nu = self.nu;
-        let n = self.free.len();
-        self.step.fill(0.0);
-        let scale = self
-            .free
-            .iter()
-            .map(|&j| self.hess[j * nu + j])
-            .fold(0.0f64, f64::max);
-        let mut damp = 0.0;
-        for _ in 0..60 {
-            if self.cholesky(damp) {
-                break;
+        let mut h = std::mem::replace(&mut self.normal, DMatrix::zeros(0, 0));
+        let mut scale = 0.0f64;
+        for j in 0..nu {
+            let fj = self.free.contains(&j);
+            self.rhs[j] = if fj { -self.grad[j] } else { 0.0 };
+            for k in 0..nu {
+                let fk = self.free.contains(&k);
+                h[(j, k)] = match (fj && fk, j == k) {
+                    (true, _) => self.hess[j * nu + k],
+                    (false, true) => 1.0,
+                    (false, false) => 0.0,
+                };
             }
-            damp = if damp == 0.0 {
-                1e-14 * scale.max(1e-300)
-            } else {
-                damp * 10.0
-            };
+            scale = scale.max(h[(j, j)].abs());
         }
-        // Forward / back substitution with L (n x n, row-major in chol[..n*n]).
-        // `trial` is the work vector here (it is overwritten by the line search afterwards).
-        let l = &self.chol;
-        for a in 0..n {
-            let mut s = -self.grad[self.free[a]];
-            for b in 0..a {
-                s -= l[a * n + b] * self.trial[b];
-            }
-            self.trial[a] = s / l[a * n + a];
-        }
-        for a in (0..n).rev() {
-            let mut s = self.trial[a];
-            for b in a + 1..n {
-                s -= l[b * n + a] * self.step[self.free[b]];
-            }
-            self.step[self.free[a]] = s / l[a * n + a];
-        }
-    }
-
-    /// Cholesky of `H_ff + damp I` into `chol`; false if not positive definite.
-    fn cholesky(&mut self, damp: f64) -> bool {
-        let nu = self.nu;
-        let n = self.free.len();
-        for a in 0..n {
-            for b in 0..=a {
-                let mut s = self.hess[self.free[a] * nu + self.free[b]];
-                if a == b {
-                    s += damp;
-                }
-                for k in 0..b {
-                    s -= self.chol[a * n + k] * self.chol[b * n + k];
-                }
-                if a == b {
-                    if s.is_nan() || s <= 0.0 || !s.is_finite() {
-                        return false;
-                    }
-                    self.chol[a * n + a] = s.sqrt();
-                } else {
-                    self.chol[a * n + b] = s / self.chol[b * n + b];
+        let tiny = 1e-14 * scale.max(f64::MIN_POSITIVE);
+        match Cholesky::new_with_substitute(h, tiny) {
+            Some(chol) => {
+                chol.solve_mut(&mut self.rhs);
+                self.normal = chol.unpack_dirty();
+                for j in 0..nu {
+                    self.step[j] = self.rhs[j];
                 }
             }
+            None => {
+                // Only NaN gets here (checked inputs make it unreachable); take no step.
+                self.normal = DMatrix::zeros(nu, nu);
+                self.step.fill(0.0);
+            }
         }
-        true
     }
 }
 
