@@ -89,9 +89,9 @@ fn bench_fit(c: &mut Criterion) {
     });
     group.finish();
 
-    // Where the fit's time goes, single-threaded, over the same blocks the fit visits:
-    // (a) gathering z and evaluating the dictionary block by block, (b) the two `Psi^T Psi`
-    // GEMMs per block on a prepared feature block.
+    // Where the fit's time goes, single-threaded, over the same blocks the fit visits, in the
+    // fit's own layout (features column-major per block): (a) gathering z and evaluating the
+    // dictionary block by block, (b) the two `Psi^T Psi` GEMMs per block on a prepared block.
     let mut group = c.benchmark_group("fit_parts_single_thread");
     group
         .sample_size(10)
@@ -103,7 +103,7 @@ fn bench_fit(c: &mut Criterion) {
         b.iter(|| {
             for blk in &blocks {
                 data.gather_z(blk, &mut z);
-                d.eval_block(blk, &z, &mut psi, None, None);
+                d.eval_block_columns(blk, &z, &mut psi, rows);
             }
             black_box(&psi);
         })
@@ -113,7 +113,7 @@ fn bench_fit(c: &mut Criterion) {
     group.bench_function(format!("eval_blocks_prepared_z/M{m}_Q{q}"), |b| {
         b.iter(|| {
             for _ in &blocks {
-                d.eval_block(&first, black_box(&z), &mut psi, None, None);
+                d.eval_block_columns(&first, black_box(&z), &mut psi, rows);
             }
             black_box(&psi);
         })
@@ -131,8 +131,8 @@ fn bench_fit(c: &mut Criterion) {
         b.iter(|| {
             for blk in &blocks {
                 let p = blk.pairs;
-                let x = MatRef::from_row_major_slice(&psi[..p * q], p, q);
-                let y = MatRef::from_row_major_slice(&psi[q..(p + 1) * q], p, q);
+                let all = MatRef::from_column_major_slice_with_stride(&psi, p + 1, q, rows);
+                let (x, y) = (all.subrows(0, p), all.subrows(1, p));
                 matmul(g.as_mut(), Accum::Add, x.transpose(), x, 1.0, Par::Seq);
                 matmul(a.as_mut(), Accum::Add, x.transpose(), y, 1.0, Par::Seq);
             }
