@@ -73,3 +73,6 @@ def test_bad_arguments_are_usage_errors(tmp_path):
         robot.config_from_args(_args(tmp_path, "--trials", "0"))
     cfg = robot.config_from_args(_args(tmp_path, "--noise", "0.25, 1", "--seed", "7"))
     assert cfg.noise_levels == (0.25, 1.0) and cfg.seed == 7
+    with pytest.raises(StudyUsageError):
+        robot.config_from_args(_args(tmp_path, "--train-steps", "1"))
+    assert robot.config_from_args(_args(tmp_path, "--train-steps", "500")).n_train_steps == 500

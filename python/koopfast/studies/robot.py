@@ -601,6 +601,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--trials", type=int, help="test trials per controller and level (default 10)"
     )
+    parser.add_argument(
+        "--train-steps",
+        type=int,
+        help="holds per open-loop training trial (default 10000; 10 trials). More data shrinks "
+        "the random part of the model error, which noise statistics cannot predict",
+    )
     parser.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     parser.add_argument("--quick", action="store_true", help="small grid (smoke run)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -634,6 +640,10 @@ def config_from_args(args: argparse.Namespace) -> RobotStudyConfig:
         if args.trials < 1:
             raise _usage_error(f"--trials must be >= 1, got {args.trials}")
         changes["n_test_trials"] = int(args.trials)
+    if getattr(args, "train_steps", None) is not None:
+        if args.train_steps < 2:
+            raise _usage_error(f"--train-steps must be >= 2, got {args.train_steps}")
+        changes["n_train_steps"] = int(args.train_steps)
     if not getattr(args, "no_figures", False):
         try:
             import matplotlib  # noqa: F401
