@@ -13,14 +13,13 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
 use koopfast::data::BLOCK_PAIRS;
-use koopfast::data::{Data, Trajectory};
 use koopfast::dictionary::{AnyDictionary, Dictionary, Polynomial};
 use koopfast::edmd;
 use koopfast::features::FeatureMap;
 use koopfast::linalg::Regularization;
 
 mod common;
-use common::{vanderpol, Lcg};
+use common::{one_trajectory, vanderpol, Lcg};
 
 fn bench_dictionary(c: &mut Criterion) {
     let mut group = c.benchmark_group("dictionary_eval_per_snapshot");
@@ -63,16 +62,7 @@ fn bench_fit(c: &mut Criterion) {
     let (xs, us) = vanderpol(m, 0.2, 42);
     let d: AnyDictionary = Polynomial::new(3, 3).unwrap().into();
     let q = Dictionary::n_features(&d);
-    let data = Data::new(
-        2,
-        1,
-        vec![Trajectory {
-            x: &xs,
-            u: &us,
-            len: m + 1,
-        }],
-    )
-    .unwrap();
+    let data = one_trajectory(&xs, &us);
     let reg = Regularization::Pinv { rcond: 1e-12 };
     let fit = edmd::fit(&d, &data, reg).unwrap();
     assert_eq!(

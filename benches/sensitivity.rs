@@ -11,7 +11,6 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use koopfast::data::{Data, Trajectory};
 use koopfast::dictionary::{AnyDictionary, Polynomial};
 use koopfast::edmd;
 use koopfast::linalg::Regularization;
@@ -19,7 +18,7 @@ use koopfast::noise::NoiseModel;
 use koopfast::sensitivity::{noise_ensemble, noise_mean_delta_koopman, Order};
 
 mod common;
-use common::{vanderpol, Lcg};
+use common::{one_trajectory, vanderpol, Lcg};
 
 /// The paper's noise model U[0, c |x(0)|] per state, with the `|x(0)|` of the LCG trajectory.
 fn paper_noise(seed: u64, c: f64) -> NoiseModel {
@@ -36,16 +35,7 @@ fn bench_sensitivity(c: &mut Criterion) {
     let (xs, us) = vanderpol(m, level, seed);
     let noise = paper_noise(seed, level);
     let d: AnyDictionary = Polynomial::new(3, 3).unwrap().into();
-    let data = Data::new(
-        2,
-        1,
-        vec![Trajectory {
-            x: &xs,
-            u: &us,
-            len: m + 1,
-        }],
-    )
-    .unwrap();
+    let data = one_trajectory(&xs, &us);
     let fit = edmd::fit(&d, &data, Regularization::Pinv { rcond: 1e-12 }).unwrap();
     let q = fit.k.nrows();
 

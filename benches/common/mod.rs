@@ -58,3 +58,9 @@ pub fn vanderpol(n_pairs: usize, c: f64, seed: u64) -> (Vec<f64>, Vec<f64>) {
     }
     (xs, us)
 }
+
+/// The data set of one trajectory (states with nx = 2, inputs with nu = 1, row-major).
+pub fn one_trajectory<'a>(xs: &'a [f64], us: &'a [f64]) -> koopfast::data::Data<'a> {
+    let len = us.len();
+    koopfast::data::Data::new(2, 1, vec![koopfast::data::Trajectory { x: xs, u: us, len }]).unwrap()
+}
