@@ -1224,33 +1224,37 @@ mod tests {
         assert!(msg(Concat::new(mixed).map(|_| ())).contains("parts[1]"));
     }
 
-    /// `cargo test --release --lib dictionary -- --ignored --nocapture`
+    /// The fit's column-major block evaluation equals per-point `eval`, bit for bit, for every
+    /// dictionary (the polynomial fast path and the default).
     #[test]
-    #[ignore]
-    fn timing_polynomial_values() {
-        let p = Polynomial::new(3, 3).unwrap();
-        let mut rng = Lcg(1);
-        let n = 200_000;
-        let zs = rng.vec(3 * n, -1.0, 1.0);
-        let mut psi = vec![0.0; p.n_features()];
-        let mut acc = 0.0;
-        let t0 = std::time::Instant::now();
-        for z in zs.chunks_exact(3) {
-            p.eval(z, &mut psi, None, None);
-            acc += psi[19];
+    fn eval_columns_matches_eval() {
+        let mut rng = Lcg(11);
+        let rows = 37;
+        let ld = rows + 3;
+        let dicts: Vec<AnyDictionary> = vec![
+            Polynomial::new(3, 3).unwrap().into(),
+            Polynomial::new(5, 2).unwrap().into(),
+            Trigonometric::new(3, vec![2], vec![0, 1]).unwrap().into(),
+            RadialBasis::new(3, rng.vec(6, -1.0, 1.0), 2, RbfKind::Gaussian, 1.3)
+                .unwrap()
+                .into(),
+        ];
+        for d in &dicts {
+            let (q, nz) = (d.n_features(), d.dim_z());
+            let z = rng.vec(rows * nz, -1.0, 1.0);
+            let mut cols = vec![f64::NAN; q * ld];
+            d.eval_columns(&z, rows, &mut cols, ld);
+            let mut row = vec![0.0; q];
+            for r in 0..rows {
+                d.eval(&z[r * nz..(r + 1) * nz], &mut row, None, None);
+                for f in 0..q {
+                    assert_eq!(
+                        cols[f * ld + r].to_bits(),
+                        row[f].to_bits(),
+                        "{d:?} row {r} feature {f}"
+                    );
+                }
+            }
         }
-        let dt = t0.elapsed();
-        let mut jac = vec![0.0; p.n_features() * 3];
-        let t1 = std::time::Instant::now();
-        for z in zs.chunks_exact(3) {
-            p.eval(z, &mut psi, Some(&mut jac), None);
-            acc += jac[59];
-        }
-        let dt1 = t1.elapsed();
-        println!(
-            "poly nz=3 deg=3: values {:.1} ns/snapshot, values+jac {:.1} ns/snapshot ({acc})",
-            dt.as_nanos() as f64 / n as f64,
-            dt1.as_nanos() as f64 / n as f64
-        );
     }
 }
