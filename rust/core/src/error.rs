@@ -17,6 +17,12 @@ pub enum KoopError {
     NearRepeatedEigenvalues(String),
     /// A numerical routine failed to converge or produced non-finite output.
     Numerical(String),
+    /// No estimator of the requested kind exists for this dictionary and noise model (e.g. no
+    /// unbiased estimator of a thin-plate spline); callers may fall back to another estimator.
+    Unsupported(String),
+    /// A computation would need more memory (or work) than the configured limit allows; the
+    /// message names the size, the parameter that causes it and the limit.
+    ResourceLimit(String),
 }
 
 impl fmt::Display for KoopError {
@@ -28,6 +34,8 @@ impl fmt::Display for KoopError {
             KoopError::InvalidArgument(m) => write!(f, "invalid argument: {m}"),
             KoopError::NearRepeatedEigenvalues(m) => write!(f, "near-repeated eigenvalues: {m}"),
             KoopError::Numerical(m) => write!(f, "numerical failure: {m}"),
+            KoopError::Unsupported(m) => write!(f, "unsupported: {m}"),
+            KoopError::ResourceLimit(m) => write!(f, "resource limit: {m}"),
         }
     }
 }

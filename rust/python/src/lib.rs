@@ -65,6 +65,18 @@ create_exception!(
     KoopfastError,
     "A numerical routine failed."
 );
+create_exception!(
+    _core,
+    UnsupportedError,
+    KoopfastError,
+    "No estimator of the requested kind exists for this dictionary and noise model."
+);
+create_exception!(
+    _core,
+    ResourceLimitError,
+    KoopfastError,
+    "A computation would exceed the configured memory limit."
+);
 
 pub(crate) fn to_py(e: KoopError) -> PyErr {
     let msg = e.to_string();
@@ -75,6 +87,8 @@ pub(crate) fn to_py(e: KoopError) -> PyErr {
         KoopError::InvalidArgument(_) => KoopfastError::new_err(msg),
         KoopError::NearRepeatedEigenvalues(_) => NearRepeatedEigenvaluesError::new_err(msg),
         KoopError::Numerical(_) => NumericalError::new_err(msg),
+        KoopError::Unsupported(_) => UnsupportedError::new_err(msg),
+        KoopError::ResourceLimit(_) => ResourceLimitError::new_err(msg),
     }
 }
 
@@ -999,6 +1013,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
         py.get_type::<NearRepeatedEigenvaluesError>(),
     )?;
     m.add("NumericalError", py.get_type::<NumericalError>())?;
+    m.add("UnsupportedError", py.get_type::<UnsupportedError>())?;
+    m.add("ResourceLimitError", py.get_type::<ResourceLimitError>())?;
     m.add_class::<PyDictionary>()?;
     m.add_class::<PyPrecomputed>()?;
     m.add_class::<PyGramAccumulator>()?;
