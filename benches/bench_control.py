@@ -35,7 +35,7 @@ def main() -> None:
     d = kf.Trigonometric(angles=[2], multipliers=[3, 4])
     noise = kf.paper_uniform(1.0, [1.0, 2.0, 0.0])
     noisy = kf.EDMDc(d).fit(kf.add_noise(X, noise, rng=1), U)
-    sens = kf.NoiseSensitivity(noisy, noise, order=2, n_samples=0)
+    sens = kf.NoiseSensitivity(noisy, noise, estimator="second_order", n_samples=0)
     ref = semicircle_reference(20.0)
     pose = np.array([0.31, 0.05, 0.32])
     u_o = np.array([0.3, 0.35])

@@ -301,7 +301,9 @@ def main() -> None:
     mu, S = noise.mean, noise.covariance
 
     def rust_sens():
-        return NoiseSensitivity(model, noise, order=2, n_samples=N_SAMPLES, random_state=SEED)
+        return NoiseSensitivity(
+            model, noise, estimator="second_order", n_samples=N_SAMPLES, random_state=SEED
+        )
 
     def np_sens(draws=None):
         dk = rn.noise_mean_delta_koopman(tab20, ref, nx, mu, S, order=2)
@@ -364,7 +366,9 @@ def main() -> None:
     xs56, us56, noise56 = unicycle_data()
     tab56 = rn.polynomial_tables(5, 3)
     model56 = EDMDc(Polynomial(3)).fit(xs56, us56)
-    sens56 = NoiseSensitivity(model56, noise56, order=2, n_samples=N_SAMPLES, random_state=SEED)
+    sens56 = NoiseSensitivity(
+        model56, noise56, estimator="second_order", n_samples=N_SAMPLES, random_state=SEED
+    )
     for name, mdl, sn, tab, xs, us in (
         ("Q=20 (Van der Pol)", model, sens, tab20, [X], [U]),
         ("Q=56 (unicycle, nz=5)", model56, sens56, tab56, xs56, us56),

@@ -145,14 +145,15 @@ fn bench_step(c: &mut Criterion) {
         let (q, nz) = (s.dict.n_features(), sel.len());
         let f = select_columns(s.fit.k.as_ref(), &sel);
         let d = select_columns(s.dk.as_ref(), &sel);
-        let mut est = OnlineEstimator::new(s.dict.clone(), &f, &d, &s.ensemble).unwrap();
+        let est = OnlineEstimator::new(s.dict.clone(), &f, &d, &s.ensemble).unwrap();
         let nx = nz - if name == "vanderpol" { 1 } else { 2 };
         let (mut p, mut e, mut sd) = (vec![0.0; nx], vec![0.0; nx], vec![0.0; nx]);
         let mut k = 0;
         group.bench_function(format!("{name}_Q{q}_S{}", s.ensemble.len()), |b| {
             b.iter(|| {
                 k = (k + 1) % s.z_test.len();
-                est.step(black_box(&s.z_test[k]), &mut p, &mut e, &mut sd);
+                est.step(black_box(&s.z_test[k]), &mut p, &mut e, &mut sd)
+                    .unwrap();
                 black_box((&p, &e, &sd));
             })
         });
@@ -286,7 +287,7 @@ fn bench_modal_vs_paper(c: &mut Criterion) {
     );
 
     let f = select_columns(s.fit.k.as_ref(), &sel);
-    let mut est = OnlineEstimator::new(s.dict.clone(), &f, &d_modal, &[]).unwrap();
+    let est = OnlineEstimator::new(s.dict.clone(), &f, &d_modal, &[]).unwrap();
     let (mut p, mut e, mut sd) = (vec![0.0; nz], vec![0.0; nz], vec![0.0; nz]);
     let mut group = c.benchmark_group("modal_vs_paper_Q56");
     group.measurement_time(Duration::from_secs(2));
@@ -294,7 +295,8 @@ fn bench_modal_vs_paper(c: &mut Criterion) {
     group.bench_function(format!("modal_step_Q{q}"), |b| {
         b.iter(|| {
             k = (k + 1) % s.z_test.len();
-            est.step(black_box(&s.z_test[k]), &mut p, &mut e, &mut sd);
+            est.step(black_box(&s.z_test[k]), &mut p, &mut e, &mut sd)
+                .unwrap();
             black_box((&p, &e));
         })
     });

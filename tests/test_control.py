@@ -125,7 +125,7 @@ def test_corrections_use_the_estimated_error(data, model):
     X, U = data
     noise = kf.paper_uniform(0.5, [1.0, 2.0, 0.0])
     noisy = kf.EDMDc(UNICYCLE).fit(kf.add_noise(X, noise, rng=0), U)
-    sens = kf.NoiseSensitivity(noisy, noise, order=2, n_samples=0)
+    sens = kf.NoiseSensitivity(noisy, noise, estimator="second_order", n_samples=0)
     plain = KoopmanController(noisy)
     corrected = KoopmanController(noisy, sens)
     sel = noisy.selection_[:3]

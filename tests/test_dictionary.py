@@ -24,14 +24,14 @@ def _built(d, nz=3):
 def test_values_match_reference(case, Z):
     _, d, f = case
     out = _built(d).evaluate(Z)
-    np.testing.assert_allclose(out["values"], f(Z), rtol=1e-13, atol=1e-13)
-    assert set(out) == {"values"}
+    np.testing.assert_allclose(out.values, f(Z), rtol=1e-13, atol=1e-13)
+    assert out.jacobian is None and out.hessian is None
 
 
 def test_jacobian_matches_finite_differences(case, Z):
     _, d, f = case
     out = _built(d).evaluate(Z, jacobian=True)
-    jac = out["jacobian"]
+    jac = out.jacobian
     assert jac.shape == (len(Z), f(Z).shape[1], 3)
     np.testing.assert_allclose(jac, ref.fd_jacobian(f, Z), rtol=1e-7, atol=1e-8)
 
@@ -40,7 +40,7 @@ def test_hessian_matches_finite_differences(case, Z):
     _, d, f = case
     dic = _built(d)
     out = dic.evaluate(Z, jacobian=True, hessian=True)
-    h = out["hessian"]
+    h = out.hessian
     q = f(Z).shape[1]
     assert h.shape == (len(Z), q, 3, 3)
     np.testing.assert_allclose(h, np.swapaxes(h, 2, 3), rtol=0, atol=1e-12)
@@ -48,7 +48,7 @@ def test_hessian_matches_finite_differences(case, Z):
     np.testing.assert_allclose(h, ref.fd_hessian(f, Z), rtol=1e-5, atol=1e-5)
     # central differences of the library's own (already checked) Jacobian: tighter
     hh = 1e-5
-    jac = lambda W: dic.evaluate(W, jacobian=True)["jacobian"]  # noqa: E731
+    jac = lambda W: dic.evaluate(W, jacobian=True).jacobian  # noqa: E731
     fd = np.stack([(jac(Z + e) - jac(Z - e)) / (2 * hh) for e in np.eye(3) * hh], axis=3)
     np.testing.assert_allclose(h, fd, rtol=1e-6, atol=1e-7)
 
@@ -58,7 +58,7 @@ def test_polynomial_count_and_order(nz, degree):
     d = kf.Polynomial(degree).build(nz)
     assert d.n_features == comb(nz + degree, degree)
     z = np.random.default_rng(nz + degree).normal(size=(6, nz))
-    np.testing.assert_allclose(d.evaluate(z)["values"], ref.polynomial(z, degree), rtol=1e-13)
+    np.testing.assert_allclose(d.evaluate(z).values, ref.polynomial(z, degree), rtol=1e-13)
     assert list(d.selection) == list(range(1, nz + 1))
 
 
@@ -68,7 +68,7 @@ def test_trigonometric_unicycle_layout():
     d = kf.Trigonometric(angles=[2], multipliers=[3, 4]).build(5)
     assert d.n_features == 1 + 5 + 2 + 4
     z = np.array([[0.3, -0.2, 0.7, 1.5, -0.4]])
-    psi = d.evaluate(z)["values"][0]
+    psi = d.evaluate(z).values[0]
     s, c = np.sin(0.7), np.cos(0.7)
     np.testing.assert_allclose(
         psi, [1, *z[0], s, c, s * 1.5, c * 1.5, s * -0.4, c * -0.4], rtol=1e-15
@@ -80,19 +80,19 @@ def test_trigonometric_multiplier_that_is_an_angle(Z):
     d = kf.Trigonometric(angles=[0, 1], multipliers=[2, 0]).build(3)
     f = lambda W: ref.trigonometric(W, [0, 1], [2, 0])  # noqa: E731
     out = d.evaluate(Z, jacobian=True, hessian=True)
-    np.testing.assert_allclose(out["values"], f(Z), rtol=1e-13, atol=1e-13)
-    np.testing.assert_allclose(out["jacobian"], ref.fd_jacobian(f, Z), rtol=1e-7, atol=1e-8)
-    np.testing.assert_allclose(out["hessian"], ref.fd_hessian(f, Z), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out.values, f(Z), rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(out.jacobian, ref.fd_jacobian(f, Z), rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(out.hessian, ref.fd_hessian(f, Z), rtol=1e-5, atol=1e-5)
 
 
 def test_radial_basis_at_a_center():
     """Thin plate r^2 ln r is 0 with zero gradient at r = 0; gaussian is 1 there."""
     c = np.array([[0.2, -0.1, 0.4]])
     tps = kf.RadialBasis(c, kind="thin_plate").build(3).evaluate(c, jacobian=True)
-    assert tps["values"][0, -1] == 0.0
-    np.testing.assert_array_equal(tps["jacobian"][0, -1], 0.0)
+    assert tps.values[0, -1] == 0.0
+    np.testing.assert_array_equal(tps.jacobian[0, -1], 0.0)
     gau = kf.RadialBasis(c, kind="gaussian", epsilon=2.0).build(3).evaluate(c)
-    assert gau["values"][0, -1] == 1.0
+    assert gau.values[0, -1] == 1.0
 
 
 def test_concat_counts():
@@ -115,11 +115,10 @@ def test_model_dictionary_evaluate_and_transform(vdp_one, test_points):
     x, u = test_points
     Zq = np.hstack([x, u])
     out = m.dictionary_.evaluate(Zq, jacobian=True, hessian=True)
-    assert isinstance(out, dict)
     tol = {"rtol": 1e-13, "atol": 1e-15}
-    np.testing.assert_allclose(out["values"], ref.polynomial(Zq, 3), **tol)
-    np.testing.assert_allclose(out["jacobian"], ref.polynomial_jacobian(Zq, 3), **tol)
-    np.testing.assert_allclose(out["hessian"], ref.polynomial_hessian(Zq, 3), **tol)
+    np.testing.assert_allclose(out.values, ref.polynomial(Zq, 3), **tol)
+    np.testing.assert_allclose(out.jacobian, ref.polynomial_jacobian(Zq, 3), **tol)
+    np.testing.assert_allclose(out.hessian, ref.polynomial_hessian(Zq, 3), **tol)
     np.testing.assert_allclose(m.transform(x, u), ref.polynomial(Zq, 3), rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(m.transform(x[0], u[0]), ref.polynomial(Zq[:1], 3)[0], rtol=1e-13)
     # z = Psi(z) B

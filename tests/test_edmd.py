@@ -166,7 +166,7 @@ def test_predictions_match_reference(case, vdp_trajs, test_points):
     # with another K
     K2 = K * 0.9
     np.testing.assert_allclose(
-        m.predict_lifted(x, u, koopman_operator=K2), 0.9 * lifted, rtol=1e-12, atol=1e-12
+        m.with_koopman_operator(K2).predict_lifted(x, u), 0.9 * lifted, rtol=1e-12, atol=1e-12
     )
 
 
@@ -269,8 +269,8 @@ def test_custom_dictionary_equals_builtin(vdp_trajs, test_points):
     dX = [0.01 * np.random.default_rng(k).normal(size=x_.shape) for k, x_ in enumerate(xs)]
     assert _rel(kf.delta_koopman(mc, dX), kf.delta_koopman(mb, dX)) < 1e-9
     noise = kf.paper_uniform(0.1, [0.5, 0.5])
-    sc = kf.NoiseSensitivity(mc, noise, order=2, n_samples=0)
-    sb = kf.NoiseSensitivity(mb, noise, order=2, n_samples=0)
+    sc = kf.NoiseSensitivity(mc, noise, estimator="second_order", n_samples=0)
+    sb = kf.NoiseSensitivity(mb, noise, estimator="second_order", n_samples=0)
     assert _rel(sc.delta_koopman_, sb.delta_koopman_) < 1e-9
     np.testing.assert_allclose(
         sc.prediction_error(x, u), sb.prediction_error(x, u), rtol=1e-8, atol=1e-14

@@ -138,13 +138,13 @@ def test_negative_dictionary_options(d, data):
 
 
 def test_non_integer_degree(data):
-    with pytest.raises(kf.KoopfastError, match="degree"):
+    with pytest.raises(TypeError, match="degree must be an integer"):
         kf.EDMDc(kf.Polynomial(1.5)).fit(*data)
 
 
-def test_empty_concat():
+def test_empty_concat(data):
     with pytest.raises(ValueError, match="at least one dictionary"):
-        kf.Concat()
+        kf.EDMDc(kf.Concat()).fit(*data)
 
 
 def test_not_a_dictionary(data):
@@ -166,7 +166,7 @@ def test_custom_dictionary_without_hessian_at_order_2(data):
     )
     m = kf.EDMDc(d).fit(*data)
     with _raises(kf.KoopfastError, r"second derivatives"):
-        kf.NoiseSensitivity(m, kf.UniformNoise(0, 0.1), order=2)
+        kf.NoiseSensitivity(m, kf.UniformNoise(0, 0.1), estimator="second_order")
 
 
 # -- regularization ------------------------------------------------------------------------------
@@ -174,6 +174,7 @@ def test_custom_dictionary_without_hessian_at_order_2(data):
     "kw,match",
     [
         ({"rcond": -1.0}, r"rcond must be in \[0, 1\)"),
+        ({"rcond": None}, r"rcond must be in \[0, 1\)"),
         ({"rcond": 1.0}, r"rcond must be in \[0, 1\)"),
         ({"rcond": np.nan}, r"rcond must be in \[0, 1\)"),
         ({"alpha": 0.0}, r"alpha must be a positive number"),
@@ -342,8 +343,8 @@ def test_noise_with_wrong_nx_is_a_koopfast_error(model):
 def test_bad_sensitivity_options(model, sens):
     with pytest.raises(TypeError, match="noise must be a koopfast.noise model"):
         kf.NoiseSensitivity(model, 0.1)
-    with _raises(kf.KoopfastError, r"order must be 1 or 2"):
-        kf.NoiseSensitivity(model, kf.UniformNoise(0, 0.1), order=3)
+    with _raises(kf.KoopfastError, r"estimator must be one of"):
+        kf.NoiseSensitivity(model, kf.UniformNoise(0, 0.1), estimator="third_order")
     with _raises(kf.KoopfastError, r"n_samples must be a nonnegative integer"):
         kf.NoiseSensitivity(model, kf.UniformNoise(0, 0.1), n_samples=-1)
     with _raises(kf.KoopfastError, r"method must be 'direct' or 'modal'"):
@@ -366,13 +367,15 @@ def test_online_bad_inputs(sens):
         est.step([np.nan, 0.0], [0.0])
     with _raises(kf.NonFiniteError, r"NaN or infinite"):
         est.corrected([0.0, 0.0], [np.inf])
-    with _raises(kf.ShapeError, r"3 entries together, got 3 \+ 1"):
+    with _raises(kf.ShapeError, r"x must be \(2,\)"):
         est.step([0.0, 0.0, 0.0], [0.0])
-    with _raises(kf.ShapeError, r"3 entries together, got 2 \+ 2"):
+    with _raises(kf.ShapeError, r"u must be \(1,\)"):
         est.step([0.0, 0.0], [0.0, 1.0])
-    with _raises(kf.ShapeError, r"same n"):
+    with _raises(kf.ShapeError, r"step takes one state"):
+        est.step(np.zeros((3, 2)), np.zeros((3, 1)))
+    with _raises(kf.ShapeError, r"u must be .* matching x"):
         est.step_batch(np.zeros((3, 2)), np.zeros((2, 1)))
-    with _raises(kf.NonFiniteError, r"X has NaN"):
+    with _raises(kf.NonFiniteError, r"x or u has NaN"):
         est.step_batch(np.full((3, 2), np.nan), np.zeros((3, 1)))
 
 

@@ -128,7 +128,7 @@ def test_add_noise_shape_errors():
         N.add_noise(np.zeros((5, 3)), N.GaussianNoise([0, 0], [1, 1]), 0)
     with pytest.raises(ValueError, match=r"\(T, nx\)"):
         N.add_noise(np.zeros(5), N.GaussianNoise(0, 1), 0)
-    with pytest.raises(ValueError, match="noise model"):
+    with pytest.raises(TypeError, match="noise model"):
         N.add_noise(np.zeros((5, 2)), "gaussian", 0)
 
 

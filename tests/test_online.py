@@ -18,7 +18,11 @@ def sens(request, vdp_trajs):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", kf.RankChangeWarning)
         return kf.NoiseSensitivity(
-            m, kf.paper_uniform(0.2, np.abs(xs[0][0])), order=2, n_samples=24, random_state=3
+            m,
+            kf.paper_uniform(0.2, np.abs(xs[0][0])),
+            estimator="second_order",
+            n_samples=24,
+            random_state=3,
         )
 
 
@@ -106,6 +110,6 @@ def test_custom_dictionary_is_refused(vdp_one):
     m = kf.EDMDc(d).fit(X, U)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", kf.RankChangeWarning)
-        s = kf.NoiseSensitivity(m, kf.UniformNoise(0.0, 0.01), order=1, n_samples=0)
+        s = kf.NoiseSensitivity(m, kf.UniformNoise(0.0, 0.01), estimator="first_order", n_samples=0)
     with pytest.raises(kf.KoopfastError, match="built-in"):
         s.online()

@@ -12,6 +12,7 @@ import reference as ref
 from koopfast.systems import VanderPol, collect_vanderpol
 
 rel = ref.relative_error
+_EST = {1: "first_order", 2: "second_order"}
 
 
 def _noise(xs):
@@ -20,11 +21,11 @@ def _noise(xs):
 
 @pytest.fixture
 def setup(sens_case, vdp_trajs):
-    """(name, model, numpy features, xs, us, NoiseSensitivity(order=2))."""
+    """(name, model, numpy features, xs, us, NoiseSensitivity(estimator="second_order"))."""
     name, d, f = sens_case
     xs, us = vdp_trajs
     m = kf.EDMDc(d).fit(xs, us)
-    s = kf.NoiseSensitivity(m, _noise(xs), order=2, n_samples=16, random_state=0)
+    s = kf.NoiseSensitivity(m, _noise(xs), estimator="second_order", n_samples=16, random_state=0)
     return name, m, f, xs, us, s
 
 
@@ -79,7 +80,7 @@ def test_order1_equals_delta_koopman_of_the_mean(noise_kind, vdp_trajs):
         "scalar": kf.UniformNoise(0.0, 0.04),
     }[noise_kind]
     mu = noise.expand(2).mean
-    s = kf.NoiseSensitivity(m, noise, order=1, n_samples=0)
+    s = kf.NoiseSensitivity(m, noise, estimator="first_order", n_samples=0)
     dK = kf.delta_koopman(m, [np.broadcast_to(mu, x.shape) for x in xs])
     assert rel(s.delta_koopman_, dK) < 1e-12
 
@@ -104,7 +105,7 @@ def test_noise_mean_matches_method_md_formula(order, noise_kind, vdp_trajs):
             rng.normal(size=(50, 2)) @ np.array([[0.03, 0.01], [0.0, 0.02]]) + [0.01, 0.0]
         ),
     }[noise_kind]
-    s = kf.NoiseSensitivity(m, noise, order=order, n_samples=0)
+    s = kf.NoiseSensitivity(m, noise, estimator=_EST[order], n_samples=0)
     expected = ref.noise_mean_delta_koopman(
         lambda Z: ref.polynomial(Z, 3),
         lambda Z: ref.polynomial_jacobian(Z, 3),
@@ -266,8 +267,8 @@ def test_second_order_mean_vs_monte_carlo_zero_mean(mc_problem):
     for sd in (0.02, 0.01):
         noise = kf.GaussianNoise(0.0, sd)
         mc, se = _mc_mean(m, X, U, 0.0, sd * z)
-        s1 = kf.NoiseSensitivity(m, noise, order=1, n_samples=0).delta_koopman_
-        s2 = kf.NoiseSensitivity(m, noise, order=2, n_samples=0).delta_koopman_
+        s1 = kf.NoiseSensitivity(m, noise, estimator="first_order", n_samples=0).delta_koopman_
+        s2 = kf.NoiseSensitivity(m, noise, estimator="second_order", n_samples=0).delta_koopman_
         assert np.abs(s1).max() == 0.0
         assert np.linalg.norm(se) < 0.02 * np.linalg.norm(mc)  # the MC mean is well resolved
         gaps[sd] = rel(s2, mc)
@@ -287,8 +288,8 @@ def test_second_order_mean_vs_monte_carlo_paper_noise(mc_problem):
     rng = np.random.default_rng(9)
     draws = noise.sample((300, len(X)), rng) - noise.mean
     mc, se = _mc_mean(m, X, U, noise.mean, draws)
-    s1 = kf.NoiseSensitivity(m, noise, order=1, n_samples=0).delta_koopman_
-    s2 = kf.NoiseSensitivity(m, noise, order=2, n_samples=0).delta_koopman_
+    s1 = kf.NoiseSensitivity(m, noise, estimator="first_order", n_samples=0).delta_koopman_
+    s2 = kf.NoiseSensitivity(m, noise, estimator="second_order", n_samples=0).delta_koopman_
     g1, g2 = rel(s1, mc), rel(s2, mc)
     print(
         f"|MC mean|={np.linalg.norm(mc):.4g} |MC se|={np.linalg.norm(se):.3g} "
@@ -307,7 +308,7 @@ def test_prediction_std_vs_linear_propagation():
     noise = kf.paper_uniform(0.2, np.abs(X[0]))
     var = np.diag(noise.covariance)
     S = 4000
-    s = kf.NoiseSensitivity(m, noise, order=2, n_samples=S, random_state=1)
+    s = kf.NoiseSensitivity(m, noise, estimator="second_order", n_samples=S, random_state=1)
     assert s.ensemble_.shape == (S, m.n_features_, 3)
     x, u = np.array([[0.3, -0.2], [-0.5, 0.4], [0.1, 0.8]]), np.array([[0.2], [-0.6], [0.0]])
     psi = m.transform(x, u)
@@ -335,9 +336,15 @@ def test_ensemble_seeding(vdp_trajs):
     xs, us = vdp_trajs
     m = kf.EDMDc(kf.Polynomial(2)).fit(xs, us)
     noise = _noise(xs)
-    a = kf.NoiseSensitivity(m, noise, order=1, n_samples=8, random_state=5).ensemble_
-    b = kf.NoiseSensitivity(m, noise, order=2, n_samples=8, random_state=5).ensemble_
-    c = kf.NoiseSensitivity(m, noise, order=1, n_samples=8, random_state=6).ensemble_
+    a = kf.NoiseSensitivity(
+        m, noise, estimator="first_order", n_samples=8, random_state=5
+    ).ensemble_
+    b = kf.NoiseSensitivity(
+        m, noise, estimator="second_order", n_samples=8, random_state=5
+    ).ensemble_
+    c = kf.NoiseSensitivity(
+        m, noise, estimator="first_order", n_samples=8, random_state=6
+    ).ensemble_
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a, c)
     s0 = kf.NoiseSensitivity(m, noise, n_samples=0)
@@ -365,7 +372,7 @@ def _vdp_ratio(M, c, seed):
     for order in (1, 2):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", kf.RankChangeWarning)
-            sens = kf.NoiseSensitivity(noisy, noise, order=order, n_samples=0)
+            sens = kf.NoiseSensitivity(noisy, noise, estimator=_EST[order], n_samples=0)
             est = sens.prediction_error(Xt, Ut)
         out[order] = np.mean((est[:, 1] - true) ** 2) / np.mean(true**2)
     return out

@@ -7,7 +7,7 @@ import koopfast
 import koopfast._core as core
 
 STUB = Path(koopfast.__file__).with_name("_core.pyi")
-ALIASES = {"F64", "C128", "Features"}  # typing aliases defined only in the stub
+ALIASES = {"F64", "C128"}  # typing aliases defined only in the stub
 
 
 def _stub_tree():

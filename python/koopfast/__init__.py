@@ -2,7 +2,7 @@
 
 >>> import koopfast as kf
 >>> model = kf.EDMDc(dictionary=kf.Polynomial(degree=3)).fit(X, U)       # doctest: +SKIP
->>> sens = kf.NoiseSensitivity(model, kf.UniformNoise(0, 0.1), order=2)  # doctest: +SKIP
+>>> sens = kf.NoiseSensitivity(model, kf.UniformNoise(0, 0.1))          # doctest: +SKIP
 >>> pred, err, std = sens.online().step(x, u)                            # doctest: +SKIP
 """
 
@@ -12,12 +12,15 @@ from ._core import (
     NonFiniteError,
     NotEnoughDataError,
     NumericalError,
+    ResourceLimitError,
     ShapeError,
+    UnsupportedError,
 )
 from .dictionary import Concat, CustomDictionary, Dictionary, Polynomial, RadialBasis, Trigonometric
-from .edmd import EDMDc, GramAccumulator, RankWarning
+from .edmd import EDMDc, GramAccumulator, NotFittedError, RankWarning
 from .noise import GaussianNoise, SampledNoise, UniformNoise, add_noise, paper_uniform
 from .sensitivity import (
+    DeconvolutionWarning,
     ModalFallbackWarning,
     NoiseSensitivity,
     OnlineEstimator,
@@ -30,6 +33,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Concat",
     "CustomDictionary",
+    "DeconvolutionWarning",
     "Dictionary",
     "EDMDc",
     "GaussianNoise",
@@ -40,16 +44,19 @@ __all__ = [
     "NoiseSensitivity",
     "NonFiniteError",
     "NotEnoughDataError",
+    "NotFittedError",
     "NumericalError",
     "OnlineEstimator",
     "Polynomial",
     "RadialBasis",
     "RankChangeWarning",
     "RankWarning",
+    "ResourceLimitError",
     "SampledNoise",
     "ShapeError",
     "Trigonometric",
     "UniformNoise",
+    "UnsupportedError",
     "add_noise",
     "delta_koopman",
     "paper_uniform",

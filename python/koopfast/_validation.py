@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ._core import NonFiniteError, ShapeError
+from ._core import KoopfastError, NonFiniteError, ShapeError
 
 
 def as_matrix(a, name: str, *, ncols: int | None = None) -> np.ndarray:
@@ -48,7 +48,7 @@ def trajectories(X, U) -> tuple[list[np.ndarray], list[np.ndarray]]:
         raise ShapeError(f"{len(xs)} state trajectories but {len(us)} input trajectories")
     xs = [as_matrix(x, f"X[{k}]" if len(xs) > 1 else "X") for k, x in enumerate(xs)]
     nx = xs[0].shape[1]
-    out_u = []
+    out_u: list[np.ndarray] = []
     for k, (x, u) in enumerate(zip(xs, us, strict=False)):
         name = f"[{k}]" if len(xs) > 1 else ""
         if x.shape[1] != nx:
@@ -67,20 +67,24 @@ def trajectories(X, U) -> tuple[list[np.ndarray], list[np.ndarray]]:
     return xs, out_u
 
 
-def points(x, u, nx: int, nu: int) -> tuple[np.ndarray, bool]:
-    """Stacks query points into ``Z`` (n, nx + nu); returns whether a single point was given."""
-    xa = np.asarray(x, dtype=np.float64)
-    ua = np.zeros(xa.shape[:-1] + (0,)) if u is None else np.asarray(u, dtype=np.float64)
-    single = xa.ndim == 1
-    if single:
-        xa, ua = xa[None, :], np.atleast_1d(ua)[None, :]
-    elif ua.ndim == 1 and nu == 1 and ua.shape[0] == xa.shape[0]:
-        ua = ua[:, None]
-    if xa.ndim != 2 or xa.shape[1] != nx:
-        raise ShapeError(f"x must be ({nx},) or (n, {nx}), got shape {np.shape(x)}")
-    if ua.ndim != 2 or ua.shape[1] != nu or ua.shape[0] != xa.shape[0]:
-        raise ShapeError(f"u must be ({nu},) or (n, {nu}) matching x, got shape {np.shape(u)}")
-    z = np.ascontiguousarray(np.hstack([xa, ua]))
-    if not np.all(np.isfinite(z)):
-        raise NonFiniteError("x or u has NaN or infinite values")
-    return z, single
+def check_fraction(value, name: str, *, positive: bool = False) -> float:
+    """A finite real number ``>= 0`` (``> 0`` with ``positive``), or an error naming it."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    v = float(value)
+    if not np.isfinite(v) or v < 0 or (positive and v == 0):
+        bound = "> 0" if positive else ">= 0"
+        raise KoopfastError(f"{name} must be a finite number {bound}, got {value!r}")
+    return v
+
+
+def check_count(value, name: str, minimum: int = 0, maximum: int = 2**63 - 1) -> int:
+    """An integer in ``[minimum, maximum]`` (no bool, no float), or an error naming it."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    if not minimum <= value <= maximum:
+        kind = {0: "a nonnegative integer", 1: "a positive integer"}.get(
+            minimum, f"an integer >= {minimum}"
+        )
+        raise KoopfastError(f"{name} must be {kind} (at most {maximum}), got {value!r}")
+    return int(value)

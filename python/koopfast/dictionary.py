@@ -2,37 +2,62 @@
 
 Every built-in dictionary starts with the constant 1 and the coordinates of ``z`` (so the
 selection matrix ``B`` picks features ``1 .. nz``), followed by its own features; it is built in
-Rust once ``nz`` is known. These objects hold only hyperparameters, so models pickle.
+Rust once ``nz`` is known. These objects hold only hyperparameters (stored unchanged, as
+scikit-learn expects), so models pickle and ``clone`` / ``GridSearchCV`` work on them.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from itertools import combinations_with_replacement
+from typing import NamedTuple
 
 import numpy as np
 
 from . import _core
+from ._params import Params
 
 
 def _count(value, name: str, minimum: int) -> int:
     """An integer hyperparameter >= minimum, or a KoopfastError naming it."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
         raise _core.KoopfastError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if value > 2**31:
+        raise _core.KoopfastError(f"{name} must be an integer <= 2**31, got {value!r}")
     return int(value)
 
 
-class Dictionary:
+def _indices(values, name: str, nz: int) -> list[int]:
+    if isinstance(values, (str, bytes)) or not isinstance(values, Sequence):
+        raise TypeError(f"{name} must be a sequence of coordinate indices, got {values!r}")
+    out = [_count(v, f"{name}[{k}]", 0) for k, v in enumerate(values)]
+    for k, v in enumerate(out):
+        if v >= nz:
+            raise _core.KoopfastError(f"{name}[{k}] = {v} is out of range for nz = {nz}")
+        if v in out[:k]:
+            raise _core.KoopfastError(f"{name} contains {v} twice")
+    return out
+
+
+def coordinate_names(nx: int, nu: int) -> list[str]:
+    """``["x0", ..., "u0", ...]``: the default names of the coordinates of ``z``."""
+    return [f"x{i}" for i in range(nx)] + [f"u{i}" for i in range(nu)]
+
+
+class Dictionary(Params):
     """Base class: ``build(nz)`` returns the feature map used by the Rust core."""
 
     def build(self, nz: int) -> _core.Dictionary:
         raise NotImplementedError
 
-    def __repr__(self) -> str:
-        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
-        return f"{type(self).__name__}({args})"
+    def feature_names(self, names: Sequence[str]) -> list[str]:
+        """Names of the features for coordinates named ``names`` (len nz)."""
+        return ["1", *names, *self._extra_names(list(names))]
 
-    def get_params(self) -> dict:
-        return dict(vars(self))
+    def _extra_names(self, names: list[str]) -> list[str]:
+        raise NotImplementedError
 
     def __eq__(self, other) -> bool:
         return type(self) is type(other) and repr(self) == repr(other)
@@ -53,6 +78,13 @@ class Polynomial(Dictionary):
     def build(self, nz: int) -> _core.Dictionary:
         return _core.Dictionary.polynomial(nz, _count(self.degree, "degree", 1))
 
+    def _extra_names(self, names: list[str]) -> list[str]:
+        out = []
+        for d in range(2, _count(self.degree, "degree", 1) + 1):
+            for combo in combinations_with_replacement(range(len(names)), d):
+                out.append(" ".join(names[i] for i in combo))
+        return out
+
 
 class Trigonometric(Dictionary):
     """``[1, z, sin z_a, cos z_a (a in angles), sin z_a z_i, cos z_a z_i (i in multipliers)]``.
@@ -62,13 +94,22 @@ class Trigonometric(Dictionary):
     """
 
     def __init__(self, angles: Sequence[int] = (0,), multipliers: Sequence[int] = ()):
-        self.angles = tuple(angles)
-        self.multipliers = tuple(multipliers)
+        self.angles = angles
+        self.multipliers = multipliers
 
     def build(self, nz: int) -> _core.Dictionary:
-        angles = [_count(a, "an angle index", 0) for a in self.angles]
-        multipliers = [_count(i, "a multiplier index", 0) for i in self.multipliers]
+        angles = _indices(self.angles, "angles", nz)
+        multipliers = _indices(self.multipliers, "multipliers", nz)
         return _core.Dictionary.trigonometric(nz, angles, multipliers)
+
+    def _extra_names(self, names: list[str]) -> list[str]:
+        out = []
+        for a in self.angles:
+            out += [f"sin({names[a]})", f"cos({names[a]})"]
+        for a in self.angles:
+            for i in self.multipliers:
+                out += [f"sin({names[a]}) {names[i]}", f"cos({names[a]}) {names[i]}"]
+        return out
 
 
 class RadialBasis(Dictionary):
@@ -78,56 +119,87 @@ class RadialBasis(Dictionary):
     """
 
     def __init__(self, centers, kind: str = "thin_plate", epsilon: float = 1.0):
-        self.centers = np.asarray(centers, dtype=np.float64)
+        self.centers = centers
         self.kind = kind
-        self.epsilon = float(epsilon)
-
-    def get_params(self) -> dict:
-        return {"centers": self.centers.tolist(), "kind": self.kind, "epsilon": self.epsilon}
+        self.epsilon = epsilon
 
     def build(self, nz: int) -> _core.Dictionary:
-        c = np.ascontiguousarray(np.atleast_2d(self.centers))
-        if c.shape[1] != nz:
+        c = np.array(self.centers, dtype=np.float64, copy=True, ndmin=2, order="C")
+        if c.ndim != 2 or c.shape[1] != nz:
             raise _core.ShapeError(f"centers must be (n_centers, {nz}), got shape {c.shape}")
-        return _core.Dictionary.radial_basis(c, self.kind, self.epsilon)
+        if isinstance(self.kind, str) and self.kind not in ("thin_plate", "gaussian"):
+            raise _core.KoopfastError(
+                f"unknown RBF kind {self.kind!r}: use 'thin_plate' or 'gaussian'"
+            )
+        return _core.Dictionary.radial_basis(c, self.kind, float(self.epsilon))
+
+    def _extra_names(self, names: list[str]) -> list[str]:
+        n = np.atleast_2d(np.asarray(self.centers)).shape[0]
+        return [f"rbf{k}" for k in range(n)]
 
 
 class Concat(Dictionary):
-    """``[1, z]`` once, then the extra features of each part in turn."""
+    """``[1, z]`` once, then the extra features of each part in turn.
 
-    def __init__(self, *parts: Dictionary):
-        if not parts:
-            raise _core.KoopfastError("Concat needs at least one dictionary")
-        for p in parts:
-            if not isinstance(p, Dictionary) or isinstance(p, CustomDictionary):
-                raise _core.KoopfastError(f"Concat takes built-in dictionaries, got {p!r}")
-        self.parts = tuple(parts)
+    ``Concat(Polynomial(2), Trigonometric([1]))`` or ``Concat(parts=[...])``.
+    """
 
-    def get_params(self) -> dict:
-        return {"parts": self.parts}
+    def __init__(self, *args: Dictionary, parts: Sequence[Dictionary] | None = None):
+        if args and parts is not None:
+            raise TypeError("give the parts as arguments or as parts=..., not both")
+        self.parts = args if parts is None else parts
 
     def build(self, nz: int) -> _core.Dictionary:
+        if not self.parts:
+            raise _core.KoopfastError("Concat needs at least one dictionary")
+        for p in self.parts:
+            if not isinstance(p, Dictionary) or isinstance(p, CustomDictionary):
+                raise _core.KoopfastError(f"Concat takes built-in dictionaries, got {p!r}")
         return _core.Dictionary.concat([p.build(nz) for p in self.parts])
+
+    def _extra_names(self, names: list[str]) -> list[str]:
+        return [n for p in self.parts for n in p._extra_names(names)]
+
+    def __repr__(self) -> str:
+        return f"Concat({', '.join(repr(p) for p in self.parts)})"
+
+
+class Evaluation(NamedTuple):
+    """Features at T points: values (T, Q), jacobian (T, Q, nz) and hessian (T, Q, nz, nz)."""
+
+    values: np.ndarray
+    jacobian: np.ndarray | None
+    hessian: np.ndarray | None
 
 
 class CustomDictionary(Dictionary):
     """A user dictionary in Python (slower: evaluated in numpy, then handed to the core).
 
     ``func(Z)`` maps ``Z`` (T, nz) to ``(Psi (T, Q), J (T, Q, nz))``; ``hessian(Z)`` optionally
-    gives ``(T, Q, nz, nz)`` (needed for ``order=2`` sensitivities). ``selection`` lists, for each
-    coordinate of ``z``, the feature equal to it (default ``1 .. nz``).
+    gives ``(T, Q, nz, nz)`` (needed for the second-order sensitivity). ``selection`` lists, for
+    each coordinate of ``z``, the feature equal to it (default ``1 .. nz``).
     """
 
     def __init__(self, func: Callable, hessian: Callable | None = None, selection=None):
         self.func = func
         self.hessian = hessian
-        self.selection = None if selection is None else tuple(int(s) for s in selection)
+        self.selection = selection
 
-    def evaluate(self, Z: np.ndarray, *, jacobian: bool = True, hessian: bool = False) -> dict:
+    def _selection(self, nz: int) -> list[int]:
+        if self.selection is None:
+            return list(range(1, nz + 1))
+        return [_count(s, f"selection[{k}]", 0) for k, s in enumerate(self.selection)]
+
+    def evaluate(self, Z: np.ndarray, jacobian: bool = True, hessian: bool = False) -> Evaluation:
         Z = np.ascontiguousarray(Z, dtype=np.float64)
-        psi, jac = self.func(Z)
-        psi = np.ascontiguousarray(psi, dtype=np.float64)
-        jac = np.ascontiguousarray(jac, dtype=np.float64)
+        out = self.func(Z)
+        if not (isinstance(out, tuple) and len(out) == 2):
+            raise TypeError(
+                "a CustomDictionary's func(Z) must return a tuple (Psi (T, Q), J (T, Q, nz)), "
+                f"got {type(out).__name__}"
+            )
+        psi = np.ascontiguousarray(out[0], dtype=np.float64)
+        jac = np.ascontiguousarray(out[1], dtype=np.float64)
         t, nz = Z.shape
         if psi.ndim != 2 or psi.shape[0] != t:
             raise _core.ShapeError(
@@ -138,31 +210,34 @@ class CustomDictionary(Dictionary):
             raise _core.ShapeError(
                 f"the dictionary must return J of shape ({t}, {q}, {nz}), got {jac.shape}"
             )
-        out = {"values": psi, "jacobian": jac}
+        h = None
         if hessian:
             if self.hessian is None:
                 raise _core.KoopfastError("this CustomDictionary has no hessian function")
             h = np.ascontiguousarray(self.hessian(Z), dtype=np.float64)
             if h.shape != (t, q, nz, nz):
                 raise _core.ShapeError(f"hessian must return ({t}, {q}, {nz}, {nz}), got {h.shape}")
-            out["hessian"] = h
-        for k, v in out.items():
-            if not np.all(np.isfinite(v)):
-                raise _core.NonFiniteError(f"the user dictionary returned NaN or infinite {k}")
-        return out
+        for name, v in (("values", psi), ("jacobian", jac), ("hessian", h)):
+            if v is not None and not np.all(np.isfinite(v)):
+                raise _core.NonFiniteError(f"the user dictionary returned NaN or infinite {name}")
+        return Evaluation(psi, jac if jacobian else None, h)
 
     def features(self, xs, us) -> _core.PrecomputedFeatures:
         """Evaluates on every trajectory and wraps the result for the core."""
-        vals, jacs, hess = [], [], [] if self.hessian is not None else None
-        for x, u in zip(xs, us, strict=False):
-            e = self.evaluate(np.hstack([x, u]), hessian=self.hessian is not None)
-            vals.append(e["values"])
-            jacs.append(e["jacobian"])
+        vals: list[np.ndarray] = []
+        jacs: list[np.ndarray] = []
+        hess: list[np.ndarray] | None = [] if self.hessian is not None else None
+        for x, u in zip(xs, us, strict=True):
+            e = self.evaluate(np.hstack([x, u]), hessian=hess is not None)
+            vals.append(e.values)
+            jacs.append(e.jacobian)  # type: ignore[arg-type]  # asked for: not None
             if hess is not None:
-                hess.append(e["hessian"])
+                hess.append(e.hessian)  # type: ignore[arg-type]
         nz = xs[0].shape[1] + us[0].shape[1]
-        sel = list(self.selection) if self.selection is not None else list(range(1, nz + 1))
-        return _core.PrecomputedFeatures(sel, vals, jacs, hess)
+        return _core.PrecomputedFeatures(self._selection(nz), vals, jacs, hess)
 
     def build(self, nz: int):
         return self
+
+    def _extra_names(self, names: list[str]) -> list[str]:
+        raise _core.KoopfastError("a CustomDictionary has no feature names")

@@ -1,4 +1,4 @@
-"""EDMD with control (EDMDc), scikit-learn style."""
+"""EDMD with control (EDMDc), a scikit-learn-style estimator over the Rust core's fitted model."""
 
 from __future__ import annotations
 
@@ -7,15 +7,137 @@ import warnings
 import numpy as np
 
 from . import _core
-from ._validation import points, trajectories
-from .dictionary import CustomDictionary, Dictionary, Polynomial
+from ._params import Params
+from ._validation import as_matrix, trajectories
+from .dictionary import CustomDictionary, Dictionary, Polynomial, coordinate_names
 
 
 class RankWarning(UserWarning):
     """``G`` is rank-deficient: the pseudo-inverse dropped some directions."""
 
 
-class EDMDc:
+class NotFittedError(_core.KoopfastError, AttributeError):
+    """The estimator is used before ``fit``: both a ``KoopfastError`` and an ``AttributeError``
+    (so ``hasattr(unfitted, "eigenvalues_")`` is False, as scikit-learn expects)."""
+
+
+def _regularization(rcond, alpha) -> dict:
+    """The core's keyword arguments of the inverse of ``G``, validated."""
+    for name, v in (("rcond", rcond), ("alpha", alpha)):
+        if v is not None and (
+            isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))
+        ):
+            raise TypeError(f"{name} must be a real number, got {v!r}")
+    if alpha is not None:
+        if not (np.isfinite(alpha) and alpha > 0):
+            raise _core.KoopfastError(f"alpha must be a positive number, got {alpha!r}")
+        return {"alpha": float(alpha)}
+    if rcond is None or not (np.isfinite(rcond) and 0 <= rcond < 1):
+        raise _core.KoopfastError(f"rcond must be in [0, 1) (or give alpha), got {rcond!r}")
+    return {"rcond": float(rcond)}
+
+
+def _dictionary(d) -> Dictionary:
+    d = Polynomial(3) if d is None else d
+    if not isinstance(d, Dictionary):
+        raise TypeError(f"dictionary must be a koopfast Dictionary, got {type(d).__name__}")
+    return d
+
+
+class _Fitted:
+    """Fitted attributes read from the core model ``model_`` (read-only arrays)."""
+
+    def _m(self) -> _core.FittedModel:
+        try:
+            return self.__dict__["model_"]
+        except KeyError:
+            raise NotFittedError(
+                f"this {type(self).__name__} is not fitted yet: call fit(X, U) first"
+            ) from None
+
+    def _check_fitted(self) -> None:
+        self._m()
+
+    @property
+    def koopman_operator_(self) -> np.ndarray:
+        """``K`` (Q, Q): ``Psi(z_t) K B`` predicts ``z_t+1``."""
+        return self._m().koopman_operator
+
+    @property
+    def gram_(self) -> np.ndarray:
+        """``G = PsiX^T PsiX / M`` (Q, Q)."""
+        return self._m().gram
+
+    @property
+    def cross_(self) -> np.ndarray:
+        """``A = PsiX^T PsiY / M`` (Q, Q)."""
+        return self._m().cross
+
+    @property
+    def rank_(self) -> int:
+        """Numerical rank of ``G`` under ``rcond``."""
+        return self._m().rank
+
+    @property
+    def singular_values_(self) -> np.ndarray:
+        """Eigenvalues of ``G`` (its singular values), nonincreasing (Q,)."""
+        return self._m().singular_values
+
+    @property
+    def n_pairs_(self) -> int:
+        """``M``, the number of snapshot pairs (never across trajectories)."""
+        return self._m().n_pairs
+
+    @property
+    def n_features_(self) -> int:
+        """``Q``."""
+        return self._m().n_features
+
+    @property
+    def selection_(self) -> np.ndarray:
+        """The features equal to the coordinates of ``z`` (nz,): the columns of ``B``."""
+        return np.array(self._m().selection, dtype=np.intp)
+
+    @property
+    def B_(self) -> np.ndarray:
+        """The selection matrix ``B`` (Q, nz) with ``z = Psi(z) B``."""
+        sel = self.selection_
+        b = np.zeros((self.n_features_, sel.size))
+        b[sel, np.arange(sel.size)] = 1.0
+        return b
+
+    @property
+    def eigenvalues_(self) -> np.ndarray:
+        """(Q,) complex, by nonincreasing modulus (conjugate pairs: positive imaginary first)."""
+        return self._m().eigenvalues
+
+    @property
+    def eigenvectors_(self) -> np.ndarray:
+        """``Xi`` (Q, Q) complex: ``K Xi = Xi diag(lambda)``, unit columns."""
+        return self._m().eigenvectors
+
+    @property
+    def left_eigenvectors_(self) -> np.ndarray:
+        """``W* = inv(Xi)`` (Q, Q) complex; row q is ``w_q*``."""
+        return self._m().left_eigenvectors
+
+    @property
+    def modes_(self) -> np.ndarray:
+        """Koopman modes ``v_q^T = w_q* B`` as rows (Q, nz) complex."""
+        return self.left_eigenvectors_[:, self.selection_]
+
+    @property
+    def X_train_(self) -> list[np.ndarray]:
+        """Copies of the training states, one (T_k, nx) array per trajectory."""
+        return self._m().training_data()[0]
+
+    @property
+    def U_train_(self) -> list[np.ndarray]:
+        """Copies of the training inputs, one (T_k, nu) array per trajectory."""
+        return self._m().training_data()[1]
+
+
+class EDMDc(Params, _Fitted):
     """Koopman operator with control from snapshot data: ``K = pinv(G) A``.
 
     Parameters
@@ -29,15 +151,20 @@ class EDMDc:
 
     Fitted attributes
     -----------------
-    koopman_operator_ (Q, Q), gram_ ``G`` (Q, Q), cross_ ``A`` (Q, Q), rank_, singular_values_ (Q,),
-    n_pairs_ ``M``, n_features_ ``Q``, nx_, nu_, selection_ (nz,) (the columns of ``B``),
-    eigenvalues_ (Q,), eigenvectors_ ``Xi`` (Q, Q), left_eigenvectors_ ``W* = inv(Xi)`` (Q, Q),
-    modes_ ``W* B`` (Q, nz), X_train_ and U_train_ (lists of the training trajectories).
+    model_ (the core model), nx_, nu_, n_features_in_ (= nx_), dictionary_ (the built
+    dictionary); read from the core: koopman_operator_ (Q, Q), gram_ ``G``, cross_ ``A``, rank_,
+    singular_values_ (Q,), n_pairs_ ``M``, n_features_ ``Q``, selection_ (nz,), B_ (Q, nz),
+    eigenvalues_ (Q,), eigenvectors_ ``Xi``, left_eigenvectors_ ``W* = inv(Xi)``, modes_ ``W* B``
+    (Q, nz), X_train_ and U_train_ (copies of the training trajectories). Arrays are read-only:
+    use ``with_koopman_operator`` for a model with another ``K``.
+
+    Cross-validation: pass lists of trajectories (``X`` a list of (T_k, nx) arrays, ``U`` the
+    matching list); scikit-learn's splitters then split by trajectory, so no snapshot pair ever
+    crosses a boundary. Splitting one long array by rows would join the rows around each held-out
+    fold into false pairs.
     """
 
-    def __init__(
-        self, dictionary: Dictionary | None = None, rcond: float = 1e-12, alpha: float | None = None
-    ):
+    def __init__(self, dictionary: Dictionary | None = None, rcond: float = 1e-12, alpha=None):
         self.dictionary = dictionary
         self.rcond = rcond
         self.alpha = alpha
@@ -45,214 +172,190 @@ class EDMDc:
     # -- fitting -------------------------------------------------------------------------------
     def fit(self, X, U=None) -> EDMDc:
         """Fits on ``X`` (T, nx) and ``U`` (T, nu), or lists of trajectories (pairs never cross
-        trajectory boundaries). The GIL is released while the Rust core works."""
+        trajectory boundaries). The data are copied; the GIL is released while the core works."""
+        reg = _regularization(self.rcond, self.alpha)
+        d = _dictionary(self.dictionary)
         xs, us = trajectories(X, U)
-        self._setup(xs[0].shape[1], us[0].shape[1])
-        self.X_train_, self.U_train_ = xs, us
-        self._features_cache = None
-        res = _core.fit(self._features(), xs, us, **self._reg())
-        self._set_fit(res)
+        nx, nu = xs[0].shape[1], us[0].shape[1]
+        built = d.build(nx + nu)
+        features = built.features(xs, us) if isinstance(built, CustomDictionary) else built
+        model = _core.FittedModel.fit(features, xs, us, **reg)
+        self._set_model(model, built)
         return self
 
-    def _setup(self, nx: int, nu: int) -> None:
-        if self.alpha is None and not (np.isfinite(self.rcond) and 0 <= self.rcond < 1):
-            raise _core.KoopfastError(f"rcond must be in [0, 1), got {self.rcond}")
-        if self.alpha is not None and not (np.isfinite(self.alpha) and self.alpha > 0):
-            raise _core.KoopfastError(f"alpha must be a positive number, got {self.alpha}")
-        d = self.dictionary if self.dictionary is not None else Polynomial(3)
-        if not isinstance(d, Dictionary):
-            raise TypeError(f"dictionary must be a koopfast Dictionary, got {type(d).__name__}")
-        self.nx_, self.nu_ = nx, nu
-        self.dictionary_ = d.build(nx + nu)
-
-    def _reg(self) -> dict:
-        return (
-            {"alpha": float(self.alpha)} if self.alpha is not None else {"rcond": float(self.rcond)}
-        )
-
-    @property
-    def _custom(self) -> bool:
-        return isinstance(self.dictionary_, CustomDictionary)
-
-    def _features(self):
-        """What the core reads features from for the training data."""
-        if not self._custom:
-            return self.dictionary_
-        if getattr(self, "_features_cache", None) is None:
-            self._features_cache = self.dictionary_.features(self.X_train_, self.U_train_)
-        return self._features_cache
-
-    def _set_fit(self, res: dict) -> None:
-        self.koopman_operator_ = res["koopman_operator"]
-        self.gram_ = res["gram"]
-        self.cross_ = res["cross"]
-        self.rank_ = int(res["rank"])
-        self.singular_values_ = res["singular_values"]
-        self.n_pairs_ = int(res["n_pairs"])
-        self.n_features_ = self.koopman_operator_.shape[0]
-        nz = self.nx_ + self.nu_
-        self.selection_ = (
-            np.array(self.dictionary_.selection, dtype=np.intp)
-            if self.dictionary_.selection is not None
-            else np.arange(1, nz + 1)
-        )
-        self._spectrum = None
-        if self.rank_ < self.n_features_:
+    def _set_model(self, model: _core.FittedModel, built) -> None:
+        for k in [k for k in vars(self) if k.endswith("_")]:
+            del self.__dict__[k]
+        self.model_ = model
+        self.dictionary_ = built
+        self.nx_, self.nu_ = model.nx, model.nu
+        self.n_features_in_ = model.nx
+        if model.rank < model.n_features:
             warnings.warn(
-                f"G is rank-deficient: rank {self.rank_} of {self.n_features_} "
-                f"at rcond={self.rcond}; "
-                "K is the minimum-norm solution",
+                f"G is rank-deficient: rank {model.rank} of {model.n_features} "
+                f"at rcond={self.rcond}; K is the minimum-norm solution",
                 RankWarning,
                 stacklevel=3,
             )
 
-    def _check_fitted(self) -> None:
-        if not hasattr(self, "koopman_operator_"):
-            raise _core.KoopfastError(
-                f"this {type(self).__name__} is not fitted yet: call fit(X, U) first"
-            )
-
-    # -- spectrum ------------------------------------------------------------------------------
-    def _spec(self) -> dict:
-        self._check_fitted()
-        if getattr(self, "_spectrum", None) is None:
-            self._spectrum = _core.spectrum(self.koopman_operator_)
-        return self._spectrum
-
     @property
-    def eigenvalues_(self) -> np.ndarray:
-        """(Q,) complex, by nonincreasing modulus (conjugate pairs: positive imaginary first)."""
-        return self._spec()["eigenvalues"]
-
-    @property
-    def eigenvectors_(self) -> np.ndarray:
-        """``Xi`` (Q, Q) complex: ``K Xi = Xi diag(lambda)``, unit columns."""
-        return self._spec()["eigenvectors"]
-
-    @property
-    def left_eigenvectors_(self) -> np.ndarray:
-        """``W* = inv(Xi)`` (Q, Q) complex; row q is ``w_q*``."""
-        return self._spec()["left_eigenvectors"]
-
-    @property
-    def modes_(self) -> np.ndarray:
-        """Koopman modes ``v_q^T = w_q* B`` as rows (Q, nz) complex."""
-        return self.left_eigenvectors_[:, self.selection_]
-
-    @property
-    def B_(self) -> np.ndarray:
-        """The selection matrix ``B`` (Q, nz) with ``z = Psi(z) B``."""
-        self._check_fitted()
-        b = np.zeros((self.n_features_, len(self.selection_)))
-        b[self.selection_, np.arange(len(self.selection_))] = 1.0
-        return b
+    def _custom(self) -> bool:
+        return isinstance(self.__dict__.get("dictionary_"), CustomDictionary)
 
     # -- evaluation ----------------------------------------------------------------------------
-    def transform(self, x, u=None) -> np.ndarray:
-        """Dictionary values ``Psi(z)``: (Q,) for one point, (n, Q) for a batch."""
-        self._check_fitted()
-        z, single = points(x, u, self.nx_, self.nu_)
-        psi = self.dictionary_.evaluate(z)["values"]
-        return psi[0] if single else psi
+    def _user_features(self, x, u) -> tuple[np.ndarray, bool]:
+        z, single = _points(x, u, self.nx_, self.nu_)
+        return self.dictionary_.evaluate(z, jacobian=False).values, single
 
-    def eigenfunctions(self, x, u=None) -> np.ndarray:
-        """``phi(z) = Psi(z) Xi``: (Q,) or (n, Q) complex."""
-        return self.transform(x, u) @ self.eigenvectors_
-
-    def predict_lifted(self, x, u=None, koopman_operator=None) -> np.ndarray:
-        """The whole one-step prediction ``Psi(z) K B``: (nz,) or (n, nz)."""
-        psi = self.transform(x, u)
-        k = self.koopman_operator_ if koopman_operator is None else koopman_operator
-        return psi @ k[:, self.selection_]
+    def _apply(self, x, u, outputs: int, delta_koopman=None) -> np.ndarray:
+        """A user dictionary: features in Python, the product ``Psi C`` in the core."""
+        psi, single = self._user_features(x, u)
+        k = self.koopman_operator_ if delta_koopman is None else delta_koopman
+        if k.shape != (self.n_features_, self.n_features_):
+            raise _core.ShapeError(f"delta_koopman must be {(self.n_features_,) * 2}")
+        out = self.model_.apply_features(psi, k[:, self.selection_[:outputs]])
+        return out[0] if single else out
 
     def predict(self, x, u=None) -> np.ndarray:
-        """Next state: (nx,) for one state ``x`` (nx,) and ``u`` (nu,), (n, nx) for a batch."""
-        return self.predict_lifted(x, u)[..., : self.nx_]
+        """Next state: (nx,) for one state ``x`` (nx,) and ``u`` (nu,), (n, nx) for a batch.
+        Without ``u``, ``x`` may hold whole ``z = [x, u]`` rows (as a ``Pipeline`` passes them)."""
+        m = self._m()
+        if self._custom:
+            return self._apply(x, u, self.nx_)
+        return m.predict(x, u)
+
+    def predict_lifted(self, x, u=None) -> np.ndarray:
+        """The whole one-step prediction ``Psi(z) K B``: (nz,) or (n, nz)."""
+        m = self._m()
+        if self._custom:
+            return self._apply(x, u, self.nx_ + self.nu_)
+        return m.predict_lifted(x, u)
 
     def predict_input(self, x, u=None) -> np.ndarray:
         """The input part of the one-step prediction: (nu,) or (n, nu)."""
         return self.predict_lifted(x, u)[..., self.nx_ :]
 
+    def prediction_error(self, x, u, delta_koopman) -> np.ndarray:
+        """The change of the one-step state prediction when ``K`` changes by ``delta_koopman``
+        (Q, Q): ``Psi(z) dK B[:, :nx]``, (nx,) or (n, nx)."""
+        m = self._m()
+        dk = np.asarray(delta_koopman, dtype=np.float64)
+        if self._custom:
+            return self._apply(x, u, self.nx_, dk)
+        return m.prediction_error(x, u, dk)
+
+    def transform(self, x, u=None) -> np.ndarray:
+        """Dictionary values ``Psi(z)``: (Q,) for one point, (n, Q) for a batch."""
+        m = self._m()
+        if self._custom:
+            psi, single = self._user_features(x, u)
+            return psi[0] if single else psi
+        return m.transform(x, u)
+
+    def eigenfunctions(self, x, u=None) -> np.ndarray:
+        """``phi(z) = Psi(z) Xi``: (Q,) or (n, Q) complex."""
+        return self.transform(x, u) @ self.eigenvectors_
+
     def simulate(self, x0, U) -> np.ndarray:
-        """Rollout ``x_t+1 = predict(x_t, u_t)`` from ``x0`` (nx,) under ``U`` (T, nu).
+        """Rollout ``x_t+1 = predict(x_t, u_t)`` from ``x0`` (nx,) under ``U`` (T, nu): (T+1, nx)."""
+        m = self._m()
+        if self._custom:
+            raise _core.KoopfastError("simulate needs a built-in dictionary")
+        return m.simulate(x0, U)
 
-        Returns (T+1, nx).
-        """
-        self._check_fitted()
-        x = np.asarray(x0, dtype=np.float64)
-        if x.shape != (self.nx_,):
-            raise _core.ShapeError(f"x0 must have shape ({self.nx_},), got {x.shape}")
-        U = np.asarray(U, dtype=np.float64)
-        if U.ndim == 1 and self.nu_ == 1:
-            U = U[:, None]
-        if U.ndim != 2 or U.shape[1] != self.nu_:
-            raise _core.ShapeError(f"U must have shape (T, {self.nu_}), got {U.shape}")
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(U))):
-            raise _core.NonFiniteError("x0 or U has NaN or infinite values")
-        out = np.empty((U.shape[0] + 1, self.nx_))
-        out[0] = x
-        f = self.koopman_operator_[:, self.selection_[: self.nx_]]
-        for t, u in enumerate(U):
-            out[t + 1] = self.transform(out[t], u) @ f
-        return out
+    def score(self, X, U=None) -> float:
+        """One-step R^2 of the state prediction over the snapshot pairs of ``X``, ``U`` (arrays
+        or lists of trajectories), averaged uniformly over the states."""
+        self._m()
+        xs, us = trajectories(X, U)
+        if xs[0].shape[1] != self.nx_ or us[0].shape[1] != self.nu_:
+            raise _core.ShapeError(
+                f"score needs trajectories of {self.nx_} states and {self.nu_} inputs"
+            )
+        true = np.vstack([x[1:] for x in xs])
+        if true.shape[0] == 0:
+            raise _core.NotEnoughDataError("score needs at least one snapshot pair")
+        pred = np.vstack(
+            [self.predict(x[:-1], u[:-1]) for x, u in zip(xs, us, strict=True) if len(x) > 1]
+        )
+        ss_res = np.sum((true - pred) ** 2, axis=0)
+        ss_tot = np.sum((true - true.mean(axis=0)) ** 2, axis=0)
+        r2 = np.where(ss_tot > 0, 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, 1.0), 0.0)
+        return float(np.mean(r2))
 
-    def with_koopman_operator(self, koopman_operator: np.ndarray) -> EDMDc:
-        """A copy of this model with another ``K`` (same dictionary and training data)."""
-        self._check_fitted()
-        k = np.asarray(koopman_operator, dtype=np.float64)
-        if k.shape != self.koopman_operator_.shape:
-            raise _core.ShapeError(f"K must be {self.koopman_operator_.shape}, got {k.shape}")
-        m = object.__new__(type(self))
-        m.__setstate__(self.__getstate__())
-        m.koopman_operator_ = np.array(k)
-        m._spectrum = None
-        return m
+    def get_feature_names_out(self, input_features=None) -> np.ndarray:
+        """Names of the dictionary's features (Q,), for coordinates named ``input_features``
+        (default ``x0.., u0..``)."""
+        m = self._m()
+        names = coordinate_names(m.nx, m.nu) if input_features is None else list(input_features)
+        if len(names) != m.nx + m.nu:
+            raise _core.ShapeError(f"input_features must name the {m.nx + m.nu} coordinates of z")
+        return np.asarray(_dictionary(self.dictionary).feature_names(names), dtype=object)
 
-    # -- pickling: the Rust feature map is rebuilt from the hyperparameters --------------------
-    def __getstate__(self) -> dict:
-        state = dict(self.__dict__)
-        for k in ("dictionary_", "_features_cache", "_spectrum"):
-            state.pop(k, None)
-        return state
+    def with_koopman_operator(self, koopman_operator) -> EDMDc:
+        """A copy of this model with another ``K`` (same dictionary, training data, ``G``, ``A``)."""
+        m = self._m()
+        new = type(self)(**self.get_params(deep=False))
+        new.__dict__.update({k: v for k, v in vars(self).items() if k.endswith("_")})
+        new.model_ = m.with_koopman_operator(np.asarray(koopman_operator, dtype=np.float64))
+        return new
 
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        self._features_cache = None
-        self._spectrum = None
-        if "nx_" in state:
-            d = self.dictionary if self.dictionary is not None else Polynomial(3)
-            self.dictionary_ = d.build(self.nx_ + self.nu_)
+    def __sklearn_tags__(self):
+        from sklearn.utils import Tags, TargetTags
 
-    def __repr__(self) -> str:
-        return f"EDMDc(dictionary={self.dictionary!r}, rcond={self.rcond!r}, alpha={self.alpha!r})"
+        return Tags(estimator_type="regressor", target_tags=TargetTags(required=False))
+
+
+def _points(x, u, nx: int, nu: int) -> tuple[np.ndarray, bool]:
+    """``Z`` (n, nx + nu) from query points; whether a single point was given (user
+    dictionaries only: built-in ones take the points in the core)."""
+    xa = np.asarray(x, dtype=np.float64)
+    single = xa.ndim == 1
+    if u is None:
+        z = np.atleast_2d(xa)
+        if z.shape[-1] != nx + nu:
+            raise _core.ShapeError(f"x must be (n, {nx}) with u (n, {nu}), got shape {xa.shape}")
+    else:
+        ua = np.asarray(u, dtype=np.float64)
+        if single:
+            xa, ua = xa[None, :], np.atleast_1d(ua)[None, :]
+        elif ua.ndim == 1 and nu == 1:
+            ua = ua[:, None]
+        if xa.ndim != 2 or xa.shape[1] != nx or ua.ndim != 2 or ua.shape != (xa.shape[0], nu):
+            raise _core.ShapeError(
+                f"x must be ({nx},) or (n, {nx}) and u ({nu},) or (n, {nu}), "
+                f"got {np.shape(x)} and {np.shape(u)}"
+            )
+        z = np.hstack([xa, ua])
+    return as_matrix(z, "z"), single
 
 
 class GramAccumulator:
     """Chunk-and-merge fitting: accumulate ``G``, ``A`` sums over chunks (or machines), merge, fit.
 
-    ``acc = GramAccumulator(model_template, nx, nu)``; ``acc.add(X, U)``; ``acc.merge(other)``;
-    ``model = acc.to_model()``. Accumulators pickle (their sums), so they travel between processes.
-    The resulting model keeps no training trajectories (sensitivities then need ``fit``).
+    ``acc = GramAccumulator(EDMDc(...), nx, nu)``; ``acc.add(X, U)``; ``acc.merge(other)``;
+    ``model = acc.to_model()``. Accumulators pickle (their sums), so they travel between
+    processes, and ``add`` may be called from several threads at once.
     """
 
     def __init__(self, template: EDMDc, nx: int, nu: int):
+        if not isinstance(template, EDMDc):
+            raise TypeError(f"template must be an EDMDc, got {type(template).__name__}")
         self.template = template
-        self.nx, self.nu = nx, nu
-        m = EDMDc(template.dictionary, template.rcond, template.alpha)
-        m._setup(nx, nu)
-        self._dict = m.dictionary_
-        if isinstance(self._dict, CustomDictionary):
+        d = _dictionary(template.dictionary)
+        if isinstance(d, CustomDictionary):
             raise _core.KoopfastError("chunked fitting needs a built-in dictionary")
-        self._acc = _core.GramAccumulator(self._dict.n_features)
+        self._reg = _regularization(template.rcond, template.alpha)
+        self._acc = _core.GramAccumulator(d.build(int(nx) + int(nu)), int(nx), int(nu))
 
     def add(self, X, U=None) -> GramAccumulator:
         xs, us = trajectories(X, U)
-        if xs[0].shape[1] != self.nx or us[0].shape[1] != self.nu:
-            raise _core.ShapeError(f"chunks must have nx = {self.nx} and nu = {self.nu}")
-        self._acc.accumulate(self._dict, xs, us)
+        self._acc.accumulate(xs, us)
         return self
 
     def merge(self, other: GramAccumulator) -> GramAccumulator:
+        if not isinstance(other, GramAccumulator):
+            raise TypeError(f"can only merge a GramAccumulator, got {type(other).__name__}")
         self._acc.merge(other._acc)
         return self
 
@@ -263,24 +366,8 @@ class GramAccumulator:
     def to_model(self, X=None, U=None) -> EDMDc:
         """The fitted model. Give the whole training data ``X``, ``U`` (the chunks' union) to keep
         them on the model, as the sensitivities need; they are not refitted."""
-        m = EDMDc(self.template.dictionary, self.template.rcond, self.template.alpha)
-        m._setup(self.nx, self.nu)
-        m.X_train_, m.U_train_ = [], []
-        if X is not None:
-            xs, us = trajectories(X, U)
-            pairs = sum(len(x) - 1 for x in xs)
-            if pairs != self.n_pairs:
-                raise _core.ShapeError(
-                    f"X, U hold {pairs} snapshot pairs but the accumulator has {self.n_pairs}"
-                )
-            m.X_train_, m.U_train_ = xs, us
-        m._set_fit(self._acc.fit(**m._reg()))
+        xs, us = trajectories(X, U) if X is not None else (None, None)
+        model = self._acc.to_model(**self._reg, xs=xs, us=us)
+        m = EDMDc(**self.template.get_params(deep=False))
+        m._set_model(model, model.dictionary)
         return m
-
-    def __getstate__(self) -> dict:
-        g, a, n = self._acc.state()
-        return {"template": self.template, "nx": self.nx, "nu": self.nu, "sums": (g, a, n)}
-
-    def __setstate__(self, state: dict) -> None:
-        self.__init__(state["template"], state["nx"], state["nu"])
-        self._acc = _core.GramAccumulator.from_state(*state["sums"])

@@ -25,6 +25,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike
 
+from . import _core
+
 __all__ = [
     "NoiseModel",
     "UniformNoise",
@@ -35,18 +37,21 @@ __all__ = [
 ]
 
 
-def _as_rng(rng: np.random.Generator | int | None) -> np.random.Generator:
+def as_rng(rng) -> np.random.Generator:
+    """A numpy Generator from a Generator, a seed, a SeedSequence or None."""
     if isinstance(rng, np.random.Generator):
         return rng
+    if rng is not None and not isinstance(rng, (int, np.integer, np.random.SeedSequence)):
+        raise TypeError(
+            f"rng must be a numpy Generator, an integer seed, a SeedSequence or None, got {rng!r}"
+        )
     return np.random.default_rng(rng)
 
 
 def _vector(name: str, value: ArrayLike) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(value, dtype=float))
     if arr.ndim != 1 or arr.size == 0:
-        raise ValueError(f"{name} must be a scalar or a 1-D array, got shape {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} must be finite (no NaN or inf), got {arr}")
+        raise _core.ShapeError(f"{name} must be a scalar or a 1-D array, got shape {arr.shape}")
     return arr
 
 
@@ -55,7 +60,7 @@ def _pair(name_a: str, a: ArrayLike, name_b: str, b: ArrayLike) -> tuple[np.ndar
     try:
         va, vb = np.broadcast_arrays(va, vb)
     except ValueError:
-        raise ValueError(
+        raise _core.ShapeError(
             f"{name_a} (length {va.size}) and {name_b} (length {vb.size}) do not broadcast"
         ) from None
     return va.copy(), vb.copy()
@@ -67,7 +72,7 @@ def _sample_shape(shape_or_n: int | Sequence[int]) -> tuple[int, ...]:
     else:
         shape = tuple(int(s) for s in shape_or_n)
     if any(s < 0 for s in shape):
-        raise ValueError(f"sample shape must be non-negative, got {shape_or_n!r}")
+        raise _core.KoopfastError(f"sample shape must be non-negative, got {shape_or_n!r}")
     return shape
 
 
@@ -116,11 +121,11 @@ class UniformNoise:
 
     low: np.ndarray
     high: np.ndarray
+    core: _core.NoiseModel = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         low, high = _pair("low", self.low, "high", self.high)
-        if np.any(high < low):
-            raise ValueError(f"UniformNoise needs high >= low, got low={low}, high={high}")
+        object.__setattr__(self, "core", _core.NoiseModel.uniform(low, high))
         object.__setattr__(self, "low", _freeze(low))
         object.__setattr__(self, "high", _freeze(high))
 
@@ -132,12 +137,12 @@ class UniformNoise:
     @property
     def mean(self) -> np.ndarray:
         """Noise mean, shape (nx,)."""
-        return 0.5 * (self.low + self.high)
+        return self.core.mean
 
     @property
     def covariance(self) -> np.ndarray:
         """Noise covariance, shape (nx, nx)."""
-        return np.diag((self.high - self.low) ** 2 / 12.0)
+        return self.core.covariance
 
     def sample(
         self, shape_or_n: int | Sequence[int], rng: np.random.Generator | int | None = None
@@ -156,7 +161,7 @@ class UniformNoise:
         ndarray, shape (n, nx) or shape + (nx,)
         """
         shape = _sample_shape(shape_or_n)
-        return _as_rng(rng).uniform(self.low, self.high, size=(*shape, self.nx))
+        return as_rng(rng).uniform(self.low, self.high, size=(*shape, self.nx))
 
     def expand(self, nx: int) -> UniformNoise:
         """Same model on ``nx`` states (only from ``nx == 1`` or the same ``nx``)."""
@@ -183,11 +188,11 @@ class GaussianNoise:
 
     mean: np.ndarray
     std: np.ndarray
+    core: _core.NoiseModel = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         mean, std = _pair("mean", self.mean, "std", self.std)
-        if np.any(std < 0):
-            raise ValueError(f"GaussianNoise needs std >= 0, got std={std}")
+        object.__setattr__(self, "core", _core.NoiseModel.gaussian(mean, std))
         object.__setattr__(self, "mean", _freeze(mean))
         object.__setattr__(self, "std", _freeze(std))
 
@@ -199,14 +204,14 @@ class GaussianNoise:
     @property
     def covariance(self) -> np.ndarray:
         """Noise covariance, shape (nx, nx)."""
-        return np.diag(self.std**2)
+        return self.core.covariance
 
     def sample(
         self, shape_or_n: int | Sequence[int], rng: np.random.Generator | int | None = None
     ) -> np.ndarray:
         """Draw i.i.d. noise vectors, shape ``(n, nx)`` or ``shape + (nx,)``."""
         shape = _sample_shape(shape_or_n)
-        return _as_rng(rng).normal(self.mean, self.std, size=(*shape, self.nx))
+        return as_rng(rng).normal(self.mean, self.std, size=(*shape, self.nx))
 
     def expand(self, nx: int) -> GaussianNoise:
         """Same model on ``nx`` states (only from ``nx == 1`` or the same ``nx``)."""
@@ -239,22 +244,22 @@ class SampledNoise:
     samples: np.ndarray
     mean: np.ndarray = field(init=False, repr=False)
     covariance: np.ndarray = field(init=False, repr=False)
+    core: _core.NoiseModel = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         s = np.asarray(self.samples, dtype=float)
         if s.ndim == 1:
             s = s[:, None]
         if s.ndim != 2 or s.shape[0] == 0 or s.shape[1] == 0:
-            raise ValueError(f"samples must have shape (S, nx) with S, nx >= 1, got {s.shape}")
-        if not np.isfinite(s).all():
-            raise ValueError("samples must be finite (no NaN or inf)")
+            raise _core.ShapeError(
+                f"samples must have shape (S, nx) with S, nx >= 1, got {s.shape}"
+            )
         s = _freeze(s.copy())
-        mean = s.mean(axis=0)
-        centered = s - mean
-        cov = centered.T @ centered / s.shape[0]
+        core = _core.NoiseModel.samples(s)
         object.__setattr__(self, "samples", s)
-        object.__setattr__(self, "mean", _freeze(mean))
-        object.__setattr__(self, "covariance", _freeze(cov))
+        object.__setattr__(self, "core", core)
+        object.__setattr__(self, "mean", core.mean)
+        object.__setattr__(self, "covariance", core.covariance)
 
     @property
     def nx(self) -> int:
@@ -266,13 +271,13 @@ class SampledNoise:
     ) -> np.ndarray:
         """Draw rows of ``samples`` with replacement, shape ``(n, nx)`` or ``shape + (nx,)``."""
         shape = _sample_shape(shape_or_n)
-        idx = _as_rng(rng).integers(0, self.samples.shape[0], size=shape)
+        idx = as_rng(rng).integers(0, self.samples.shape[0], size=shape)
         return self.samples[idx]
 
     def expand(self, nx: int) -> SampledNoise:
         """Only the identity expansion is defined for sampled noise."""
         if nx != self.nx:
-            raise ValueError(
+            raise _core.ShapeError(
                 f"SampledNoise has {self.nx} states and cannot be expanded to {nx}; "
                 "give samples with one column per state"
             )
@@ -281,7 +286,7 @@ class SampledNoise:
 
 def _check_expand(have: int, want: int) -> None:
     if want < 1 or (have != 1 and have != want):
-        raise ValueError(f"cannot expand a noise model with {have} states to {want} states")
+        raise _core.ShapeError(f"cannot expand a noise model with {have} states to {want} states")
 
 
 def paper_uniform(c: float, scale: ArrayLike) -> UniformNoise:
@@ -304,21 +309,21 @@ def paper_uniform(c: float, scale: ArrayLike) -> UniformNoise:
     """
     c_arr = np.asarray(c, dtype=float)
     if c_arr.ndim != 0 or not np.isfinite(c_arr) or c_arr < 0:
-        raise ValueError(f"c must be a finite scalar >= 0, got {c!r}")
+        raise _core.KoopfastError(f"c must be a finite scalar >= 0, got {c!r}")
     s = _vector("scale", scale)
-    if np.any(s < 0):
-        raise ValueError(f"scale must be >= 0 (use |x(0)|), got {s}")
+    if not np.all(np.isfinite(s)) or np.any(s < 0):
+        raise _core.KoopfastError(f"scale must be finite and >= 0 (use |x(0)|), got {s}")
     return UniformNoise(np.zeros_like(s), float(c_arr) * s)
 
 
 def _noise_for(X: np.ndarray, noise: NoiseModel, rng: np.random.Generator) -> np.ndarray:
     if X.ndim != 2:
-        raise ValueError(f"each trajectory must have shape (T, nx), got {X.shape}")
+        raise _core.ShapeError(f"each trajectory must have shape (T, nx), got {X.shape}")
     if noise.nx == X.shape[1]:
         return noise.sample(X.shape[0], rng)
     if noise.nx == 1:
         return noise.sample(X.shape, rng)[..., 0]
-    raise ValueError(
+    raise _core.ShapeError(
         f"noise model has {noise.nx} states but the trajectory has {X.shape[1]} columns"
     )
 
@@ -353,8 +358,8 @@ def add_noise(
         Only if ``return_noise``.
     """
     if not isinstance(noise, NoiseModel):
-        raise ValueError(f"noise must be a noise model, got {type(noise).__name__}")
-    gen = _as_rng(rng)
+        raise TypeError(f"noise must be a noise model, got {type(noise).__name__}")
+    gen = as_rng(rng)
     if isinstance(X, (list, tuple)):
         trajs = [np.asarray(x, dtype=float) for x in X]
         dXs = [_noise_for(x, noise, gen) for x in trajs]

@@ -1,5 +1,7 @@
-"""How noise in the training states perturbs the Koopman operator, its spectrum and its
-predictions (paper Sec. III, corrected as in method.md), and the per-step online estimator."""
+"""How noise in the training data perturbs the Koopman operator, its spectrum and its
+predictions (paper Sec. III, corrected as in method.md; the deconvolved estimator of method.md's
+last section), and the per-step online estimator. The math lives in the Rust core; this module
+validates arguments and turns the core's notes into warnings."""
 
 from __future__ import annotations
 
@@ -8,9 +10,11 @@ import warnings
 import numpy as np
 
 from . import _core
-from ._validation import as_matrix, points
+from ._validation import as_matrix, check_count, check_fraction
 from .edmd import EDMDc
 from .noise import GaussianNoise, SampledNoise, UniformNoise
+
+ESTIMATORS = ("deconvolved", "second_order", "first_order")
 
 
 class ModalFallbackWarning(UserWarning):
@@ -21,48 +25,71 @@ class RankChangeWarning(UserWarning):
     """The perturbation changes the numerical rank of ``G``: the first-order formula breaks down."""
 
 
-def _fitted_with_data(model: EDMDc) -> None:
-    model._check_fitted()
-    if not getattr(model, "X_train_", None):
-        raise _core.KoopfastError("the model keeps no training trajectories: fit it with fit(X, U)")
+class DeconvolutionWarning(UserWarning):
+    """The deconvolved estimator is not available for this dictionary and noise model (the
+    message says why); the second-order mean was used instead."""
 
 
-def _noise_args(noise, nx: int) -> tuple[str, np.ndarray, np.ndarray | None]:
-    if hasattr(noise, "expand"):
-        try:
-            noise = noise.expand(nx)
-        except ValueError as e:
-            raise _core.ShapeError(
-                f"the noise model does not fit {nx} noisy coordinates: {e}"
-            ) from e
-    if isinstance(noise, UniformNoise):
-        return (
-            "uniform",
-            np.ascontiguousarray(noise.low, float),
-            np.ascontiguousarray(noise.high, float),
+def _fitted_with_data(model: EDMDc) -> _core.FittedModel:
+    if not isinstance(model, EDMDc):
+        raise TypeError(f"model must be a fitted koopfast EDMDc, got {type(model).__name__}")
+    m = model._m()
+    if not m.has_training_data:
+        raise _core.KoopfastError(
+            "the model keeps no training trajectories: fit it with fit(X, U), or give them to "
+            "GramAccumulator.to_model(X, U)"
         )
-    if isinstance(noise, GaussianNoise):
-        return (
-            "gaussian",
-            np.ascontiguousarray(noise.mean, float),
-            np.ascontiguousarray(noise.std, float),
+    return m
+
+
+def noise_model(noise, n: int) -> _core.NoiseModel:
+    """The core noise model of a koopfast noise model on ``n`` noisy coordinates (a one-entry
+    model is broadcast to all of them)."""
+    if not isinstance(noise, (UniformNoise, GaussianNoise, SampledNoise)):
+        raise TypeError(
+            "noise must be a koopfast.noise model (UniformNoise, GaussianNoise, SampledNoise), "
+            f"got {type(noise).__name__}"
         )
-    if isinstance(noise, SampledNoise):
-        return "samples", np.ascontiguousarray(noise.samples, float), None
-    raise TypeError(
-        "noise must be a koopfast.noise model (UniformNoise, GaussianNoise, SampledNoise), "
-        f"got {type(noise).__name__}"
+    try:
+        noise = noise.expand(n)
+    except _core.ShapeError as e:
+        raise _core.ShapeError(f"the noise model does not fit {n} noisy coordinates: {e}") from e
+    return noise.core
+
+
+def _seed(random_state) -> int:
+    if isinstance(random_state, np.random.Generator):
+        return int(random_state.integers(0, 2**63, dtype=np.int64))
+    if random_state is not None and not isinstance(
+        random_state, (int, np.integer, np.random.SeedSequence)
+    ):
+        raise TypeError(
+            "random_state must be None, an integer, a SeedSequence or a numpy Generator, "
+            f"got {random_state!r}"
+        )
+    if isinstance(random_state, (int, np.integer)) and random_state < 0:
+        raise _core.KoopfastError(f"random_state must be >= 0, got {random_state!r}")
+    ss = (
+        random_state
+        if isinstance(random_state, np.random.SeedSequence)
+        else np.random.SeedSequence(random_state)
     )
+    return int(ss.generate_state(1, np.uint64)[0])
 
 
-def _warn_rank(model: EDMDc, res: dict) -> None:
-    if res["perturbed_rank"] != model.rank_:
+def _warn_rank(rank: int, perturbed: int | None) -> None:
+    if perturbed is not None and perturbed != rank:
         warnings.warn(
-            f"the perturbation changes the numerical rank of G from {model.rank_} to "
-            f"{res['perturbed_rank']}: the first-order estimate is not reliable",
+            f"the perturbation changes the numerical rank of G from {rank} to {perturbed}: the "
+            "first-order estimate is not reliable",
             RankChangeWarning,
             stacklevel=3,
         )
+
+
+def _note(note: str | None) -> None:
+    if note:
+        warnings.warn(note, ModalFallbackWarning, stacklevel=3)
 
 
 def delta_koopman(model: EDMDc, dX, dU=None) -> np.ndarray:
@@ -72,7 +99,8 @@ def delta_koopman(model: EDMDc, dX, dU=None) -> np.ndarray:
 
     Golub-Pereyra derivative of the pseudo-inverse, one streaming pass, ``O(M Q^2 + Q^3)``.
     """
-    _fitted_with_data(model)
+    m = _fitted_with_data(model)
+    xs, us = m.training_data()
 
     def per_trajectory(d, name, ncols, like):
         ds = list(d) if isinstance(d, (list, tuple)) else [d]
@@ -82,28 +110,20 @@ def delta_koopman(model: EDMDc, dX, dU=None) -> np.ndarray:
                 f"the model has {len(like)}"
             )
         ds = [as_matrix(a, f"{name}[{k}]", ncols=ncols) for k, a in enumerate(ds)]
-        for k, (a, x) in enumerate(zip(ds, like, strict=False)):
+        for k, (a, x) in enumerate(zip(ds, like, strict=True)):
             if a.shape != x.shape:
                 raise _core.ShapeError(
                     f"{name}[{k}] must have the shape {x.shape} of the training data, got {a.shape}"
                 )
         return ds
 
-    dxs = per_trajectory(dX, "dX", model.nx_, model.X_train_)
+    dxs = per_trajectory(dX, "dX", m.nx, xs)
     if dU is not None:
-        dus = per_trajectory(dU, "dU", model.nu_, model.U_train_)
-        dxs = [np.ascontiguousarray(np.hstack([a, b])) for a, b in zip(dxs, dus, strict=False)]
-    res = _core.delta_koopman(
-        model._features(),
-        model.X_train_,
-        model.U_train_,
-        model.gram_,
-        model.cross_,
-        dxs,
-        **model._reg(),
-    )
-    _warn_rank(model, res)
-    return res["delta_koopman"]
+        dus = per_trajectory(dU, "dU", m.nu, us)
+        dxs = [np.ascontiguousarray(np.hstack([a, b])) for a, b in zip(dxs, dus, strict=True)]
+    res = m.delta_koopman(dxs)
+    _warn_rank(res.rank, res.perturbed_rank)
+    return res.delta_koopman
 
 
 class NoiseSensitivity:
@@ -112,23 +132,36 @@ class NoiseSensitivity:
     Parameters
     ----------
     model : EDMDc, fitted (keeps its training trajectories).
-    noise : UniformNoise | GaussianNoise | SampledNoise, the noise on the training states.
-    order : 1 or 2
-        1: ``E[dK]`` from the noise mean (the paper's practical form); 2: adds the covariance and
-        second-derivative terms (method.md), which explain most of the errors-in-variables bias.
-    n_samples : int, zero-mean noise draws whose first-order responses give a per-step spread.
-    random_state : int or None, seed of those draws.
+    noise : UniformNoise | GaussianNoise | SampledNoise, the noise on the training states
+        (independent across snapshots; across coordinates too for the deconvolved estimator).
+    estimator : "deconvolved" (default), "second_order" or "first_order"
+        ``"deconvolved"``: ``K_fitted - K_deconvolved``, where ``K_deconvolved`` is fitted on
+        unbiased estimates of the clean Gram moments (method.md, last section): consistent, with
+        no truncated series; where no unbiased estimator exists for the dictionary and noise
+        (thin-plate RBF, a user dictionary, a characteristic function near zero, ...) it warns
+        (``DeconvolutionWarning``, naming the reason) and uses the second-order mean.
+        ``"second_order"``: ``E[dK]`` from the noise mean and covariance to second order.
+        ``"first_order"``: from the noise mean only (the paper's practical form).
+    n_samples : int, zero-mean noise draws whose first-order responses give the expansions' band.
+    n_blocks : int, contiguous blocks of pairs of the deconvolved estimator's jackknife band.
+    random_state : int, SeedSequence, Generator or None, seed of the draws.
     gap_tol : float, eigenvalues closer than ``gap_tol * max(1, max|lambda|)`` count as repeated.
     on_inputs : bool, default False. If True the noise model covers ``[x, u]`` (nx + nu entries):
         the training inputs were measured with noise too.
 
     Attributes
     ----------
+    estimator_ : str, the estimator used; fallback_reason_ : why it differs, or None.
     delta_koopman_ (Q, Q): the estimated ``K_fitted - K_clean``.
-    ensemble_ (S, Q, nz): ``dK_s B`` for the draws.
+    clean_koopman_ (Q, Q): the estimate of the clean operator (``K_deconvolved`` for the
+    deconvolved estimator).
+    ensemble_ (S, Q, nz): the band's members ``D_s``; the std at ``z`` is the root mean square of
+    ``Psi(z) D_s`` (first-order draws, or the scaled jackknife members).
+    band_ : "ensemble", "jackknife" or "none".
     delta_eigenvalues_ (Q,), delta_eigenvectors_ (Q, Q), delta_left_eigenvectors_ (Q, Q): factored
     eigen-sensitivities to ``delta_koopman_`` (None with near-repeated eigenvalues).
-    perturbed_rank_: rank of ``G + dG``.
+    perturbed_rank_ : rank of the perturbed Gram matrix (expansions); n_dropped_ : non-positive
+    eigenvalues of the deconvolved Gram matrix dropped.
 
     Sign convention everywhere: ``prediction(K_fitted) - prediction(K_clean)``.
     """
@@ -137,66 +170,107 @@ class NoiseSensitivity:
         self,
         model: EDMDc,
         noise,
-        order: int = 2,
+        estimator: str = "deconvolved",
         n_samples: int = 32,
+        n_blocks: int = 20,
         random_state=None,
         gap_tol: float = 1e-8,
         on_inputs: bool = False,
     ):
-        _fitted_with_data(model)
-        if order not in (1, 2):
-            raise _core.KoopfastError(f"order must be 1 or 2, got {order!r}")
-        if int(n_samples) != n_samples or n_samples < 0:
-            raise _core.KoopfastError(f"n_samples must be a nonnegative integer, got {n_samples!r}")
-        self.model, self.noise, self.order = model, noise, order
-        self.n_samples, self.random_state, self.gap_tol = int(n_samples), random_state, gap_tol
-        self.on_inputs = bool(on_inputs)
-        kind, p1, p2 = _noise_args(noise, model.nx_ + (model.nu_ if on_inputs else 0))
-        args = (
-            model._features(),
-            model.X_train_,
-            model.U_train_,
-            model.gram_,
-            model.cross_,
-            kind,
-            p1,
-            p2,
+        m = _fitted_with_data(model)
+        if estimator not in ESTIMATORS:
+            raise _core.KoopfastError(
+                f"estimator must be one of {', '.join(map(repr, ESTIMATORS))}, got {estimator!r}"
+            )
+        self.model, self.noise, self.estimator = model, noise, estimator
+        self.n_samples = check_count(n_samples, "n_samples", 0, 100_000)
+        self.n_blocks = check_count(n_blocks, "n_blocks", 0, 100_000)
+        self.gap_tol = check_fraction(gap_tol, "gap_tol")
+        self.random_state, self.on_inputs = random_state, bool(on_inputs)
+        core_noise = noise_model(noise, m.nx + (m.nu if on_inputs else 0))
+        self.core_ = m.noise_sensitivity(
+            core_noise,
+            estimator,
+            self.n_samples,
+            _seed(random_state),
+            self.n_blocks,
+            self.gap_tol,
         )
-        res = _core.noise_mean_delta_koopman(*args, order, **model._reg())
-        _warn_rank(model, res)
-        self.delta_koopman_ = res["delta_koopman"]
-        self.delta_gram_, self.delta_cross_ = res["delta_gram"], res["delta_cross"]
-        self.perturbed_rank_ = int(res["perturbed_rank"])
-        seed = np.random.SeedSequence(random_state).generate_state(1, np.uint64)[0]
-        self.ensemble_ = _core.noise_ensemble(*args, self.n_samples, int(seed), **model._reg())
+        if self.core_.fallback_reason is not None:
+            warnings.warn(
+                f"the {estimator} estimator is not available: {self.core_.fallback_reason}; "
+                f"using {self.core_.estimator}",
+                DeconvolutionWarning,
+                stacklevel=2,
+            )
+        _warn_rank(m.rank, self.core_.perturbed_rank)
         self._eig = None
 
+    # -- the estimate --------------------------------------------------------------------------
+    @property
+    def estimator_(self) -> str:
+        return self.core_.estimator
+
+    @property
+    def fallback_reason_(self) -> str | None:
+        return self.core_.fallback_reason
+
+    @property
+    def delta_koopman_(self) -> np.ndarray:
+        return self.core_.delta_koopman
+
+    @property
+    def clean_koopman_(self) -> np.ndarray:
+        return self.core_.clean_koopman
+
+    @property
+    def delta_gram_(self) -> np.ndarray | None:
+        return self.core_.delta_gram
+
+    @property
+    def delta_cross_(self) -> np.ndarray | None:
+        return self.core_.delta_cross
+
+    @property
+    def perturbed_rank_(self) -> int | None:
+        return self.core_.perturbed_rank
+
+    @property
+    def n_dropped_(self) -> int:
+        return self.core_.n_dropped
+
+    @property
+    def ensemble_(self) -> np.ndarray:
+        return self.core_.ensemble
+
+    @property
+    def band_(self) -> str:
+        return self.core_.band
+
     # -- spectrum ------------------------------------------------------------------------------
-    def _eigen(self) -> dict | None:
+    def _eigen(self):
         if self._eig is None:
             try:
-                self._eig = _core.eigen_sensitivity(
-                    self.model.koopman_operator_, self.delta_koopman_, self.gap_tol
-                )
+                self._eig = self.core_.eigen()
             except _core.NearRepeatedEigenvaluesError as e:
                 warnings.warn(str(e), ModalFallbackWarning, stacklevel=3)
-                self._eig = {}
+                self._eig = False
         return self._eig or None
 
     @property
     def delta_eigenvalues_(self):
         e = self._eigen()
-        return None if e is None else e["delta_eigenvalues"]
+        return None if e is None else e.delta_eigenvalues
 
     @property
     def delta_eigenvectors_(self):
         e = self._eigen()
-        return None if e is None else e["delta_eigenvectors"]
+        return None if e is None else e.delta_eigenvectors
 
     @property
     def delta_left_eigenvectors_(self):
         e = self._eigen()
-        return None if e is None else e["delta_left_eigenvectors"]
+        return None if e is None else e.delta_left_eigenvectors
 
     def spectral_margin(self) -> dict:
         """Eigenvalue moduli before and after the estimated shift, and which modes the noise moves
@@ -215,9 +289,15 @@ class NoiseSensitivity:
     def eigen_tensors(self, max_q: int = 24):
         """The paper's per-element tensors ``c_lambda`` (Q,Q,Q), ``c_xi`` and ``c_w`` (Q,Q,Q,Q),
         indexed [q, a, b(, r)]. Q^4 numbers: for small Q and inspection only."""
-        return _core.paper_tensors(self.model.koopman_operator_, max_q)
+        return self.model._m().paper_tensors(check_count(max_q, "max_q", 1, 256))
 
     # -- prediction error ----------------------------------------------------------------------
+    @staticmethod
+    def _options(method, n_modes, horizon) -> tuple:
+        if n_modes is not None:
+            n_modes = check_count(n_modes, "n_modes", 0, 2**31)
+        return method, n_modes, check_count(horizon, "horizon", 1, 2**63 - 1)
+
     def error_matrix(
         self, method: str = "direct", n_modes: int | None = None, horizon: int = 1
     ) -> np.ndarray:
@@ -229,114 +309,52 @@ class NoiseSensitivity:
         ``horizon=n`` uses the divided-difference formula. With near-repeated eigenvalues the modal
         path falls back to the direct one with a warning (all modes) or refuses (truncated).
         """
-        if method not in ("direct", "modal"):
-            raise _core.KoopfastError(f"method must be 'direct' or 'modal', got {method!r}")
-        if int(horizon) != horizon or horizon < 1:
-            raise _core.KoopfastError(f"horizon must be a positive integer, got {horizon!r}")
-        m = self.model
-        k, dk, sel = m.koopman_operator_, self.delta_koopman_, [int(s) for s in m.selection_]
-        q = m.n_features_
-        if n_modes is not None and not (1 <= n_modes <= q):
-            raise _core.KoopfastError(f"n_modes must be in 1..{q}, got {n_modes!r}")
-        if method == "modal":
-            try:
-                if horizon > 1:
-                    if n_modes is not None and n_modes < q:
-                        raise _core.KoopfastError("n_modes with horizon > 1 is not supported")
-                    return _core.horizon_error_matrix(k, dk, sel, int(horizon), True, self.gap_tol)
-                kept = self._kept_modes(q if n_modes is None else n_modes)
-                return _core.modal_error_matrix(k, dk, sel, kept, self.gap_tol)
-            except _core.NearRepeatedEigenvaluesError as e:
-                if n_modes is not None and n_modes < q:
-                    raise
-                warnings.warn(f"{e}; using the direct formula", ModalFallbackWarning, stacklevel=2)
-        if horizon == 1:
-            return np.ascontiguousarray(dk[:, sel])
-        return _core.horizon_error_matrix(k, dk, sel, int(horizon), False, self.gap_tol)
-
-    def _kept_modes(self, r: int) -> list[int]:
-        lam = self.model.eigenvalues_
-        kept = list(range(r))
-        if r < len(lam) and abs(lam[r - 1].imag) > 0 and np.isclose(lam[r], np.conj(lam[r - 1])):
-            kept.append(r)
-        return kept
+        d, note = self.core_.error_matrix(*self._options(method, n_modes, horizon))
+        _note(note)
+        return d
 
     def prediction_error(
         self, x, u=None, method: str = "direct", n_modes: int | None = None, horizon: int = 1
     ) -> np.ndarray:
         """Estimated error of the state prediction, ``pred(K_fitted) - pred(K_clean)``:
         (nx,) for one point, (n, nx) for a batch. See ``error_matrix`` for the options."""
-        m = self.model
-        z, single = points(x, u, m.nx_, m.nu_)
-        psi = m.dictionary_.evaluate(z)["values"]
-        err = psi @ self.error_matrix(method, n_modes, horizon)[:, : m.nx_]
-        return err[0] if single else err
+        opts = self._options(method, n_modes, horizon)
+        if self.model._custom:
+            psi, single = self.model._user_features(x, u)
+            err, note = self.core_.prediction_error_features(psi, *opts)
+            err = err[0] if single else err
+        else:
+            err, note = self.core_.prediction_error(x, u, *opts)
+        _note(note)
+        return err
 
     def prediction_std(self, x, u=None) -> np.ndarray:
-        """Per-step standard deviation of the one-step state error over the noise ensemble."""
-        m = self.model
-        z, single = points(x, u, m.nx_, m.nu_)
-        psi = m.dictionary_.evaluate(z)["values"]
-        if self.n_samples == 0:
-            s = np.zeros((len(z), m.nx_))
-        else:
-            e = np.einsum("nq,sqk->snk", psi, self.ensemble_[:, :, : m.nx_])
-            s = np.sqrt(np.mean(e**2, axis=0))
-        return s[0] if single else s
+        """Per-point standard deviation of the one-step state error over the band's members."""
+        if self.model._custom:
+            psi, single = self.model._user_features(x, u)
+            s = self.core_.prediction_std_features(psi)
+            return s[0] if single else s
+        return self.core_.prediction_std(x, u)
 
     def corrected_model(self) -> EDMDc:
-        """The fitted model with ``K - delta_koopman_`` (the estimate of the clean model)."""
-        return self.model.with_koopman_operator(self.model.koopman_operator_ - self.delta_koopman_)
+        """The fitted model with the estimated clean operator ``clean_koopman_``."""
+        return self.model.with_koopman_operator(self.clean_koopman_)
 
     def online(
         self, outputs: str = "state", method: str = "direct", n_modes: int | None = None
-    ) -> OnlineEstimator:
-        """The per-step estimator for control loops (everything else precomputed here).
+    ) -> _core.OnlineEstimator:
+        """The per-step estimator for control loops (everything else precomputed here):
+        ``pred, err, std = est.step(x, u)``, also ``est.corrected(x, u)``, ``est.step_batch``.
 
         ``outputs="state"`` reports the nx state entries, ``"all"`` also the predicted input.
+        One estimator may be called from many threads at once.
         """
-        if outputs not in ("state", "all"):
-            raise _core.KoopfastError(f"outputs must be 'state' or 'all', got {outputs!r}")
-        m = self.model
-        if m._custom:
+        if self.model._custom:
             raise _core.KoopfastError("the online estimator needs a built-in (Rust) dictionary")
-        sel = m.selection_
-        f = np.ascontiguousarray(m.koopman_operator_[:, sel])
-        d = np.ascontiguousarray(self.error_matrix(method, n_modes))
-        n_out = m.nx_ if outputs == "state" else m.nx_ + m.nu_
-        return OnlineEstimator(
-            _core.OnlineEstimator(m.dictionary_, f, d, np.ascontiguousarray(self.ensemble_), n_out),
-            m.nx_,
-            m.nu_,
-        )
+        est, note = self.core_.online(outputs, *self._options(method, n_modes, 1)[:2])
+        _note(note)
+        return est
 
 
-class OnlineEstimator:
-    """Per-step evaluation in Rust: ``pred, err, std = est.step(x, u)``.
-
-    ``pred`` is the fitted model's one-step prediction, ``err`` its estimated error
-    (``pred - err`` estimates the clean model's prediction), ``std`` the ensemble spread.
-    """
-
-    def __init__(self, core: _core.OnlineEstimator, nx: int, nu: int):
-        self._core, self.nx, self.nu = core, nx, nu
-
-    def step(self, x, u):
-        """x (nx,), u (nu,) -> (pred, err, std), each (n_out,)."""
-        return self._core.step(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64))
-
-    def corrected(self, x, u) -> np.ndarray:
-        """The corrected one-step prediction ``Psi (K - dK) B``: (n_out,)."""
-        return self._core.corrected(
-            np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64)
-        )
-
-    def step_batch(self, X, U):
-        """X (n, nx), U (n, nu) -> (pred, err, std), each (n, n_out)."""
-        X = as_matrix(X, "X", ncols=self.nx)
-        U = as_matrix(U, "U", ncols=self.nu)
-        return self._core.step_batch(X, U)
-
-    @property
-    def n_samples(self) -> int:
-        return self._core.n_samples
+#: The online estimator is the core's class itself (no Python layer on the per-step path).
+OnlineEstimator = _core.OnlineEstimator

@@ -211,7 +211,12 @@ def run_study(cfg: RobotStudyConfig, progress=None) -> dict:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # rank warnings are reported via the numbers
                 noisy = EDMDc(_dictionary(cfg)).fit(Xn, U)
-                sens = NoiseSensitivity(noisy, noise, order=cfg.order, n_samples=0)
+                sens = NoiseSensitivity(
+                    noisy,
+                    noise,
+                    estimator={1: "first_order", 2: "second_order"}[cfg.order],
+                    n_samples=0,
+                )
             c_noisy = KoopmanController(noisy, name="Noisy", **kw)
             c_prop = KoopmanController(noisy, sens, name="Proposed", **kw)
             trajs = dict(base)

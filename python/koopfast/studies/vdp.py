@@ -12,9 +12,9 @@ Grid: ``M`` snapshot pairs x noise level ``c`` x trials. One trial:
 4. estimators of ``e_t`` from the noisy model:
 
    * ``first_order_exact``: ``Psi(z_t) delta_koopman(noisy, dX) B``, ``dX`` the realized noise;
-   * ``first_order_mean``: ``NoiseSensitivity(order=1, n_samples=0)``, the noise mean only
+   * ``first_order_mean``: ``NoiseSensitivity(estimator="first_order", n_samples=0)``, the noise mean only
      (the paper's practical form);
-   * ``second_order``: ``NoiseSensitivity(order=2, n_samples=S)``, mean and covariance;
+   * ``second_order``: ``NoiseSensitivity(estimator="second_order", n_samples=S)``, mean and covariance;
    * ``second_order_band``: that estimate with the ensemble's per-step standard deviation
      ``sigma_t`` (``prediction_std``).
 
@@ -227,13 +227,13 @@ def accumulate_chunk(data: TrialData, which: str, k: int, spec: TrialSpec) -> Gr
     return acc.add(_aligned(X[start:stop]), _aligned(data.U[start:stop]))
 
 
-def _merge(spec: TrialSpec, accs: Sequence[GramAccumulator], nx: int, nu: int) -> EDMDc:
+def _merge(spec: TrialSpec, accs: Sequence[GramAccumulator], nx: int, nu: int, X=None, U=None):
     total = GramAccumulator(_template(spec), nx, nu)  # fresh: the inputs are left untouched
     for a in accs:
         total.merge(a)
     if total.n_pairs != spec.n_pairs:
         raise RuntimeError(f"chunks hold {total.n_pairs} pairs, expected {spec.n_pairs}")
-    return total.to_model()
+    return total.to_model(X, U)
 
 
 def _fit_models(spec, data, clean_accs, noisy_accs) -> tuple[EDMDc, EDMDc]:
@@ -241,9 +241,8 @@ def _fit_models(spec, data, clean_accs, noisy_accs) -> tuple[EDMDc, EDMDc]:
         return _template(spec).fit(data.X, data.U), _template(spec).fit(data.Xn, data.U)
     nx, nu = data.X.shape[1], data.U.shape[1]
     clean = _merge(spec, clean_accs, nx, nu)
-    noisy = _merge(spec, noisy_accs, nx, nu)
-    # The sensitivities read the full noisy training trajectory (documented attribute).
-    noisy.X_train_, noisy.U_train_ = [data.Xn], [data.U]
+    # The sensitivities read the full noisy training trajectory (kept on the model, not refitted).
+    noisy = _merge(spec, noisy_accs, nx, nu, data.Xn, data.U)
     return clean, noisy
 
 
@@ -297,10 +296,14 @@ def finish_trial(spec: TrialSpec, data: TrialData, clean_accs=None, noisy_accs=N
         psi = noisy.transform(xt, ut)
         dk = delta_koopman(noisy, data.dX)
         est = {"first_order_exact": psi @ dk[:, noisy.selection_[:nx]]}
-        s1 = NoiseSensitivity(noisy, data.noise, order=1, n_samples=0)
+        s1 = NoiseSensitivity(noisy, data.noise, estimator="first_order", n_samples=0)
         est["first_order_mean"] = s1.prediction_error(xt, ut)
         s2 = NoiseSensitivity(
-            noisy, data.noise, order=2, n_samples=spec.n_samples, random_state=data.ensemble_seed
+            noisy,
+            data.noise,
+            estimator="second_order",
+            n_samples=spec.n_samples,
+            random_state=data.ensemble_seed,
         )
         est["second_order"] = s2.prediction_error(xt, ut)
         std = s2.prediction_std(xt, ut)
@@ -750,8 +753,8 @@ _SETTING = """\
   predictions from the visited true states.
 - True error: prediction with K(noisy) minus prediction with K(clean).
 - Estimators: **first order, exact** = `delta_koopman(noisy, dX)` with the realized noise `dX`;
-  **first order, mean** = `NoiseSensitivity(order=1, n_samples=0)` (the paper's practical form);
-  **second order** = `NoiseSensitivity(order=2, n_samples={S})`; **band** = the second-order
+  **first order, mean** = `NoiseSensitivity(estimator="first_order", n_samples=0)` (the paper's practical form);
+  **second order** = `NoiseSensitivity(estimator="second_order", n_samples={S})`; **band** = the second-order
   estimate +- {k:g} x `prediction_std` (the ensemble's per-step standard deviation).
 - Scores per trial: MSE = mean over test steps of (estimate - true)^2 (paper eq. mse);
   ratio = MSE / MSE(true) (1 = no better than predicting zero; lower is better). Tables show the

@@ -66,6 +66,7 @@ impl FeatureMap for AnyDictionary {
 
 /// Features evaluated elsewhere, one entry per trajectory (rows x Q, rows x Q x nz, and optionally
 /// rows x Q x nz x nz, row-major).
+#[derive(Clone, Debug)]
 pub struct Precomputed {
     q: usize,
     nz: usize,
@@ -124,6 +125,16 @@ impl Precomputed {
         })
     }
 
+    /// The feature values (rows x Q), Jacobians and optional Hessians of trajectory `k`.
+    #[allow(clippy::type_complexity)]
+    pub fn parts(&self, k: usize) -> (&[f64], &[f64], Option<&[f64]>) {
+        (
+            &self.psi[k],
+            &self.jac[k],
+            self.hess.as_ref().map(|h| &h[k][..]),
+        )
+    }
+
     /// Rows stored for trajectory `k`.
     pub fn rows(&self, k: usize) -> usize {
         self.psi.get(k).map_or(0, |p| p.len() / self.q.max(1))
@@ -179,4 +190,37 @@ impl FeatureMap for Precomputed {
             }
         }
     }
+}
+
+/// Values (rows x Q), and optionally Jacobians (rows x Q x nz) and second derivatives
+/// (rows x Q x nz x nz), of a dictionary at `rows` points `z` (rows x nz), all row-major.
+pub fn evaluate_rows(
+    d: &dyn Dictionary,
+    z: &[f64],
+    rows: usize,
+    psi: &mut [f64],
+    mut jac: Option<&mut [f64]>,
+    mut hess: Option<&mut [f64]>,
+) -> Result<()> {
+    let (q, nz) = (d.n_features(), d.dim_z());
+    let ok = z.len() == rows * nz
+        && psi.len() == rows * q
+        && jac.as_ref().is_none_or(|j| j.len() == rows * q * nz)
+        && hess.as_ref().is_none_or(|h| h.len() == rows * q * nz * nz);
+    if !ok {
+        return Err(KoopError::Shape(format!(
+            "z must be ({rows}, {nz}) and the outputs ({rows}, {q}[, {nz}[, {nz}]])"
+        )));
+    }
+    crate::error::check_finite("z", z.iter().copied())?;
+    let (wj, wh) = (q * nz, q * nz * nz);
+    for r in 0..rows {
+        let j = jac.as_deref_mut().map(|j| &mut j[r * wj..(r + 1) * wj]);
+        let h = hess.as_deref_mut().map(|h| &mut h[r * wh..(r + 1) * wh]);
+        d.eval(&z[r * nz..(r + 1) * nz], &mut psi[r * q..(r + 1) * q], j, h);
+    }
+    crate::error::check_finite(
+        "the dictionary's values (z too large?)",
+        psi.iter().copied(),
+    )
 }

@@ -17,8 +17,12 @@ pub struct OnlineEstimator {
     /// Row-major Q x width coefficients.
     coef: Vec<f64>,
     width: usize,
-    psi: Vec<f64>,
-    out: Vec<f64>,
+}
+
+thread_local! {
+    // Per-thread scratch (features, then the product): `step` takes `&self`, so one estimator
+    // serves many threads at once without locks, and a step allocates nothing after the first.
+    static SCRATCH: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 impl OnlineEstimator {
@@ -58,40 +62,142 @@ impl OnlineEstimator {
             n_samples,
             coef,
             width,
-            psi: vec![0.0; q],
-            out: vec![0.0; width],
         })
     }
 
     pub fn dim_z(&self) -> usize {
         self.nz
     }
+    pub fn n_features(&self) -> usize {
+        self.q
+    }
     pub fn n_samples(&self) -> usize {
         self.n_samples
     }
 
-    /// One step at `z = [x, u]`: writes the first `pred.len()` outputs of the prediction
-    /// `Psi F`, the estimated error `Psi D` and its standard deviation over the ensemble (root mean
-    /// square of `Psi D_s`: the draws are zero-mean; zero without ensemble).
-    pub fn step(&mut self, z: &[f64], pred: &mut [f64], err: &mut [f64], std: &mut [f64]) {
+    /// One step at `z = [x, u]` (finite, len nz): writes the first `pred.len()` outputs of the
+    /// prediction `Psi F`, the estimated error `Psi D` and its standard deviation over the
+    /// ensemble (root mean square of `Psi D_s`: the members are zero-mean; zero without
+    /// ensemble). A non-finite output (a state far outside the data) is an error, not a number.
+    pub fn step(
+        &self,
+        z: &[f64],
+        pred: &mut [f64],
+        err: &mut [f64],
+        std: &mut [f64],
+    ) -> Result<()> {
         let (q, nz, w) = (self.q, self.nz, self.width);
-        self.dict.eval(z, &mut self.psi, None, None);
-        row_times_matrix(&self.psi[..q], &self.coef, w, &mut self.out);
-        let n = pred.len().min(nz);
-        pred[..n].copy_from_slice(&self.out[..n]);
-        err[..n].copy_from_slice(&self.out[nz..nz + n]);
-        for (i, s) in std[..n].iter_mut().enumerate() {
-            let mut acc = 0.0;
-            for k in 0..self.n_samples {
-                let v = self.out[(2 + k) * nz + i];
-                acc += v * v;
-            }
-            *s = if self.n_samples > 0 {
-                (acc / self.n_samples as f64).sqrt()
-            } else {
-                0.0
-            };
+        let n = pred.len();
+        if z.len() != nz || n > nz || err.len() != n || std.len() != n {
+            return Err(KoopError::Shape(format!(
+                "a step takes z of length {nz} and at most {nz} outputs, got {} and {n}",
+                z.len()
+            )));
         }
+        if z.iter().any(|v| !v.is_finite()) {
+            return Err(KoopError::NonFinite(
+                "x or u has NaN or infinite values".into(),
+            ));
+        }
+        SCRATCH.with_borrow_mut(|buf| {
+            if buf.len() < q + w {
+                buf.resize(q + w, 0.0);
+            }
+            let (psi, out) = buf.split_at_mut(q);
+            let out = &mut out[..w];
+            self.dict.eval(z, psi, None, None);
+            row_times_matrix(psi, &self.coef, w, out);
+            pred.copy_from_slice(&out[..n]);
+            err.copy_from_slice(&out[nz..nz + n]);
+            ensemble_rms(&out[2 * nz..], nz, self.n_samples, std);
+        });
+        if pred
+            .iter()
+            .chain(err.iter())
+            .chain(std.iter())
+            .all(|v| v.is_finite())
+        {
+            Ok(())
+        } else {
+            Err(KoopError::NonFinite(
+                "the online step produced NaN or infinite values (the state is too large for \
+                 this model?)"
+                    .into(),
+            ))
+        }
+    }
+
+    /// The corrected prediction `Psi (F - D)`: the estimated clean model's, first `out.len()`
+    /// outputs.
+    pub fn corrected(&self, z: &[f64], out: &mut [f64]) -> Result<()> {
+        let n = out.len();
+        let mut e = [0.0; 64];
+        let mut s = [0.0; 64];
+        if n > 64 {
+            return Err(KoopError::Shape("at most 64 outputs".into()));
+        }
+        self.step(z, out, &mut e[..n], &mut s[..n])?;
+        for (o, e) in out.iter_mut().zip(&e[..n]) {
+            *o -= e;
+        }
+        Ok(())
+    }
+
+    /// `n` steps at once: `z` is n x nz, each output n x `k` (row-major, `k <= nz`), in parallel
+    /// for large batches.
+    pub fn step_batch(
+        &self,
+        z: &[f64],
+        pred: &mut [f64],
+        err: &mut [f64],
+        std: &mut [f64],
+        k: usize,
+    ) -> Result<()> {
+        use rayon::prelude::*;
+        let nz = self.nz;
+        let n = z.len() / nz.max(1);
+        if z.len() != n * nz || pred.len() != n * k || err.len() != n * k || std.len() != n * k {
+            return Err(KoopError::Shape(format!(
+                "step_batch takes z (n, {nz}) and outputs (n, {k})"
+            )));
+        }
+        if k == 0 {
+            return Ok(());
+        }
+        const CHUNK: usize = 256;
+        z.par_chunks(CHUNK * nz)
+            .zip(pred.par_chunks_mut(CHUNK * k))
+            .zip(err.par_chunks_mut(CHUNK * k))
+            .zip(std.par_chunks_mut(CHUNK * k))
+            .try_for_each(|(((zc, pc), ec), sc)| {
+                for r in 0..zc.len() / nz {
+                    let o = r * k..(r + 1) * k;
+                    self.step(
+                        &zc[r * nz..(r + 1) * nz],
+                        &mut pc[o.clone()],
+                        &mut ec[o.clone()],
+                        &mut sc[o],
+                    )?;
+                }
+                Ok(())
+            })
+    }
+}
+
+/// Per output `i < std.len()`: the root mean square over the `n_samples` members of the values
+/// `v[s * nz + i]` (zero without members). The spread of every ensemble and jackknife band.
+pub fn ensemble_rms(v: &[f64], nz: usize, n_samples: usize, std: &mut [f64]) {
+    for (i, s) in std.iter_mut().enumerate() {
+        let mut acc = 0.0;
+        for k in 0..n_samples {
+            let x = v[k * nz + i];
+            acc += x * x;
+        }
+        *s = if n_samples > 0 {
+            (acc / n_samples as f64).sqrt()
+        } else {
+            0.0
+        };
     }
 }
 

@@ -1534,7 +1534,7 @@ fn online_step_matches_hand_computation() {
     let f = rng.mat(q, nz, -1.0, 1.0);
     let d = rng.mat(q, nz, -0.1, 0.1);
     let ens: Vec<Mat<f64>> = (0..5).map(|_| rng.mat(q, nz, -0.1, 0.1)).collect();
-    let mut est = OnlineEstimator::new(dict.clone(), &f, &d, &ens).unwrap();
+    let est = OnlineEstimator::new(dict.clone(), &f, &d, &ens).unwrap();
     assert_eq!((est.dim_z(), est.n_samples()), (3, 5));
     let mut psi = vec![0.0; q];
     for _ in 0..5 {
@@ -1544,7 +1544,7 @@ fn online_step_matches_hand_computation() {
         let (pf, pd) = (&p * &f, &p * &d);
         let pe: Vec<Mat<f64>> = ens.iter().map(|m| &p * m).collect();
         let (mut pred, mut err, mut std) = (vec![0.0; 3], vec![0.0; 3], vec![0.0; 3]);
-        est.step(&z, &mut pred, &mut err, &mut std);
+        est.step(&z, &mut pred, &mut err, &mut std).unwrap();
         for i in 0..3 {
             let rms = (pe.iter().map(|m| m[(0, i)].powi(2)).sum::<f64>() / 5.0).sqrt();
             assert!((pred[i] - pf[(0, i)]).abs() <= 1e-13 * pf[(0, i)].abs().max(1.0));
@@ -1557,16 +1557,17 @@ fn online_step_matches_hand_computation() {
         }
         // Only the states requested.
         let (mut p2, mut e2, mut s2) = (vec![0.0; 2], vec![0.0; 2], vec![0.0; 2]);
-        est.step(&z, &mut p2, &mut e2, &mut s2);
+        est.step(&z, &mut p2, &mut e2, &mut s2).unwrap();
         assert_eq!(
             (&p2[..], &e2[..], &s2[..]),
             (&pred[..2], &err[..2], &std[..2])
         );
     }
     // No ensemble: zero spread.
-    let mut est0 = OnlineEstimator::new(dict.clone(), &f, &d, &[]).unwrap();
+    let est0 = OnlineEstimator::new(dict.clone(), &f, &d, &[]).unwrap();
     let (mut pred, mut err, mut std) = (vec![0.0; 3], vec![0.0; 3], vec![1.0; 3]);
-    est0.step(&[0.1, 0.2, 0.3], &mut pred, &mut err, &mut std);
+    est0.step(&[0.1, 0.2, 0.3], &mut pred, &mut err, &mut std)
+        .unwrap();
     assert_eq!(std, vec![0.0; 3]);
     // Shapes and finiteness.
     let wrong = Mat::<f64>::zeros(q, 2);

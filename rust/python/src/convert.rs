@@ -1,0 +1,231 @@
+//! numpy <-> core conversion: array-likes in (coerced to contiguous float64 once, with one wording
+//! per error), fresh read-only arrays out.
+
+use faer::{c64, Mat, MatRef};
+use numpy::ndarray::{Array1, Array2, Array3, ArrayD, IxDyn};
+use numpy::npyffi::flags::NPY_ARRAY_WRITEABLE;
+use numpy::{
+    AllowTypeChange, IntoPyArray, PyArray, PyArray1, PyArray2, PyArray3, PyArrayDyn,
+    PyArrayLikeDyn, PyReadonlyArray2, PyUntypedArrayMethods,
+};
+use pyo3::prelude::*;
+
+use crate::errors::ShapeError;
+
+/// A float64 array-like (any dtype, layout or nesting numpy can coerce), as contiguous row-major
+/// values with its shape. Borrowed from the caller's array when it already is contiguous float64.
+pub struct Values<'py> {
+    array: numpy::PyReadonlyArrayDyn<'py, f64>,
+    copy: Option<Vec<f64>>,
+}
+
+impl<'py> Values<'py> {
+    pub fn extract(obj: &Bound<'py, PyAny>, name: &str) -> PyResult<Self> {
+        let like: PyArrayLikeDyn<'py, f64, AllowTypeChange> = obj.extract().map_err(|_| {
+            pyo3::exceptions::PyTypeError::new_err(format!(
+                "{name} must be an array of numbers, got {}",
+                obj.get_type()
+                    .name()
+                    .map(|n| n.to_string())
+                    .unwrap_or_default()
+            ))
+        })?;
+        let array: numpy::PyReadonlyArrayDyn<'py, f64> = (*like).clone();
+        // `as_slice` also accepts Fortran order; only C order is row-major.
+        let copy = if array.is_c_contiguous() && array.as_slice().is_ok() {
+            None
+        } else {
+            Some(array.as_array().iter().copied().collect())
+        };
+        Ok(Values { array, copy })
+    }
+
+    pub fn shape(&self) -> &[usize] {
+        self.array.shape()
+    }
+
+    pub fn ndim(&self) -> usize {
+        self.array.ndim()
+    }
+
+    pub fn slice(&self) -> &[f64] {
+        match &self.copy {
+            Some(c) => c,
+            // Contiguous: checked at extraction.
+            None => self.array.as_slice().unwrap_or(&[]),
+        }
+    }
+}
+
+/// Query points `z = [x, u]`: `x` (nx,) with `u` (nu,) for one point, or (n, nx) with (n, nu)
+/// for a batch; `u` may be omitted for an autonomous model (nu = 0), or `x` may hold the whole
+/// `z` rows (nx + nu columns) when `u` is None.
+pub struct Points {
+    pub z: Vec<f64>,
+    pub rows: usize,
+    pub single: bool,
+}
+
+impl Points {
+    pub fn extract(
+        x: &Bound<'_, PyAny>,
+        u: Option<&Bound<'_, PyAny>>,
+        nx: usize,
+        nu: usize,
+    ) -> PyResult<Self> {
+        let xv = Values::extract(x, "x")?;
+        let single = xv.ndim() == 1;
+        let (rows, xcols) = match xv.shape() {
+            [c] => (1, *c),
+            [r, c] => (*r, *c),
+            s => {
+                return Err(ShapeError::new_err(format!(
+                    "x must be ({nx},) or (n, {nx}), got shape {s:?}"
+                )))
+            }
+        };
+        let nz = nx + nu;
+        let uv = match u {
+            Some(u) if !u.is_none() => Some(Values::extract(u, "u")?),
+            _ => None,
+        };
+        let Some(uv) = uv else {
+            if xcols == nz {
+                return Ok(Points {
+                    z: xv.slice().to_vec(),
+                    rows,
+                    single,
+                });
+            }
+            return Err(ShapeError::new_err(if nu == 0 {
+                format!("x must be ({nx},) or (n, {nx}), got shape {:?}", xv.shape())
+            } else {
+                format!(
+                    "u must be ({nu},) or (n, {nu}) with x (or give z = [x, u] rows of {nz} columns); got x of shape {:?} and no u",
+                    xv.shape()
+                )
+            }));
+        };
+        if xcols != nx {
+            return Err(ShapeError::new_err(format!(
+                "x must be ({nx},) or (n, {nx}), got shape {:?}",
+                xv.shape()
+            )));
+        }
+        // One column of inputs may come as a 1-D array of n values.
+        let ucols_ok = match uv.shape() {
+            [c] if single => *c == nu,
+            [n] if !single && nu == 1 => *n == rows,
+            [r, c] if !single => *r == rows && *c == nu,
+            _ => false,
+        };
+        if !ucols_ok {
+            return Err(ShapeError::new_err(format!(
+                "u must be ({nu},) or (n, {nu}) matching x of shape {:?}, got shape {:?}",
+                xv.shape(),
+                uv.shape()
+            )));
+        }
+        let (xs, us) = (xv.slice(), uv.slice());
+        let mut z = Vec::with_capacity(rows * nz);
+        for r in 0..rows {
+            z.extend_from_slice(&xs[r * nx..(r + 1) * nx]);
+            z.extend_from_slice(&us[r * nu..(r + 1) * nu]);
+        }
+        Ok(Points { z, rows, single })
+    }
+
+    /// `values` (rows x k, row-major) as a read-only (k,) or (rows, k) array.
+    pub fn output<'py>(&self, py: Python<'py>, values: Vec<f64>, k: usize) -> Bound<'py, PyAny> {
+        if self.single {
+            readonly(PyArray1::from_vec(py, values)).into_any()
+        } else {
+            readonly(
+                Array2::from_shape_vec((self.rows, k), values)
+                    .expect("rows x k values")
+                    .into_pyarray(py),
+            )
+            .into_any()
+        }
+    }
+}
+
+/// Marks a fresh array read-only, so that editing an attribute's array in place is an error
+/// instead of a silent no-op (the model keeps its own copy).
+pub fn readonly<T, D>(a: Bound<'_, PyArray<T, D>>) -> Bound<'_, PyArray<T, D>> {
+    // SAFETY: `a` is a valid array object that this module just created and nobody borrows.
+    unsafe {
+        (*a.as_array_ptr()).fields.flags &= !NPY_ARRAY_WRITEABLE;
+    }
+    a
+}
+
+pub fn mat_ref<'a>(a: &'a PyReadonlyArray2<'_, f64>, name: &str) -> PyResult<MatRef<'a, f64>> {
+    let s = a.shape();
+    Ok(MatRef::from_row_major_slice(slice2(a, name)?, s[0], s[1]))
+}
+
+/// A (rows, cols) float64 array-like as an owned matrix.
+pub fn matrix(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Mat<f64>> {
+    let v = Values::extract(obj, name)?;
+    let (r, c) = match v.shape() {
+        [r, c] => (*r, *c),
+        s => {
+            return Err(ShapeError::new_err(format!(
+                "{name} must be a 2-D array, got shape {s:?}"
+            )))
+        }
+    };
+    let s = v.slice();
+    Ok(Mat::from_fn(r, c, |i, j| s[i * c + j]))
+}
+
+/// A 1-D float64 array-like as a vector.
+pub fn vector(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<f64>> {
+    let v = Values::extract(obj, name)?;
+    if v.ndim() != 1 {
+        return Err(ShapeError::new_err(format!(
+            "{name} must be a 1-D array, got shape {:?}",
+            v.shape()
+        )));
+    }
+    Ok(v.slice().to_vec())
+}
+
+pub fn np2<'py>(py: Python<'py>, m: MatRef<'_, f64>) -> Bound<'py, PyArray2<f64>> {
+    readonly(Array2::from_shape_fn((m.nrows(), m.ncols()), |(i, j)| m[(i, j)]).into_pyarray(py))
+}
+
+pub fn np2c<'py>(py: Python<'py>, m: MatRef<'_, c64>) -> Bound<'py, PyArray2<c64>> {
+    readonly(Array2::from_shape_fn((m.nrows(), m.ncols()), |(i, j)| m[(i, j)]).into_pyarray(py))
+}
+
+pub fn np1<'py, T: numpy::Element>(py: Python<'py>, v: Vec<T>) -> Bound<'py, PyArray1<T>> {
+    readonly(Array1::from_vec(v).into_pyarray(py))
+}
+
+/// `(S, r, c)` from S matrices of one shape (`(0, r, c)` when empty).
+pub fn np3<'py>(py: Python<'py>, ms: &[Mat<f64>], r: usize, c: usize) -> Bound<'py, PyArray3<f64>> {
+    readonly(Array3::from_shape_fn((ms.len(), r, c), |(s, i, j)| ms[s][(i, j)]).into_pyarray(py))
+}
+
+/// A row-major buffer as a read-only array of the given shape.
+pub fn npd<'py, T: numpy::Element>(
+    py: Python<'py>,
+    shape: &[usize],
+    v: Vec<T>,
+) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
+    let a = ArrayD::from_shape_vec(IxDyn(shape), v)
+        .map_err(|e| ShapeError::new_err(format!("internal shape error: {e}")))?;
+    Ok(readonly(a.into_pyarray(py)))
+}
+
+/// Row-major contiguous data of a validated 2-D float64 array (the Python layer coerces the
+/// training trajectories once, at the boundary).
+pub fn slice2<'a>(a: &'a PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
+    let err = || ShapeError::new_err(format!("{what} must be a C-contiguous float64 array"));
+    if !a.is_c_contiguous() {
+        return Err(err());
+    }
+    a.as_slice().map_err(|_| err())
+}

@@ -1,0 +1,716 @@
+//! The fitted model, its first-order perturbation result, and the chunk accumulator.
+
+use std::sync::{Arc, Mutex};
+
+use faer::Mat;
+use koopfast::data::{Data, Trajectory};
+use koopfast::edmd::GramAccumulator;
+use koopfast::eigen_sensitivity::paper_tensors;
+use koopfast::features::FeatureMap;
+use koopfast::linalg::Regularization;
+use koopfast::model::{regularization, row_major, FittedModel, TrainingSet};
+use koopfast::sensitivity::{self, DeltaKoopman};
+use numpy::{PyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::PyTuple;
+
+use crate::convert::{mat_ref, matrix, np1, np2, np2c, npd, slice2, Points, Values};
+use crate::dictionary::{features, PyDictionary};
+use crate::errors::{run, run_held, to_py, KoopfastError, ShapeError};
+
+/// Above this many query points the GIL is released while the core evaluates.
+const DETACH_ROWS: usize = 64;
+
+/// Borrowed trajectories as validated core data (the Python layer coerced each array to a
+/// C-contiguous float64 2-D array).
+pub fn data<'a>(
+    xs: &'a [PyReadonlyArray2<'_, f64>],
+    us: &'a [PyReadonlyArray2<'_, f64>],
+) -> PyResult<Data<'a>> {
+    if xs.len() != us.len() {
+        return Err(ShapeError::new_err(format!(
+            "{} state arrays but {} input arrays",
+            xs.len(),
+            us.len()
+        )));
+    }
+    let nx = xs.first().map_or(0, |x| x.shape()[1]);
+    let nu = us.first().map_or(0, |u| u.shape()[1]);
+    let mut ts = Vec::with_capacity(xs.len());
+    for (k, (x, u)) in xs.iter().zip(us).enumerate() {
+        if x.shape()[1] != nx || u.shape()[1] != nu {
+            return Err(ShapeError::new_err(format!(
+                "trajectory {k}: X is {:?} and U is {:?}, but the first has {nx} states and {nu} inputs",
+                x.shape(),
+                u.shape()
+            )));
+        }
+        ts.push(Trajectory {
+            x: slice2(x, "X")?,
+            u: slice2(u, "U")?,
+            len: x.shape()[0],
+        });
+    }
+    Data::new(nx, nu, ts).map_err(to_py)
+}
+
+fn reg_parts(r: Regularization) -> (Option<f64>, Option<f64>) {
+    match r {
+        Regularization::Pinv { rcond } => (Some(rcond), None),
+        Regularization::Tikhonov { alpha } => (None, Some(alpha)),
+    }
+}
+
+/// Lists of state and input arrays, one per trajectory.
+type Arrays<'py> = (Vec<Bound<'py, PyAny>>, Vec<Bound<'py, PyAny>>);
+
+fn training_arrays<'py>(py: Python<'py>, t: &TrainingSet) -> PyResult<Arrays<'py>> {
+    let d = t.data();
+    let (mut xs, mut us) = (Vec::new(), Vec::new());
+    for tr in &d.trajectories {
+        xs.push(npd(py, &[tr.len, d.nx], tr.x.to_vec())?.into_any());
+        us.push(npd(py, &[tr.len, d.nu], tr.u.to_vec())?.into_any());
+    }
+    Ok((xs, us))
+}
+
+/// A fitted EDMDc model (immutable; shared safely between threads).
+#[pyclass(module = "koopfast._core", name = "FittedModel", frozen)]
+pub struct PyFittedModel {
+    pub inner: Arc<FittedModel>,
+}
+
+impl PyFittedModel {
+    fn points(&self, x: &Bound<'_, PyAny>, u: Option<&Bound<'_, PyAny>>) -> PyResult<Points> {
+        Points::extract(x, u, self.inner.nx(), self.inner.nu())
+    }
+
+    /// Evaluates `f` on the points, without the GIL for large batches.
+    fn on_points<'py, F>(
+        &self,
+        py: Python<'py>,
+        p: &Points,
+        k: usize,
+        f: F,
+    ) -> PyResult<Bound<'py, PyAny>>
+    where
+        F: Send + FnOnce(&FittedModel, &[f64], usize, &mut [f64]) -> koopfast::Result<()>,
+    {
+        let m = &*self.inner;
+        let mut out = vec![0.0; p.rows * k];
+        if p.rows >= DETACH_ROWS {
+            out = run(py, || {
+                f(m, &p.z, p.rows, &mut out)?;
+                Ok(out)
+            })?;
+        } else {
+            run_held(|| f(m, &p.z, p.rows, &mut out))?;
+        }
+        Ok(p.output(py, out, k))
+    }
+}
+
+#[pymethods]
+impl PyFittedModel {
+    /// Fits EDMDc: `xs[k]` (T_k, nx), `us[k]` (T_k, nu); the data are copied.
+    #[staticmethod]
+    #[pyo3(signature = (features, xs, us, rcond = None, alpha = None))]
+    fn fit(
+        py: Python<'_>,
+        features: &Bound<'_, PyAny>,
+        xs: Vec<PyReadonlyArray2<'_, f64>>,
+        us: Vec<PyReadonlyArray2<'_, f64>>,
+        rcond: Option<f64>,
+        alpha: Option<f64>,
+    ) -> PyResult<Self> {
+        let reg = regularization(rcond, alpha).map_err(to_py)?;
+        let f = self::features(features)?;
+        let d = data(&xs, &us)?;
+        if let koopfast::model::Features::Precomputed(p) = &f {
+            for (k, t) in d.trajectories.iter().enumerate() {
+                if p.rows(k) != t.len {
+                    return Err(ShapeError::new_err(format!(
+                        "precomputed features of trajectory {k} have {} rows, X has {}",
+                        p.rows(k),
+                        t.len
+                    )));
+                }
+            }
+        }
+        let m = run(py, || FittedModel::fit(f, &d, reg))?;
+        Ok(PyFittedModel { inner: Arc::new(m) })
+    }
+
+    /// Rebuilds a pickled model.
+    #[staticmethod]
+    #[pyo3(signature = (features, xs, us, nx, nu, gram, cross, n_pairs, rcond, alpha, koopman_operator))]
+    #[allow(clippy::too_many_arguments)]
+    fn _from_parts(
+        py: Python<'_>,
+        features: &Bound<'_, PyAny>,
+        xs: Option<Vec<PyReadonlyArray2<'_, f64>>>,
+        us: Option<Vec<PyReadonlyArray2<'_, f64>>>,
+        nx: usize,
+        nu: usize,
+        gram: &Bound<'_, PyAny>,
+        cross: &Bound<'_, PyAny>,
+        n_pairs: usize,
+        rcond: Option<f64>,
+        alpha: Option<f64>,
+        koopman_operator: &Bound<'_, PyAny>,
+    ) -> PyResult<Self> {
+        let reg = regularization(rcond, alpha).map_err(to_py)?;
+        let f = self::features(features)?;
+        let (g, a, k) = (
+            matrix(gram, "gram")?,
+            matrix(cross, "cross")?,
+            matrix(koopman_operator, "koopman_operator")?,
+        );
+        let (xs, us) = (xs.unwrap_or_default(), us.unwrap_or_default());
+        let d = if xs.is_empty() {
+            None
+        } else {
+            Some(data(&xs, &us)?)
+        };
+        let m = run(py, || {
+            FittedModel::from_parts(f, d.as_ref(), nx, nu, (g, a, n_pairs), reg, k)
+        })?;
+        Ok(PyFittedModel { inner: Arc::new(m) })
+    }
+
+    fn __reduce__<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+        let m = &*self.inner;
+        let feats: Bound<'py, PyAny> = match m.features() {
+            koopfast::model::Features::Dictionary(d) => {
+                Bound::new(py, PyDictionary { inner: d.clone() })?.into_any()
+            }
+            koopfast::model::Features::Precomputed(p) => {
+                Bound::new(py, crate::dictionary::PyPrecomputed { inner: p.clone() })?.into_any()
+            }
+        };
+        let (xs, us) = match m.training() {
+            Some(t) => {
+                let (x, u) = training_arrays(py, t)?;
+                (Some(x), Some(u))
+            }
+            None => (None, None),
+        };
+        let fit = m.fit_result();
+        let (rcond, alpha) = reg_parts(fit.inverse.regularization);
+        let args = (
+            feats,
+            xs,
+            us,
+            m.nx(),
+            m.nu(),
+            np2(py, fit.g.as_ref()),
+            np2(py, fit.a.as_ref()),
+            fit.n_pairs,
+            rcond,
+            alpha,
+            np2(py, m.koopman().as_ref()),
+        )
+            .into_pyobject(py)?;
+        Ok((py.get_type::<PyFittedModel>().getattr("_from_parts")?, args))
+    }
+
+    /// The same model with another Koopman operator `K` (Q, Q).
+    fn with_koopman_operator(&self, koopman_operator: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let k = matrix(koopman_operator, "koopman_operator")?;
+        Ok(PyFittedModel {
+            inner: Arc::new(self.inner.with_koopman(k).map_err(to_py)?),
+        })
+    }
+
+    #[getter]
+    fn koopman_operator<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray2<f64>> {
+        np2(py, self.inner.koopman().as_ref())
+    }
+    #[getter]
+    fn gram<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray2<f64>> {
+        np2(py, self.inner.fit_result().g.as_ref())
+    }
+    #[getter]
+    fn cross<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray2<f64>> {
+        np2(py, self.inner.fit_result().a.as_ref())
+    }
+    #[getter]
+    fn rank(&self) -> usize {
+        self.inner.fit_result().inverse.rank
+    }
+    #[getter]
+    fn singular_values<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        np1(py, self.inner.fit_result().inverse.singular_values.clone())
+    }
+    #[getter]
+    fn n_pairs(&self) -> usize {
+        self.inner.fit_result().n_pairs
+    }
+    #[getter]
+    fn n_features(&self) -> usize {
+        self.inner.n_features()
+    }
+    #[getter]
+    fn nx(&self) -> usize {
+        self.inner.nx()
+    }
+    #[getter]
+    fn nu(&self) -> usize {
+        self.inner.nu()
+    }
+    #[getter]
+    fn selection(&self) -> Vec<usize> {
+        self.inner.selection().to_vec()
+    }
+    /// `(rcond, alpha)`: one of them is None.
+    #[getter]
+    fn regularization(&self) -> (Option<f64>, Option<f64>) {
+        reg_parts(self.inner.fit_result().inverse.regularization)
+    }
+    #[getter]
+    fn has_training_data(&self) -> bool {
+        self.inner.training().is_some()
+    }
+    #[getter]
+    fn dictionary(&self) -> Option<PyDictionary> {
+        self.inner
+            .features()
+            .dictionary()
+            .map(|d| PyDictionary { inner: d.clone() })
+    }
+
+    /// Copies of the training trajectories: `(list of X (T_k, nx), list of U (T_k, nu))`.
+    fn training_data<'py>(&self, py: Python<'py>) -> PyResult<Arrays<'py>> {
+        match self.inner.training() {
+            Some(t) => training_arrays(py, t),
+            None => Ok((Vec::new(), Vec::new())),
+        }
+    }
+
+    // -- spectrum (computed once, on first use) -------------------------------------------------
+    #[getter]
+    fn eigenvalues<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray1<faer::c64>>> {
+        let s = self.inner.spectrum().map_err(to_py)?;
+        Ok(np1(py, s.eigenvalues.clone()))
+    }
+    #[getter]
+    fn eigenvectors<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<Bound<'py, numpy::PyArray2<faer::c64>>> {
+        Ok(np2c(py, self.inner.spectrum().map_err(to_py)?.xi.as_ref()))
+    }
+    #[getter]
+    fn left_eigenvectors<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<Bound<'py, numpy::PyArray2<faer::c64>>> {
+        Ok(np2c(py, self.inner.spectrum().map_err(to_py)?.w.as_ref()))
+    }
+    #[getter]
+    fn min_gap(&self) -> PyResult<f64> {
+        Ok(self.inner.spectrum().map_err(to_py)?.min_gap)
+    }
+    #[getter]
+    fn condition(&self) -> PyResult<f64> {
+        Ok(self.inner.spectrum().map_err(to_py)?.condition)
+    }
+
+    // -- evaluation -----------------------------------------------------------------------------
+    /// Next state `Psi(z) K B[:, :nx]`: (nx,) for one point, (n, nx) for a batch.
+    #[pyo3(signature = (x, u = None))]
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        x: &Bound<'py, PyAny>,
+        u: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let p = self.points(x, u)?;
+        let nx = self.inner.nx();
+        self.on_points(py, &p, nx, |m, z, r, out| m.predict(z, r, nx, out))
+    }
+
+    /// The whole one-step prediction `Psi(z) K B`: (nz,) or (n, nz).
+    #[pyo3(signature = (x, u = None))]
+    fn predict_lifted<'py>(
+        &self,
+        py: Python<'py>,
+        x: &Bound<'py, PyAny>,
+        u: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let p = self.points(x, u)?;
+        let nz = self.inner.nz();
+        self.on_points(py, &p, nz, |m, z, r, out| m.predict(z, r, nz, out))
+    }
+
+    /// Dictionary values `Psi(z)`: (Q,) or (n, Q).
+    #[pyo3(signature = (x, u = None))]
+    fn transform<'py>(
+        &self,
+        py: Python<'py>,
+        x: &Bound<'py, PyAny>,
+        u: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let p = self.points(x, u)?;
+        let q = self.inner.n_features();
+        self.on_points(py, &p, q, |m, z, r, out| m.transform(z, r, out))
+    }
+
+    /// The change of the one-step state prediction when `K` changes by `delta_koopman` (Q, Q):
+    /// `Psi(z) dK B[:, :nx]`, (nx,) or (n, nx).
+    #[pyo3(signature = (x, u, delta_koopman))]
+    fn prediction_error<'py>(
+        &self,
+        py: Python<'py>,
+        x: &Bound<'py, PyAny>,
+        u: Option<&Bound<'py, PyAny>>,
+        delta_koopman: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let p = self.points(x, u)?;
+        let dk = matrix(delta_koopman, "delta_koopman")?;
+        let q = self.inner.n_features();
+        if dk.nrows() != q || dk.ncols() != q {
+            return Err(ShapeError::new_err(format!(
+                "delta_koopman must be ({q}, {q}), got ({}, {})",
+                dk.nrows(),
+                dk.ncols()
+            )));
+        }
+        let d = row_major(&koopfast::edmd::select_columns(
+            dk.as_ref(),
+            self.inner.selection(),
+        ));
+        let (nx, nz) = (self.inner.nx(), self.inner.nz());
+        self.on_points(py, &p, nx, |m, z, r, out| m.apply(z, r, &d, nz, nx, out))
+    }
+
+    /// `Psi C` for features `psi` (n, Q) or (Q,) a user dictionary evaluated, and coefficients
+    /// `C` (Q, w) (e.g. the columns of `K B`): (n, w) or (w,).
+    fn apply_features<'py>(
+        &self,
+        py: Python<'py>,
+        psi: &Bound<'py, PyAny>,
+        coefficients: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let q = self.inner.n_features();
+        let p = Points::extract(psi, None, q, 0)?;
+        let c = matrix(coefficients, "coefficients")?;
+        if c.nrows() != q {
+            return Err(ShapeError::new_err(format!(
+                "coefficients must have Q = {q} rows, got {}",
+                c.nrows()
+            )));
+        }
+        let w = c.ncols();
+        let coef = row_major(&c);
+        let mut out = vec![0.0; p.rows * w];
+        let m = &*self.inner;
+        run(py, || m.apply_features(&p.z, p.rows, &coef, w, w, &mut out))?;
+        Ok(p.output(py, out, w))
+    }
+
+    /// Rollout from `x0` (nx,) under `U` (T, nu): (T + 1, nx).
+    fn simulate<'py>(
+        &self,
+        py: Python<'py>,
+        x0: &Bound<'py, PyAny>,
+        u: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let (nx, nu) = (self.inner.nx(), self.inner.nu());
+        let x0 = Values::extract(x0, "x0")?;
+        if x0.shape() != [nx] {
+            return Err(ShapeError::new_err(format!(
+                "x0 must have shape ({nx},), got {:?}",
+                x0.shape()
+            )));
+        }
+        let uv = Values::extract(u, "U")?;
+        let steps = match uv.shape() {
+            [t] if nu == 1 => *t,
+            [t, c] if *c == nu => *t,
+            s => {
+                return Err(ShapeError::new_err(format!(
+                    "U must have shape (T, {nu}), got {s:?}"
+                )))
+            }
+        };
+        let mut out = vec![0.0; (steps + 1) * nx];
+        let m = &*self.inner;
+        let (x0s, us) = (x0.slice(), uv.slice());
+        let out = run(py, || {
+            m.simulate(x0s, us, steps, &mut out)?;
+            Ok(out)
+        })?;
+        Ok(npd(py, &[steps + 1, nx], out)?.into_any())
+    }
+
+    /// First-order `dK` for perturbations `dxs[k]` (T_k, nx) of the training states (or
+    /// (T_k, nx + nu): states and inputs).
+    fn delta_koopman(
+        &self,
+        py: Python<'_>,
+        dxs: Vec<PyReadonlyArray2<'_, f64>>,
+    ) -> PyResult<PyDeltaKoopman> {
+        let m = &*self.inner;
+        let d: Vec<&[f64]> = dxs
+            .iter()
+            .map(|a| slice2(a, "dX"))
+            .collect::<PyResult<_>>()?;
+        let r = run(py, || {
+            let data = m.training_data()?;
+            sensitivity::delta_koopman(m.features().as_map(), &data, m.fit_result(), &d)
+        })?;
+        Ok(PyDeltaKoopman {
+            inner: r,
+            rank: m.fit_result().inverse.rank,
+        })
+    }
+
+    /// The noise sensitivity of this model (see `koopfast.NoiseSensitivity`).
+    #[pyo3(signature = (noise, estimator = "deconvolved", n_samples = 32, seed = 0, n_blocks = 20, gap_tol = 1e-8))]
+    #[allow(clippy::too_many_arguments)]
+    fn noise_sensitivity(
+        &self,
+        py: Python<'_>,
+        noise: PyRef<'_, crate::noise::PyNoiseModel>,
+        estimator: &str,
+        n_samples: usize,
+        seed: u64,
+        n_blocks: usize,
+        gap_tol: f64,
+    ) -> PyResult<crate::sensitivity::PyNoiseSensitivity> {
+        let opts = koopfast::noise_sensitivity::SensitivityOptions {
+            estimator: estimator.parse().map_err(to_py)?,
+            n_samples,
+            seed,
+            n_blocks,
+            gap_tol,
+        };
+        let m = Arc::clone(&self.inner);
+        let noise = noise.inner.clone();
+        let s = run(py, || m.noise_sensitivity(&noise, &opts))?;
+        Ok(crate::sensitivity::PyNoiseSensitivity::new(m, s))
+    }
+
+    /// The paper's per-element tensors (c_lambda (Q, Q, Q), c_xi (Q, Q, Q, Q), c_w (Q, Q, Q, Q)),
+    /// indexed [q, a, b(, r)]; refused for Q > max_q.
+    #[pyo3(signature = (max_q = 24))]
+    #[allow(clippy::type_complexity)]
+    fn paper_tensors<'py>(
+        &self,
+        py: Python<'py>,
+        max_q: usize,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+        let m = &*self.inner;
+        let q = m.n_features();
+        let (cl, cx, cw) = run(py, || paper_tensors(m.spectrum()?, max_q))?;
+        Ok((
+            npd(py, &[q, q, q], cl)?.into_any(),
+            npd(py, &[q, q, q, q], cx)?.into_any(),
+            npd(py, &[q, q, q, q], cw)?.into_any(),
+        ))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "FittedModel(Q={}, nx={}, nu={}, M={})",
+            self.inner.n_features(),
+            self.inner.nx(),
+            self.inner.nu(),
+            self.inner.fit_result().n_pairs
+        )
+    }
+}
+
+/// The first-order change of a fit under an explicit perturbation of its training data.
+#[pyclass(module = "koopfast._core", name = "DeltaKoopman", frozen)]
+pub struct PyDeltaKoopman {
+    inner: DeltaKoopman,
+    rank: usize,
+}
+
+#[pymethods]
+impl PyDeltaKoopman {
+    /// `dK` (Q, Q).
+    #[getter]
+    fn delta_koopman<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray2<f64>> {
+        np2(py, self.inner.dk.as_ref())
+    }
+    /// `dG` (Q, Q).
+    #[getter]
+    fn delta_gram<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray2<f64>> {
+        np2(py, self.inner.dg.as_ref())
+    }
+    /// `dA` (Q, Q).
+    #[getter]
+    fn delta_cross<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray2<f64>> {
+        np2(py, self.inner.da.as_ref())
+    }
+    /// Rank of the perturbed Gram matrix under the fit's truncation rule.
+    #[getter]
+    fn perturbed_rank(&self) -> usize {
+        self.inner.perturbed_rank
+    }
+    /// Rank of the fit's Gram matrix.
+    #[getter]
+    fn rank(&self) -> usize {
+        self.rank
+    }
+}
+
+/// Mergeable sums of a fit over chunks of a data set; safe to share between threads.
+#[pyclass(module = "koopfast._core", name = "GramAccumulator", frozen)]
+pub struct PyGramAccumulator {
+    dict: PyDictionary,
+    nx: usize,
+    nu: usize,
+    inner: Mutex<GramAccumulator>,
+}
+
+impl PyGramAccumulator {
+    fn lock(&self) -> std::sync::MutexGuard<'_, GramAccumulator> {
+        // A panic inside a lock only ever happens between whole updates: the sums stay valid.
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+#[pymethods]
+impl PyGramAccumulator {
+    #[new]
+    fn new(dictionary: PyDictionary, nx: usize, nu: usize) -> PyResult<Self> {
+        let q = dictionary.inner.n_features();
+        if dictionary.inner.dim_z() != nx + nu {
+            return Err(ShapeError::new_err(format!(
+                "the dictionary takes z of length {}, but nx + nu = {nx} + {nu}",
+                dictionary.inner.dim_z()
+            )));
+        }
+        Ok(PyGramAccumulator {
+            dict: dictionary,
+            nx,
+            nu,
+            inner: Mutex::new(GramAccumulator::new(q)),
+        })
+    }
+
+    /// Adds every snapshot pair of the trajectories `xs[k]` (T_k, nx), `us[k]` (T_k, nu).
+    fn accumulate(
+        &self,
+        py: Python<'_>,
+        xs: Vec<PyReadonlyArray2<'_, f64>>,
+        us: Vec<PyReadonlyArray2<'_, f64>>,
+    ) -> PyResult<()> {
+        let d = data(&xs, &us)?;
+        if d.nx != self.nx || d.nu != self.nu {
+            return Err(ShapeError::new_err(format!(
+                "chunks must have nx = {} and nu = {}, got {} and {}",
+                self.nx, self.nu, d.nx, d.nu
+            )));
+        }
+        let dict = &self.dict.inner;
+        // Sums of a chunk are formed without the lock; only the merge holds it.
+        run(py, || {
+            let mut part = GramAccumulator::new(dict.n_features());
+            part.accumulate(dict, &d)?;
+            self.lock().merge(&part)
+        })
+    }
+
+    /// Adds another accumulator's sums (another chunk of the same data set).
+    fn merge(&self, py: Python<'_>, other: &Bound<'_, PyGramAccumulator>) -> PyResult<()> {
+        let o = other.get();
+        if std::ptr::eq(o, self) {
+            return Err(KoopfastError::new_err(
+                "cannot merge an accumulator with itself (its pairs would count twice)",
+            ));
+        }
+        if o.nx != self.nx || o.nu != self.nu {
+            return Err(ShapeError::new_err(format!(
+                "cannot merge accumulators with (nx, nu) = ({}, {}) and ({}, {})",
+                self.nx, self.nu, o.nx, o.nu
+            )));
+        }
+        let theirs = o.lock().clone();
+        run(py, || self.lock().merge(&theirs))
+    }
+
+    #[getter]
+    fn n_pairs(&self) -> usize {
+        self.lock().n_pairs
+    }
+
+    /// The fitted model of the sums; `xs`, `us` (the chunks' union) are kept on it for the
+    /// sensitivities, and must hold exactly the accumulated pairs.
+    #[pyo3(signature = (rcond = None, alpha = None, xs = None, us = None))]
+    fn to_model(
+        &self,
+        py: Python<'_>,
+        rcond: Option<f64>,
+        alpha: Option<f64>,
+        xs: Option<Vec<PyReadonlyArray2<'_, f64>>>,
+        us: Option<Vec<PyReadonlyArray2<'_, f64>>>,
+    ) -> PyResult<PyFittedModel> {
+        let reg = regularization(rcond, alpha).map_err(to_py)?;
+        let (xs, us) = (xs.unwrap_or_default(), us.unwrap_or_default());
+        let d = if xs.is_empty() {
+            None
+        } else {
+            Some(data(&xs, &us)?)
+        };
+        let acc = self.lock().clone();
+        let (dict, nx, nu) = (self.dict.inner.clone(), self.nx, self.nu);
+        let m = run(py, || {
+            FittedModel::from_accumulator(dict, &acc, nx, nu, reg, d.as_ref())
+        })?;
+        Ok(PyFittedModel { inner: Arc::new(m) })
+    }
+
+    #[staticmethod]
+    fn _from_state(
+        dictionary: PyDictionary,
+        nx: usize,
+        nu: usize,
+        g_sum: PyReadonlyArray2<'_, f64>,
+        a_sum: PyReadonlyArray2<'_, f64>,
+        n_pairs: usize,
+    ) -> PyResult<Self> {
+        let g: Mat<f64> = mat_ref(&g_sum, "g_sum")?.to_owned();
+        let a: Mat<f64> = mat_ref(&a_sum, "a_sum")?.to_owned();
+        let q = dictionary.inner.n_features();
+        if g.nrows() != q || g.ncols() != q || a.nrows() != q || a.ncols() != q {
+            return Err(ShapeError::new_err(format!(
+                "g_sum and a_sum must be ({q}, {q})"
+            )));
+        }
+        let s = Self::new(dictionary, nx, nu)?;
+        *s.lock() = GramAccumulator {
+            g_sum: g,
+            a_sum: a,
+            n_pairs,
+        };
+        Ok(s)
+    }
+
+    fn __reduce__<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+        let acc = self.lock().clone();
+        let args = (
+            self.dict.clone(),
+            self.nx,
+            self.nu,
+            np2(py, acc.g_sum.as_ref()),
+            np2(py, acc.a_sum.as_ref()),
+            acc.n_pairs,
+        )
+            .into_pyobject(py)?;
+        Ok((
+            py.get_type::<PyGramAccumulator>().getattr("_from_state")?,
+            args,
+        ))
+    }
+}
