@@ -1,7 +1,7 @@
 """Type stubs of the compiled Rust core (koopfast._core). Arrays are float64 unless noted; array
 arguments accept any array-like numpy can convert; returned arrays are fresh and read-only."""
 
-from typing import Any, TypeAlias, final
+from typing import TypeAlias, final
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray

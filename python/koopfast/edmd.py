@@ -257,7 +257,9 @@ class EDMDc(Params, _Fitted):
         return self.transform(x, u) @ self.eigenvectors_
 
     def simulate(self, x0, U) -> np.ndarray:
-        """Rollout ``x_t+1 = predict(x_t, u_t)`` from ``x0`` (nx,) under ``U`` (T, nu): (T+1, nx)."""
+        """Rollout ``x_t+1 = predict(x_t, u_t)`` from ``x0`` (nx,) under ``U`` (T, nu).
+
+        Returns (T+1, nx)."""
         m = self._m()
         if self._custom:
             raise _core.KoopfastError("simulate needs a built-in dictionary")
@@ -293,7 +295,7 @@ class EDMDc(Params, _Fitted):
         return np.asarray(_dictionary(self.dictionary).feature_names(names), dtype=object)
 
     def with_koopman_operator(self, koopman_operator) -> EDMDc:
-        """A copy of this model with another ``K`` (same dictionary, training data, ``G``, ``A``)."""
+        """A copy of this model with another ``K`` (same dictionary, training data, G and A)."""
         m = self._m()
         new = type(self)(**self.get_params(deep=False))
         new.__dict__.update({k: v for k, v in vars(self).items() if k.endswith("_")})

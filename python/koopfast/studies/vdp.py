@@ -12,9 +12,10 @@ Grid: ``M`` snapshot pairs x noise level ``c`` x trials. One trial:
 4. estimators of ``e_t`` from the noisy model:
 
    * ``first_order_exact``: ``Psi(z_t) delta_koopman(noisy, dX) B``, ``dX`` the realized noise;
-   * ``first_order_mean``: ``NoiseSensitivity(estimator="first_order", n_samples=0)``, the noise mean only
-     (the paper's practical form);
-   * ``second_order``: ``NoiseSensitivity(estimator="second_order", n_samples=S)``, mean and covariance;
+   * ``first_order_mean``: ``NoiseSensitivity(estimator="first_order", n_samples=0)``, the
+     noise mean only (the paper's practical form);
+   * ``second_order``: ``NoiseSensitivity(estimator="second_order", n_samples=S)``, mean and
+     covariance;
    * ``second_order_band``: that estimate with the ensemble's per-step standard deviation
      ``sigma_t`` (``prediction_std``).
 
@@ -753,9 +754,10 @@ _SETTING = """\
   predictions from the visited true states.
 - True error: prediction with K(noisy) minus prediction with K(clean).
 - Estimators: **first order, exact** = `delta_koopman(noisy, dX)` with the realized noise `dX`;
-  **first order, mean** = `NoiseSensitivity(estimator="first_order", n_samples=0)` (the paper's practical form);
-  **second order** = `NoiseSensitivity(estimator="second_order", n_samples={S})`; **band** = the second-order
-  estimate +- {k:g} x `prediction_std` (the ensemble's per-step standard deviation).
+  **first order, mean** = `NoiseSensitivity(estimator="first_order", n_samples=0)` (the paper's
+  practical form); **second order** = `NoiseSensitivity(estimator="second_order", n_samples={S})`;
+  **band** = the second-order estimate +- {k:g} x `prediction_std` (the ensemble's per-step
+  standard deviation).
 - Scores per trial: MSE = mean over test steps of (estimate - true)^2 (paper eq. mse);
   ratio = MSE / MSE(true) (1 = no better than predicting zero; lower is better). Tables show the
   mean over trials of the per-trial ratio unless stated otherwise. Band coverage = fraction of
