@@ -96,7 +96,8 @@ def test_sklearn_clone_grid_search_and_pipeline(trajs):
     z = np.hstack([xs[1][:5], us[1][:5]])
     np.testing.assert_array_equal(p.predict(z), p[-1].predict(xs[1][:5], us[1][:5]))
     validation.check_is_fitted(p[-1])
-    with pytest.raises(kf.NotFittedError):
+    exceptions = pytest.importorskip("sklearn.exceptions")
+    with pytest.raises(exceptions.NotFittedError):
         validation.check_is_fitted(kf.EDMDc())
 
 
