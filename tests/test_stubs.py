@@ -34,6 +34,9 @@ def test_class_members_match():
         cls = getattr(core, node.name)
         if isinstance(cls, type) and issubclass(cls, BaseException):
             continue
-        stub = {m.name for m in node.body if isinstance(m, ast.FunctionDef)} - {"__init__"}
+        stub = {m.name for m in node.body if isinstance(m, ast.FunctionDef)} - {
+            "__init__",
+            "__new__",
+        }
         real = {m for m in dir(cls) if not m.startswith("_")}
         assert stub == real, node.name
