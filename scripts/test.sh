@@ -9,5 +9,9 @@ cargo fmt --all -- --check
 cargo clippy --release --workspace --all-targets -- -D warnings
 cargo test --release -p koopfast
 ruff check python tests benches
+ruff format --check python tests benches
+# The stubs match the binary, and the package type-checks against them.
+python3 -m mypy.stubtest koopfast._core
+python3 -m mypy
 # Run from tests/ so that `import koopfast` is the installed wheel, not the source tree.
 python3 -m pytest -q -p no:cacheprovider tests

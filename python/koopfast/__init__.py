@@ -6,6 +6,7 @@
 >>> pred, err, std = sens.online().step(x, u)                            # doctest: +SKIP
 """
 
+from . import _core
 from ._core import (
     KoopfastError,
     NearRepeatedEigenvaluesError,
@@ -28,7 +29,7 @@ from .sensitivity import (
     delta_koopman,
 )
 
-__version__ = "0.1.0"
+__version__: str = _core.__version__
 
 __all__ = [
     "Concat",

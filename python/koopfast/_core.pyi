@@ -6,6 +6,8 @@ from typing import TypeAlias, final
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+__version__: str
+
 __all__ = [
     "KoopfastError",
     "ShapeError",

@@ -55,7 +55,7 @@ import numpy as np
 
 from .. import report as rp
 from ..edmd import EDMDc, GramAccumulator
-from ..noise import add_noise, paper_uniform
+from ..noise import UniformNoise, add_noise, paper_uniform
 from ..sensitivity import NoiseSensitivity, delta_koopman
 from ..systems import collect_vanderpol
 from . import StudyUsageError
@@ -169,7 +169,7 @@ class TrialData:
     dX: np.ndarray
     Xt: np.ndarray
     Ut: np.ndarray
-    noise: object
+    noise: UniformNoise
     ensemble_seed: int
 
 
@@ -223,6 +223,8 @@ def chunk_bounds(n_pairs: int, chunk_pairs: int) -> list[tuple[int, int]]:
 def accumulate_chunk(data: TrialData, which: str, k: int, spec: TrialSpec) -> GramAccumulator:
     """The Gram sums of chunk ``k`` of the clean (``which="clean"``) or noisy training data."""
     X = {"clean": data.X, "noisy": data.Xn}[which]
+    if spec.chunk_pairs is None:
+        raise ValueError("accumulate_chunk needs a spec with chunk_pairs")
     start, stop = chunk_bounds(spec.n_pairs, spec.chunk_pairs)[k]
     acc = GramAccumulator(_template(spec), X.shape[1], data.U.shape[1])
     return acc.add(_aligned(X[start:stop]), _aligned(data.U[start:stop]))
@@ -716,7 +718,7 @@ def _save_arrays(path: Path, results: Sequence[dict]) -> None:
         for key, a in r["arrays"].items():
             arrays[f"{tag}/{key}"] = np.asarray(a)
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]  # names, not flags
     rp.atomic_write_bytes(path, buf.getvalue())
 
 

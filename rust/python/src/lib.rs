@@ -19,6 +19,7 @@ pub(crate) use errors::{to_py, ShapeError};
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     errors::register(m)?;
     m.add_class::<dictionary::PyDictionary>()?;
     m.add_class::<dictionary::PyPrecomputed>()?;
