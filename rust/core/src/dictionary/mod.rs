@@ -1,0 +1,436 @@
+//! Dictionaries (observables) `Psi(z)`, `z = [x, u]`, with their Jacobian and second derivatives,
+//! all computed in one pass.
+//!
+//! Every built-in dictionary starts with the same `1 + nz` features: the constant 1 and the
+//! coordinates of `z` themselves (so `z = Psi(z) B` with `B` selecting features `1..=nz`), followed
+//! by its own extra features. `Concat` keeps `[1, z]` once and appends the extras of every part.
+
+use crate::error::{KoopError, Result};
+
+mod concat;
+mod polynomial;
+mod radial_basis;
+mod trigonometric;
+
+pub use concat::Concat;
+pub use polynomial::{Polynomial, MAX_POLYNOMIAL_FEATURES};
+pub use radial_basis::{RadialBasis, RbfKind};
+pub use trigonometric::Trigonometric;
+
+/// A dictionary of `Q` observables on `z` (length `nz`).
+pub trait Dictionary: Send + Sync {
+    /// `Q`, the number of features.
+    fn n_features(&self) -> usize;
+    /// `nz = nx + nu`, the length of `z`.
+    fn dim_z(&self) -> usize;
+    /// For each coordinate `i` of `z`, the feature index `s` with `psi[s] == z[i]` (the columns of `B`).
+    fn selection(&self) -> Vec<usize>;
+    /// Evaluates at one point `z` (len `nz`).
+    /// - `psi`: len `Q`.
+    /// - `jac`: if given, len `Q * nz`, row-major: `jac[q * nz + i] = d psi_q / d z_i`.
+    /// - `hess`: if given, len `Q * nz * nz`: `hess[(q * nz + i) * nz + j] = d2 psi_q / dz_i dz_j`.
+    ///
+    /// Buffers are overwritten, never accumulated into. `z` is assumed finite (checked upstream).
+    fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>);
+
+    /// Values only at `rows` points, feature by feature: `z` is rows x nz (row-major) and feature
+    /// `f` of row `r` goes to `psi[f * ld + r]` (column-major, leading dimension `ld >= rows`).
+    /// The fit's hot loop; dictionaries may override it with a loop that runs down the rows.
+    fn eval_columns(&self, z: &[f64], rows: usize, psi: &mut [f64], ld: usize) {
+        let (q, nz) = (self.n_features(), self.dim_z());
+        let mut row = vec![0.0; q];
+        for r in 0..rows {
+            self.eval(&z[r * nz..(r + 1) * nz], &mut row, None, None);
+            for (f, v) in row.iter().enumerate() {
+                psi[f * ld + r] = *v;
+            }
+        }
+    }
+}
+
+/// Per-type evaluation of the extra features (everything after the common `[1, z]`).
+///
+/// `psi`, `jac`, `hess` are the FULL buffers of the outermost dictionary (lengths `Q_total`,
+/// `Q_total * nz`, `Q_total * nz * nz`); `psi[0..=nz]` already holds `[1, z]`, and this part writes
+/// its `n_extras()` features (and their Jacobian / Hessian rows) starting at feature index
+/// `offset`. Working on the full buffer lets `Polynomial` reuse `[1, z]` and `Concat` place each part
+/// without scratch memory.
+trait Extras {
+    fn n_extras(&self) -> usize;
+    fn eval_extras(
+        &self,
+        z: &[f64],
+        psi: &mut [f64],
+        offset: usize,
+        jac: Option<&mut [f64]>,
+        hess: Option<&mut [f64]>,
+    );
+}
+
+fn check_nz(nz: usize) -> Result<()> {
+    if nz == 0 {
+        return Err(KoopError::InvalidArgument("nz must be >= 1, got 0".into()));
+    }
+    Ok(())
+}
+
+/// `[1, 2, ..., nz]`: the positions of `z` in every built-in dictionary.
+fn base_selection(nz: usize) -> Vec<usize> {
+    (1..=nz).collect()
+}
+
+/// Writes the common `[1, z]` block and its (constant) derivatives, then the type's extras.
+fn eval_full<D: Extras>(
+    d: &D,
+    nz: usize,
+    z: &[f64],
+    psi: &mut [f64],
+    mut jac: Option<&mut [f64]>,
+    mut hess: Option<&mut [f64]>,
+) {
+    let q = 1 + nz + d.n_extras();
+    assert_eq!(z.len(), nz, "z must have length nz = {nz}");
+    assert_eq!(psi.len(), q, "psi must have length Q = {q}");
+    psi[0] = 1.0;
+    // An element loop, not copy_from_slice: the extras read these entries back at once, and a
+    // vector memmove followed by scalar loads of the same bytes defeats store forwarding.
+    #[allow(clippy::manual_memcpy)]
+    for i in 0..nz {
+        psi[1 + i] = z[i];
+    }
+    if let Some(j) = jac.as_deref_mut() {
+        assert_eq!(j.len(), q * nz, "jac must have length Q * nz = {}", q * nz);
+        j[..(1 + nz) * nz].fill(0.0);
+        for i in 0..nz {
+            j[(1 + i) * nz + i] = 1.0;
+        }
+    }
+    if let Some(h) = hess.as_deref_mut() {
+        assert_eq!(
+            h.len(),
+            q * nz * nz,
+            "hess must have length Q * nz * nz = {}",
+            q * nz * nz
+        );
+        h[..(1 + nz) * nz * nz].fill(0.0);
+    }
+    d.eval_extras(z, psi, 1 + nz, jac, hess);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Concat and AnyDictionary
+// ---------------------------------------------------------------------------------------------
+/// Any built-in dictionary (what the Python binding holds); delegates to the wrapped one.
+#[derive(Debug, Clone)]
+pub enum AnyDictionary {
+    Polynomial(Polynomial),
+    Trigonometric(Trigonometric),
+    RadialBasis(RadialBasis),
+    Concat(Concat),
+}
+
+macro_rules! delegate {
+    ($self:ident, $d:ident => $e:expr) => {
+        match $self {
+            AnyDictionary::Polynomial($d) => $e,
+            AnyDictionary::Trigonometric($d) => $e,
+            AnyDictionary::RadialBasis($d) => $e,
+            AnyDictionary::Concat($d) => $e,
+        }
+    };
+}
+
+impl Extras for AnyDictionary {
+    fn n_extras(&self) -> usize {
+        delegate!(self, d => d.n_extras())
+    }
+
+    fn eval_extras(
+        &self,
+        z: &[f64],
+        psi: &mut [f64],
+        offset: usize,
+        jac: Option<&mut [f64]>,
+        hess: Option<&mut [f64]>,
+    ) {
+        delegate!(self, d => d.eval_extras(z, psi, offset, jac, hess))
+    }
+}
+
+impl Dictionary for AnyDictionary {
+    fn n_features(&self) -> usize {
+        delegate!(self, d => d.n_features())
+    }
+    fn dim_z(&self) -> usize {
+        delegate!(self, d => d.dim_z())
+    }
+    /// `[1, 2, ..., nz]`.
+    fn selection(&self) -> Vec<usize> {
+        delegate!(self, d => d.selection())
+    }
+    fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>) {
+        delegate!(self, d => d.eval(z, psi, jac, hess))
+    }
+    fn eval_columns(&self, z: &[f64], rows: usize, psi: &mut [f64], ld: usize) {
+        delegate!(self, d => d.eval_columns(z, rows, psi, ld))
+    }
+}
+
+impl From<Polynomial> for AnyDictionary {
+    fn from(d: Polynomial) -> Self {
+        AnyDictionary::Polynomial(d)
+    }
+}
+
+impl From<Trigonometric> for AnyDictionary {
+    fn from(d: Trigonometric) -> Self {
+        AnyDictionary::Trigonometric(d)
+    }
+}
+
+impl From<RadialBasis> for AnyDictionary {
+    fn from(d: RadialBasis) -> Self {
+        AnyDictionary::RadialBasis(d)
+    }
+}
+
+impl From<Concat> for AnyDictionary {
+    fn from(d: Concat) -> Self {
+        AnyDictionary::Concat(d)
+    }
+}
+/// Helpers shared by the dictionaries' unit tests.
+#[cfg(test)]
+mod test_util {
+    use super::*;
+
+    /// Tiny deterministic LCG (no rand crate in the core).
+    pub(crate) struct Lcg(pub(crate) u64);
+
+    impl Lcg {
+        pub(crate) fn next_f64(&mut self) -> f64 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (self.0 >> 11) as f64 / (1u64 << 53) as f64
+        }
+        pub(crate) fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+            lo + (hi - lo) * self.next_f64()
+        }
+        pub(crate) fn vec(&mut self, n: usize, lo: f64, hi: f64) -> Vec<f64> {
+            (0..n).map(|_| self.uniform(lo, hi)).collect()
+        }
+    }
+
+    pub(crate) fn eval_all(d: &dyn Dictionary, z: &[f64]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let (q, nz) = (d.n_features(), d.dim_z());
+        // NaN-filled: every entry must be overwritten.
+        let mut psi = vec![f64::NAN; q];
+        let mut jac = vec![f64::NAN; q * nz];
+        let mut hess = vec![f64::NAN; q * nz * nz];
+        d.eval(z, &mut psi, Some(&mut jac), Some(&mut hess));
+        (psi, jac, hess)
+    }
+
+    pub(crate) fn close(a: f64, b: f64, tol: f64) -> bool {
+        (a - b).abs() <= tol * (1.0 + a.abs().max(b.abs()))
+    }
+
+    /// Checks the base block, selection, finite-ness, consistency of the optional paths, and the
+    /// Jacobian / Hessian against central finite differences of the values / Jacobian.
+    pub(crate) fn check_derivatives(d: &dyn Dictionary, z: &[f64]) {
+        let (q, nz) = (d.n_features(), d.dim_z());
+        let (psi, jac, hess) = eval_all(d, z);
+        assert!(psi.iter().chain(&jac).chain(&hess).all(|v| v.is_finite()));
+        assert_eq!(d.selection(), (1..=nz).collect::<Vec<_>>());
+        assert_eq!(psi[0], 1.0);
+        for (s, &zi) in d.selection().iter().zip(z) {
+            assert_eq!(psi[*s], zi);
+        }
+        // Values only, and values + Jacobian only, must agree with the full call.
+        let mut p2 = vec![f64::NAN; q];
+        d.eval(z, &mut p2, None, None);
+        assert_eq!(p2, psi);
+        let mut j2 = vec![f64::NAN; q * nz];
+        d.eval(z, &mut p2, Some(&mut j2), None);
+        assert_eq!(j2, jac);
+        // Hessian symmetry.
+        for k in 0..q {
+            for i in 0..nz {
+                for j in 0..nz {
+                    let (a, b) = (hess[(k * nz + i) * nz + j], hess[(k * nz + j) * nz + i]);
+                    assert!(
+                        close(a, b, 1e-12),
+                        "hess not symmetric at q={k} i={i} j={j}"
+                    );
+                }
+            }
+        }
+        let h = 1e-5;
+        for i in 0..nz {
+            let mut zp = z.to_vec();
+            let mut zm = z.to_vec();
+            zp[i] += h;
+            zm[i] -= h;
+            let (pp, jp, _) = eval_all(d, &zp);
+            let (pm, jm, _) = eval_all(d, &zm);
+            for k in 0..q {
+                let fd = (pp[k] - pm[k]) / (2.0 * h);
+                let an = jac[k * nz + i];
+                assert!(
+                    close(fd, an, 1e-6),
+                    "jac q={k} i={i}: fd {fd} vs {an} at z={z:?}"
+                );
+                for j in 0..nz {
+                    let fd = (jp[k * nz + j] - jm[k * nz + j]) / (2.0 * h);
+                    let an = hess[(k * nz + j) * nz + i];
+                    assert!(
+                        close(fd, an, 1e-6),
+                        "hess q={k} j={j} i={i}: fd {fd} vs {an} at z={z:?}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_util::*;
+    use super::*;
+
+    fn sample_dicts() -> Vec<AnyDictionary> {
+        let mut rng = Lcg(7);
+        let poly = Polynomial::new(3, 3).unwrap();
+        let trig = Trigonometric::new(3, vec![2, 0], vec![1, 2]).unwrap();
+        let tps = RadialBasis::new(3, rng.vec(12, -1.0, 1.0), 4, RbfKind::ThinPlate, 0.0).unwrap();
+        let gau = RadialBasis::new(3, rng.vec(9, -1.0, 1.0), 3, RbfKind::Gaussian, 0.8).unwrap();
+        let cat = Concat::new(vec![
+            poly.clone().into(),
+            trig.clone().into(),
+            tps.clone().into(),
+            gau.clone().into(),
+        ])
+        .unwrap();
+        let nested = Concat::new(vec![
+            cat.clone().into(),
+            Polynomial::new(3, 2).unwrap().into(),
+        ])
+        .unwrap();
+        vec![
+            poly.into(),
+            trig.into(),
+            tps.into(),
+            gau.into(),
+            cat.into(),
+            nested.into(),
+        ]
+    }
+
+    #[test]
+    fn derivatives_match_finite_differences() {
+        let mut rng = Lcg(42);
+        for d in sample_dicts() {
+            for _ in 0..20 {
+                let z = rng.vec(3, -1.5, 1.5);
+                check_derivatives(&d, &z);
+            }
+        }
+        // Higher degree and a unicycle-like trig dictionary (multiplier == angle included).
+        let p = Polynomial::new(2, 5).unwrap();
+        let t = Trigonometric::new(5, vec![2], vec![3, 4, 2]).unwrap();
+        for _ in 0..20 {
+            check_derivatives(&p, &rng.vec(2, -1.0, 1.0));
+            check_derivatives(&t, &rng.vec(5, -2.0, 2.0));
+        }
+    }
+
+    #[test]
+    fn feature_counts() {
+        assert_eq!(Polynomial::new(3, 3).unwrap().n_features(), 20);
+        assert_eq!(Polynomial::new(5, 3).unwrap().n_features(), 56);
+        assert_eq!(Polynomial::new(4, 1).unwrap().n_features(), 5);
+        let t = Trigonometric::new(5, vec![2], vec![3, 4]).unwrap();
+        assert_eq!(t.n_features(), 1 + 5 + 2 + 4);
+        let r = RadialBasis::new(2, vec![0.0; 6], 3, RbfKind::Gaussian, 1.0).unwrap();
+        assert_eq!(r.n_features(), 6);
+        let c = Concat::new(vec![
+            Polynomial::new(5, 3).unwrap().into(),
+            t.clone().into(),
+            RadialBasis::new(5, vec![0.0; 10], 2, RbfKind::ThinPlate, 0.0)
+                .unwrap()
+                .into(),
+        ])
+        .unwrap();
+        assert_eq!(c.n_features(), 1 + 5 + (56 - 6) + (12 - 6) + 2);
+        assert_eq!(c.selection(), vec![1, 2, 3, 4, 5]);
+    }
+
+    #[test]
+    fn constructor_errors() {
+        let msg = |r: Result<()>| match r {
+            Err(KoopError::InvalidArgument(m)) => m,
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        };
+        assert!(msg(Polynomial::new(3, 0).map(|_| ())).contains("degree"));
+        assert!(msg(Polynomial::new(0, 2).map(|_| ())).contains("nz"));
+        assert!(msg(Polynomial::new(1000, 10).map(|_| ())).contains("features"));
+        assert!(msg(Trigonometric::new(3, vec![], vec![]).map(|_| ())).contains("angles"));
+        assert!(msg(Trigonometric::new(3, vec![3], vec![]).map(|_| ())).contains("angles"));
+        assert!(msg(Trigonometric::new(3, vec![1, 1], vec![]).map(|_| ())).contains("angles"));
+        assert!(msg(Trigonometric::new(3, vec![1], vec![5]).map(|_| ())).contains("multipliers"));
+        assert!(msg(Trigonometric::new(3, vec![1], vec![0, 0]).map(|_| ())).contains("multipliers"));
+        assert!(msg(Trigonometric::new(0, vec![0], vec![]).map(|_| ())).contains("nz"));
+        let rb = |nz, c: Vec<f64>, n, k, e| RadialBasis::new(nz, c, n, k, e).map(|_| ());
+        assert!(msg(rb(2, vec![0.0; 3], 2, RbfKind::Gaussian, 1.0)).contains("centers"));
+        assert!(msg(rb(2, vec![], 0, RbfKind::Gaussian, 1.0)).contains("n_centers"));
+        assert!(msg(rb(2, vec![0.0, f64::NAN], 1, RbfKind::ThinPlate, 1.0)).contains("centers"));
+        assert!(msg(rb(2, vec![0.0; 2], 1, RbfKind::Gaussian, 0.0)).contains("epsilon"));
+        assert!(msg(rb(2, vec![0.0; 2], 1, RbfKind::Gaussian, f64::INFINITY)).contains("epsilon"));
+        assert!(msg(rb(2, vec![0.0; 2], 1, RbfKind::Gaussian, f64::NAN)).contains("epsilon"));
+        assert!(msg(rb(2, vec![0.0; 2], 1, RbfKind::Gaussian, 1e200)).contains("epsilon"));
+        assert!(msg(rb(0, vec![], 1, RbfKind::Gaussian, 1.0)).contains("nz"));
+        assert!(rb(2, vec![0.0; 2], 1, RbfKind::ThinPlate, f64::NAN).is_ok());
+        assert!(msg(Concat::new(vec![]).map(|_| ())).contains("parts"));
+        let mixed = vec![
+            Polynomial::new(2, 2).unwrap().into(),
+            Polynomial::new(3, 2).unwrap().into(),
+        ];
+        assert!(msg(Concat::new(mixed).map(|_| ())).contains("parts[1]"));
+    }
+
+    /// The fit's column-major block evaluation equals per-point `eval`, bit for bit, for every
+    /// dictionary (the polynomial fast path and the default).
+    #[test]
+    fn eval_columns_matches_eval() {
+        let mut rng = Lcg(11);
+        let rows = 37;
+        let ld = rows + 3;
+        let dicts: Vec<AnyDictionary> = vec![
+            Polynomial::new(3, 3).unwrap().into(),
+            Polynomial::new(5, 2).unwrap().into(),
+            Trigonometric::new(3, vec![2], vec![0, 1]).unwrap().into(),
+            RadialBasis::new(3, rng.vec(6, -1.0, 1.0), 2, RbfKind::Gaussian, 1.3)
+                .unwrap()
+                .into(),
+        ];
+        for d in &dicts {
+            let (q, nz) = (d.n_features(), d.dim_z());
+            let z = rng.vec(rows * nz, -1.0, 1.0);
+            let mut cols = vec![f64::NAN; q * ld];
+            d.eval_columns(&z, rows, &mut cols, ld);
+            let mut row = vec![0.0; q];
+            for r in 0..rows {
+                d.eval(&z[r * nz..(r + 1) * nz], &mut row, None, None);
+                for f in 0..q {
+                    assert_eq!(
+                        cols[f * ld + r].to_bits(),
+                        row[f].to_bits(),
+                        "{d:?} row {r} feature {f}"
+                    );
+                }
+            }
+        }
+    }
+}
