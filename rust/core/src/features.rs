@@ -14,6 +14,11 @@ pub trait FeatureMap: Sync {
     fn has_hessian(&self) -> bool {
         true
     }
+    /// The built-in dictionary behind this feature map, if any: the deconvolved estimators need
+    /// its structure, which precomputed (user) features do not reveal.
+    fn dictionary(&self) -> Option<&AnyDictionary> {
+        None
+    }
     /// Feature values only, column-major (feature `f` of row `r` at `psi[f * ld + r]`), of the
     /// `b.pairs + 1` rows of block `b`: the fit's layout.
     fn eval_block_columns(&self, b: &Block, z: &[f64], psi: &mut [f64], ld: usize);
@@ -30,6 +35,9 @@ pub trait FeatureMap: Sync {
 }
 
 impl FeatureMap for AnyDictionary {
+    fn dictionary(&self) -> Option<&AnyDictionary> {
+        Some(self)
+    }
     fn eval_block_columns(&self, b: &Block, z: &[f64], psi: &mut [f64], ld: usize) {
         self.eval_columns(z, b.pairs + 1, psi, ld)
     }

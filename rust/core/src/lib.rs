@@ -9,6 +9,7 @@
 
 pub mod control;
 pub mod data;
+pub mod deconvolution;
 pub mod dictionary;
 pub mod edmd;
 pub mod eigen_sensitivity;

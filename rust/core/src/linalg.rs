@@ -46,12 +46,30 @@ pub struct GramInverse {
 
 impl GramInverse {
     pub fn new(g: MatRef<'_, f64>, reg: Regularization) -> Result<Self> {
+        Self::inverse(g, reg, false).map(|(inv, _)| inv)
+    }
+
+    /// The inverse of the positive part of a symmetric `g` that may be indefinite (an unbiased
+    /// but noisy estimate of a Gram matrix): eigen-directions with eigenvalue `<= 0` are dropped
+    /// (they contribute nothing to `h`, also under Tikhonov), the rest is inverted as in
+    /// [`GramInverse::new`]. Returns the inverse and the number of dropped (non-positive)
+    /// eigenvalues; for a PSD `g` with `Pinv` this equals `new` (whose truncation drops them too).
+    pub fn of_positive_part(g: MatRef<'_, f64>, reg: Regularization) -> Result<(Self, usize)> {
+        Self::inverse(g, reg, true)
+    }
+
+    fn inverse(
+        g: MatRef<'_, f64>,
+        reg: Regularization,
+        drop_nonpositive: bool,
+    ) -> Result<(Self, usize)> {
         reg.validate()?;
         let q = g.nrows();
         let evd = g
             .self_adjoint_eigen(Side::Lower)
             .map_err(|e| KoopError::Numerical(format!("eigendecomposition of G failed: {e:?}")))?;
         let (u, s) = (evd.U(), evd.S().column_vector());
+        let n_nonpositive = (0..q).filter(|&i| s[i] <= 0.0).count();
         let mut sv: Vec<f64> = (0..q).map(|i| s[i].max(0.0)).collect();
         sv.sort_by(|a, b| b.total_cmp(a));
         let smax = sv.first().copied().unwrap_or(0.0);
@@ -76,17 +94,25 @@ impl GramInverse {
                 }
                 let rank = keep.len();
                 let null_projector = (rank < q).then_some(n);
-                Ok(GramInverse {
-                    h,
-                    null_projector,
-                    singular_values: sv,
-                    rank,
-                    regularization: reg,
-                })
+                Ok((
+                    GramInverse {
+                        h,
+                        null_projector,
+                        singular_values: sv,
+                        rank,
+                        regularization: reg,
+                    },
+                    n_nonpositive,
+                ))
             }
             Regularization::Tikhonov { alpha } => {
                 let mut h = Mat::<f64>::zeros(q, q);
+                let mut rank = 0;
                 for k in 0..q {
+                    if drop_nonpositive && s[k] <= 0.0 {
+                        continue;
+                    }
+                    rank += 1;
                     let inv = 1.0 / (s[k].max(0.0) + alpha);
                     for j in 0..q {
                         for i in 0..q {
@@ -94,13 +120,16 @@ impl GramInverse {
                         }
                     }
                 }
-                Ok(GramInverse {
-                    h,
-                    null_projector: None,
-                    singular_values: sv,
-                    rank: q,
-                    regularization: reg,
-                })
+                Ok((
+                    GramInverse {
+                        h,
+                        null_projector: None,
+                        singular_values: sv,
+                        rank,
+                        regularization: reg,
+                    },
+                    n_nonpositive,
+                ))
             }
         }
     }

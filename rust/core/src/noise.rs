@@ -1,7 +1,7 @@
 //! Noise models on the states and a counter-based random stream, so that a draw depends only on
 //! (seed, sample, trajectory, snapshot) and not on blocking or threads.
 
-use faer::{Mat, Side};
+use faer::{c64, Mat, Side};
 
 use crate::error::{check_finite, KoopError, Result};
 
@@ -211,4 +211,272 @@ impl Stream {
         let t = std::f64::consts::TAU * u2;
         (r * t.cos(), r * t.sin())
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Per-coordinate noise: raw moments, characteristic function, mixed moments
+// ---------------------------------------------------------------------------------------------
+
+/// The noise of one coordinate: a marginal of a [`NoiseModel`].
+///
+/// The deconvolved estimators use the marginals only, so they assume the noise independent
+/// across coordinates; for `Samples` the joint law of a row is replaced by the product of its
+/// columns' empirical laws (dependence between the columns of the given samples is ignored).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Marginal {
+    /// Uniform on `[low, high]`.
+    Uniform { low: f64, high: f64 },
+    /// Gaussian with mean `mean` and standard deviation `std`.
+    Gaussian { mean: f64, std: f64 },
+    /// The empirical distribution of `values` (each with weight `1 / len`).
+    Samples { values: Vec<f64> },
+}
+
+impl NoiseModel {
+    /// The marginal of coordinate `i` (`i < self.nx()`).
+    pub fn marginal(&self, i: usize) -> Result<Marginal> {
+        let n = self.nx();
+        if i >= n {
+            return Err(KoopError::InvalidArgument(format!(
+                "the noise model has {n} coordinates, asked for coordinate {i}"
+            )));
+        }
+        Ok(match self {
+            NoiseModel::Uniform { low, high } => Marginal::Uniform {
+                low: low[i],
+                high: high[i],
+            },
+            NoiseModel::Gaussian { mean, std } => Marginal::Gaussian {
+                mean: mean[i],
+                std: std[i],
+            },
+            NoiseModel::Samples { rows, nx } => Marginal::Samples {
+                values: rows.iter().skip(i).step_by(*nx).copied().collect(),
+            },
+        })
+    }
+
+    /// The marginals of all `nx()` coordinates.
+    pub fn marginals(&self) -> Vec<Marginal> {
+        (0..self.nx())
+            .map(|i| self.marginal(i).expect("index below nx"))
+            .collect()
+    }
+}
+
+impl Marginal {
+    /// `E[e]`.
+    pub fn mean(&self) -> f64 {
+        match self {
+            Marginal::Uniform { low, high } => low + 0.5 * (high - low),
+            Marginal::Gaussian { mean, .. } => *mean,
+            Marginal::Samples { values } => values.iter().sum::<f64>() / values.len() as f64,
+        }
+    }
+
+    /// The law of `e - E[e]`.
+    pub fn centered(&self) -> Marginal {
+        match self {
+            Marginal::Uniform { low, high } => {
+                let d = 0.5 * (high - low);
+                Marginal::Uniform { low: -d, high: d }
+            }
+            Marginal::Gaussian { std, .. } => Marginal::Gaussian {
+                mean: 0.0,
+                std: *std,
+            },
+            Marginal::Samples { values } => {
+                let m = self.mean();
+                Marginal::Samples {
+                    values: values.iter().map(|v| v - m).collect(),
+                }
+            }
+        }
+    }
+
+    /// Raw moments `E[e^j]`, `j = 0..=n` (len `n + 1`).
+    pub fn raw_moments(&self, n: usize) -> Vec<f64> {
+        self.mixed_moments(n, 0.0).iter().map(|m| m.re).collect()
+    }
+
+    /// The characteristic function `phi(k) = E[exp(i k e)]`.
+    pub fn characteristic(&self, k: f64) -> c64 {
+        self.mixed_moments(0, k)[0]
+    }
+
+    /// Mixed moments `E[e^j exp(i k e)]`, `j = 0..=n` (len `n + 1`); `j = 0` is `phi(k)` and
+    /// `k = 0` gives the raw moments.
+    ///
+    /// Uniform: with `e = c + d t`, `t ~ U[-1, 1]` (`c` the midpoint, `d` the half-width),
+    /// `E[e^j e^{ike}] = e^{ikc} sum_i C(j, i) c^(j-i) d^i E[t^i e^{i k d t}]`, the unit moments
+    /// from a power series for `|k d| <= 1` (no cancellation, so narrow intervals stay exact), by
+    /// integration by parts where that recursion is stable (`i <= |k d|`), and by 64-point
+    /// Gauss-Legendre quadrature otherwise. Gaussian `N(m, s^2)`: `e^{ike}` tilts the law to
+    /// `N(m + i k s^2, s^2)`, so `E[e^j e^{ike}] = phi(k) M_j` with `M_j = mu M_{j-1} + (j - 1)
+    /// s^2 M_{j-2}`, `mu = m + i k s^2`, `phi(k) = exp(i k m - k^2 s^2 / 2)`. Samples: the
+    /// empirical means.
+    pub fn mixed_moments(&self, n: usize, k: f64) -> Vec<c64> {
+        match self {
+            Marginal::Uniform { low, high } => {
+                let d = 0.5 * (high - low);
+                let c = low + d;
+                let unit = unit_uniform_moments(n, k * d);
+                let shift = c64::new((k * c).cos(), (k * c).sin());
+                // d^i U_i, then the binomial expansion around the midpoint.
+                let mut scaled = unit;
+                let mut p = 1.0;
+                for u in scaled.iter_mut() {
+                    *u *= p;
+                    p *= d;
+                }
+                (0..=n)
+                    .map(|j| {
+                        let mut s = c64::new(0.0, 0.0);
+                        let mut binom = 1.0;
+                        for i in 0..=j {
+                            s += scaled[i] * (binom * c.powi((j - i) as i32));
+                            binom = binom * (j - i) as f64 / (i + 1) as f64;
+                        }
+                        shift * s
+                    })
+                    .collect()
+            }
+            Marginal::Gaussian { mean, std } => {
+                let s2 = std * std;
+                let mu = c64::new(*mean, k * s2);
+                let phi = c64::new((k * mean).cos(), (k * mean).sin()) * (-0.5 * k * k * s2).exp();
+                let mut m = vec![c64::new(0.0, 0.0); n + 1];
+                m[0] = c64::new(1.0, 0.0);
+                if n >= 1 {
+                    m[1] = mu;
+                }
+                for j in 2..=n {
+                    m[j] = mu * m[j - 1] + m[j - 2] * ((j - 1) as f64 * s2);
+                }
+                m.into_iter().map(|v| phi * v).collect()
+            }
+            Marginal::Samples { values } => {
+                let mut m = vec![c64::new(0.0, 0.0); n + 1];
+                for &v in values {
+                    let mut t = c64::new((k * v).cos(), (k * v).sin());
+                    for mj in m.iter_mut() {
+                        *mj += t;
+                        t *= v;
+                    }
+                }
+                let inv = 1.0 / values.len() as f64;
+                m.into_iter().map(|v| v * inv).collect()
+            }
+        }
+    }
+}
+
+/// Quadrature nodes used for the unit-uniform moments where neither the series nor the
+/// recursion is accurate: exact for polynomials of degree 127, and to rounding for
+/// `t^i e^{i theta t}` with `|theta| <= 60`.
+const GAUSS_LEGENDRE_POINTS: usize = 64;
+
+/// `E[t^i exp(i theta t)]` for `t ~ U[-1, 1]`, `i = 0..=n`: real for even `i`, imaginary for odd.
+fn unit_uniform_moments(n: usize, theta: f64) -> Vec<c64> {
+    let a = theta.abs();
+    let mut re = vec![0.0; n + 1]; // even i: the value; odd i: the imaginary part
+    if a <= 1.0 {
+        // sum over m with i + m even of (i a)^m / (m! (i + m + 1)); a^m / m! <= 1 / m!.
+        const TERMS: usize = 30;
+        let mut f = [0.0f64; TERMS];
+        f[0] = 1.0;
+        for m in 1..TERMS {
+            f[m] = f[m - 1] * a / m as f64;
+        }
+        for (i, out) in re.iter_mut().enumerate() {
+            let mut s = 0.0;
+            // Smallest terms first.
+            for m in (i % 2..TERMS).step_by(2).rev() {
+                let sign = if (m / 2) % 2 == 0 { 1.0 } else { -1.0 };
+                s += sign * f[m] / (i + m + 1) as f64;
+            }
+            *out = s;
+        }
+    } else {
+        // Integration by parts, C_i = int_0^1 t^i cos(a t), S_i = int_0^1 t^i sin(a t):
+        // C_i = sin a / a - (i / a) S_{i-1}, S_i = -cos a / a + (i / a) C_{i-1}; each step
+        // multiplies earlier errors by i / a, so it is used while i <= a.
+        let (s, c) = a.sin_cos();
+        let stable = (a.floor() as usize).min(n);
+        let (mut ci, mut si) = (s / a, (1.0 - c) / a);
+        re[0] = ci;
+        for i in 1..=stable {
+            let f = i as f64 / a;
+            let (cn, sn) = (s / a - f * si, -c / a + f * ci);
+            ci = cn;
+            si = sn;
+            re[i] = if i % 2 == 0 { ci } else { si };
+        }
+        if stable < n {
+            let owned;
+            let (x, w): (&[f64], &[f64]) = if a <= 60.0 || n < 120 {
+                let nodes = gauss_legendre_64();
+                (&nodes.0, &nodes.1)
+            } else {
+                owned = gauss_legendre((a as usize + n / 2 + 40) & !1);
+                (&owned.0, &owned.1)
+            };
+            for i in stable + 1..=n {
+                let mut acc = 0.0;
+                for (&xk, &wk) in x.iter().zip(w) {
+                    let t = if i % 2 == 0 {
+                        (a * xk).cos()
+                    } else {
+                        (a * xk).sin()
+                    };
+                    acc += wk * xk.powi(i as i32) * t;
+                }
+                re[i] = acc;
+            }
+        }
+    }
+    re.iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            if i % 2 == 0 {
+                c64::new(v, 0.0)
+            } else {
+                // U_i(-theta) = conj(U_i(theta)).
+                c64::new(0.0, if theta < 0.0 { -v } else { v })
+            }
+        })
+        .collect()
+}
+
+/// The positive half of the `n`-point Gauss-Legendre rule on `[-1, 1]` (`n` even): nodes and
+/// weights, by Newton's method on the Legendre recurrence.
+fn gauss_legendre(n: usize) -> (Vec<f64>, Vec<f64>) {
+    let n = n.max(2);
+    let (mut xs, mut ws) = (Vec::with_capacity(n / 2), Vec::with_capacity(n / 2));
+    for k in 1..=n / 2 {
+        let mut x = (std::f64::consts::PI * (k as f64 - 0.25) / (n as f64 + 0.5)).cos();
+        let mut dp = 1.0;
+        for _ in 0..100 {
+            let (mut p0, mut p1) = (1.0, x);
+            for j in 2..=n {
+                let p2 = ((2 * j - 1) as f64 * x * p1 - (j - 1) as f64 * p0) / j as f64;
+                p0 = p1;
+                p1 = p2;
+            }
+            dp = n as f64 * (x * p1 - p0) / (x * x - 1.0);
+            let dx = p1 / dp;
+            x -= dx;
+            if dx.abs() <= 1e-16 {
+                break;
+            }
+        }
+        xs.push(x);
+        ws.push(2.0 / ((1.0 - x * x) * dp * dp));
+    }
+    (xs, ws)
+}
+
+fn gauss_legendre_64() -> &'static (Vec<f64>, Vec<f64>) {
+    static NODES: std::sync::OnceLock<(Vec<f64>, Vec<f64>)> = std::sync::OnceLock::new();
+    NODES.get_or_init(|| gauss_legendre(GAUSS_LEGENDRE_POINTS))
 }

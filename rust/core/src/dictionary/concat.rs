@@ -1,6 +1,6 @@
 //! Several dictionaries on the same `z`, sharing one `[1, z]` block.
 
-use super::{base_selection, eval_full, AnyDictionary, Dictionary, Extras};
+use super::{base_selection, eval_full, separable_full, AnyDictionary, Dictionary, Extras, Term};
 use crate::error::{KoopError, Result};
 
 /// Several dictionaries on the same `z`, sharing one `[1, z]` block.
@@ -50,6 +50,16 @@ impl Extras for Concat {
         self.n_extras
     }
 
+    fn separable_extras(&self, offset: usize) -> Result<Vec<Term>> {
+        let mut out = Vec::with_capacity(self.n_extras);
+        let mut off = offset;
+        for p in &self.parts {
+            out.extend(p.separable_extras(off)?);
+            off += p.n_extras();
+        }
+        Ok(out)
+    }
+
     fn eval_extras(
         &self,
         z: &[f64],
@@ -79,5 +89,8 @@ impl Dictionary for Concat {
     }
     fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>) {
         eval_full(self, self.nz, z, psi, jac, hess);
+    }
+    fn separable(&self) -> Result<Vec<Term>> {
+        separable_full(self, self.nz)
     }
 }

@@ -10,11 +10,13 @@ use crate::error::{KoopError, Result};
 mod concat;
 mod polynomial;
 mod radial_basis;
+pub mod separable;
 mod trigonometric;
 
 pub use concat::Concat;
 pub use polynomial::{Polynomial, MAX_POLYNOMIAL_FEATURES};
 pub use radial_basis::{RadialBasis, RbfKind};
+pub use separable::{Atom, Bump, Term, Wave};
 pub use trigonometric::Trigonometric;
 
 /// A dictionary of `Q` observables on `z` (length `nz`).
@@ -46,6 +48,16 @@ pub trait Dictionary: Send + Sync {
             }
         }
     }
+
+    /// Every feature as a product of one-coordinate atoms (len `Q`, in feature order), the form
+    /// the deconvolved estimators need; `Unsupported` (naming the features) for dictionaries
+    /// whose features are not such products.
+    fn separable(&self) -> Result<Vec<Term>> {
+        Err(KoopError::Unsupported(
+            "this dictionary does not describe its features as products of one-coordinate functions"
+                .into(),
+        ))
+    }
 }
 
 /// Per-type evaluation of the extra features (everything after the common `[1, z]`).
@@ -65,6 +77,17 @@ trait Extras {
         jac: Option<&mut [f64]>,
         hess: Option<&mut [f64]>,
     );
+    /// The extras as products of atoms ([`Dictionary::separable`]); `offset` is the index of the
+    /// first extra in the outermost dictionary (for error messages).
+    fn separable_extras(&self, offset: usize) -> Result<Vec<Term>>;
+}
+
+/// `[1, z_0, ..., z_{nz-1}]` and the extras, as products of atoms.
+fn separable_full<D: Extras>(d: &D, nz: usize) -> Result<Vec<Term>> {
+    let mut t = vec![Term::one()];
+    t.extend((0..nz).map(Term::coordinate));
+    t.extend(d.separable_extras(1 + nz)?);
+    Ok(t)
 }
 
 fn check_nz(nz: usize) -> Result<()> {
@@ -155,6 +178,9 @@ impl Extras for AnyDictionary {
     ) {
         delegate!(self, d => d.eval_extras(z, psi, offset, jac, hess))
     }
+    fn separable_extras(&self, offset: usize) -> Result<Vec<Term>> {
+        delegate!(self, d => d.separable_extras(offset))
+    }
 }
 
 impl Dictionary for AnyDictionary {
@@ -173,6 +199,9 @@ impl Dictionary for AnyDictionary {
     }
     fn eval_columns(&self, z: &[f64], rows: usize, psi: &mut [f64], ld: usize) {
         delegate!(self, d => d.eval_columns(z, rows, psi, ld))
+    }
+    fn separable(&self) -> Result<Vec<Term>> {
+        delegate!(self, d => d.separable())
     }
 }
 
@@ -431,6 +460,45 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// `separable()` describes exactly the features `eval` computes; thin plates are refused
+    /// with the feature range named.
+    #[test]
+    fn separable_matches_eval() {
+        let mut rng = Lcg(5);
+        let mut n_ok = 0;
+        for d in sample_dicts() {
+            let q = d.n_features();
+            match d.separable() {
+                Ok(terms) => {
+                    n_ok += 1;
+                    assert_eq!(terms.len(), q, "{d:?}");
+                    for _ in 0..10 {
+                        let z = rng.vec(3, -1.5, 1.5);
+                        let (psi, _, _) = eval_all(&d, &z);
+                        for (f, t) in terms.iter().enumerate() {
+                            assert!(close(t.value(&z), psi[f], 1e-14), "{d:?} feature {f}");
+                        }
+                    }
+                }
+                Err(KoopError::Unsupported(m)) => {
+                    assert!(m.contains("thin-plate"), "{m}");
+                }
+                Err(e) => panic!("{e:?}"),
+            }
+        }
+        assert_eq!(
+            n_ok, 3,
+            "polynomial, trigonometric and Gaussian RBF are separable"
+        );
+        let t = Trigonometric::new(5, vec![2], vec![3, 4, 2]).unwrap();
+        let terms = t.separable().unwrap();
+        let z = rng.vec(5, -2.0, 2.0);
+        let (psi, _, _) = eval_all(&t, &z);
+        for (f, term) in terms.iter().enumerate() {
+            assert!(close(term.value(&z), psi[f], 1e-14), "feature {f}");
         }
     }
 }

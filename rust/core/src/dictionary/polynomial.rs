@@ -1,6 +1,6 @@
 //! All monomials up to a total degree, with sparse derivative tables and a column-major fast path.
 
-use super::{base_selection, check_nz, eval_full, Dictionary, Extras};
+use super::{base_selection, check_nz, eval_full, separable_full, Atom, Dictionary, Extras, Term};
 use crate::error::{KoopError, Result};
 
 /// Upper bound on the number of features of a [`Polynomial`], so that a typo in `nz` or `degree`
@@ -202,6 +202,21 @@ impl Extras for Polynomial {
         self.recipe.len()
     }
 
+    /// Each monomial is the product of `z_c^(e_c)` over its coordinates.
+    fn separable_extras(&self, _offset: usize) -> Result<Vec<Term>> {
+        Ok(self.exponents[1 + self.nz..]
+            .iter()
+            .map(|e| {
+                let f = e
+                    .iter()
+                    .enumerate()
+                    .map(|(c, &p)| (c, Atom::power(p)))
+                    .collect();
+                Term::from_factors(1.0, f)
+            })
+            .collect())
+    }
+
     fn eval_extras(
         &self,
         z: &[f64],
@@ -309,6 +324,9 @@ impl Dictionary for Polynomial {
     }
     fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>) {
         eval_full(self, self.nz, z, psi, jac, hess);
+    }
+    fn separable(&self) -> Result<Vec<Term>> {
+        separable_full(self, self.nz)
     }
 }
 

@@ -1,6 +1,6 @@
 //! Radial basis functions (thin plate, Gaussian) around fixed centers.
 
-use super::{base_selection, check_nz, eval_full, Dictionary, Extras};
+use super::{base_selection, check_nz, eval_full, separable_full, Atom, Dictionary, Extras, Term};
 use crate::error::{KoopError, Result};
 
 /// The radial profile of a [`RadialBasis`] dictionary, `r = ||z - c||_2`.
@@ -124,6 +124,42 @@ impl Extras for RadialBasis {
         self.n_centers
     }
 
+    /// A Gaussian RBF is the product over coordinates of `exp(-epsilon^2 (z_c - center_c)^2)`;
+    /// a thin-plate spline is no such product.
+    fn separable_extras(&self, offset: usize) -> Result<Vec<Term>> {
+        if self.kind == RbfKind::ThinPlate {
+            return Err(KoopError::Unsupported(format!(
+                "the thin-plate RBF features {offset}..{} are not products of one-coordinate \
+                 functions, and no unbiased estimator of r^2 ln r under additive noise exists",
+                offset + self.n_centers
+            )));
+        }
+        Ok(self
+            .centers
+            .chunks_exact(self.nz)
+            .map(|c| {
+                let f = c
+                    .iter()
+                    .enumerate()
+                    .map(|(j, &center)| {
+                        (
+                            j,
+                            Atom {
+                                power: 0,
+                                wave: super::Wave::One,
+                                bump: Some(super::Bump {
+                                    a: self.eps2,
+                                    center,
+                                }),
+                            },
+                        )
+                    })
+                    .collect();
+                Term::from_factors(1.0, f)
+            })
+            .collect())
+    }
+
     fn eval_extras(
         &self,
         z: &[f64],
@@ -198,6 +234,9 @@ impl Dictionary for RadialBasis {
     }
     fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>) {
         eval_full(self, self.nz, z, psi, jac, hess);
+    }
+    fn separable(&self) -> Result<Vec<Term>> {
+        separable_full(self, self.nz)
     }
 }
 

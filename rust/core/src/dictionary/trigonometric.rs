@@ -1,6 +1,8 @@
 //! Sines and cosines of angle coordinates, alone and times other coordinates.
 
-use super::{base_selection, check_nz, eval_full, Dictionary, Extras};
+use super::{
+    base_selection, check_nz, eval_full, separable_full, Atom, Dictionary, Extras, Term, Wave,
+};
 use crate::error::{KoopError, Result};
 
 /// Sines and cosines of some coordinates ("angles"), alone and multiplied by other coordinates.
@@ -64,6 +66,42 @@ impl Trigonometric {
 impl Extras for Trigonometric {
     fn n_extras(&self) -> usize {
         2 * self.angles.len() * (1 + self.multipliers.len())
+    }
+
+    /// `sin(z_a)`, `cos(z_a)` are atoms of `z_a`; `sin(z_a) z_i` is the product of two atoms, or
+    /// the single atom `z_a sin(z_a)` when `i == a`.
+    fn separable_extras(&self, _offset: usize) -> Result<Vec<Term>> {
+        let waves = [Wave::Sin(1), Wave::Cos(1)];
+        let wave = |w| Atom {
+            power: 0,
+            wave: w,
+            bump: None,
+        };
+        let mut out = Vec::with_capacity(self.n_extras());
+        for &a in &self.angles {
+            for &w in &waves {
+                out.push(Term::from_factors(1.0, vec![(a, wave(w))]));
+            }
+        }
+        for &a in &self.angles {
+            for &i in &self.multipliers {
+                for &w in &waves {
+                    let f = if i == a {
+                        vec![(
+                            a,
+                            Atom {
+                                power: 1,
+                                ..wave(w)
+                            },
+                        )]
+                    } else {
+                        vec![(a, wave(w)), (i, Atom::power(1))]
+                    };
+                    out.push(Term::from_factors(1.0, f));
+                }
+            }
+        }
+        Ok(out)
     }
 
     fn eval_extras(
@@ -133,6 +171,9 @@ impl Dictionary for Trigonometric {
     }
     fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>) {
         eval_full(self, self.nz, z, psi, jac, hess);
+    }
+    fn separable(&self) -> Result<Vec<Term>> {
+        separable_full(self, self.nz)
     }
 }
 

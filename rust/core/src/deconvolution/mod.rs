@@ -1,0 +1,507 @@
+//! The deconvolved (corrected-score) EDMDc of method.md, last section: unbiased estimates of the
+//! clean `G` and `A` from noisy data and the noise's known law, so that `K_dec = pinv(G_dec) A_dec`
+//! is consistent and `K_noisy - K_dec` estimates the whole noise-induced error.
+//!
+//! - `G_dec[i, j]` = mean over the X-role snapshots of the unbiased estimator of the PRODUCT
+//!   feature `Psi_i Psi_j` (never the product of two estimators, which is biased).
+//! - `A_dec = (1/M) sum_m Psi~(w_m)^T Psi~(w_m+1)`: noise independent in time makes the product of
+//!   two snapshots' estimators unbiased. Pairs never cross trajectories, as in the plain fit.
+//! - `K_dec = pinv(G_dec) A_dec` with the fit's regularization, after dropping the non-positive
+//!   eigenvalues of `G_dec` (unbiased, so indefinite at small `M` or large noise).
+//!
+//! Assumptions: additive noise on the leading `noise.nx()` coordinates of `z` (`nx`: states, or
+//! `nx + nu`: inputs too), independent across snapshots and across coordinates (each coordinate's
+//! marginal is used; for sampled noise, dependence between the sample columns is ignored).
+//! Per-coordinate estimators: [`estimator`]; the compiled evaluation: `plan`.
+//!
+//! Spread: a block jackknife over `J` contiguous groups of pairs. Pair `g` (global index, counting
+//! pairs over the trajectories in order) of an accumulation over `M` pairs belongs to group
+//! `floor(g J / M)`. The accumulator keeps per-group sums, so the leave-one-group-out fits
+//! `K_dec^(-j)` come from (total - group j). Chunks accumulated separately (or in other processes)
+//! each split their own pairs into `J` groups, and merging adds group `j` to group `j`: group `j`
+//! of the merged accumulator is the union of the `j`-th sub-range of every chunk. `K_dec` does not
+//! depend on the chunking; the jackknife members do (slightly).
+
+pub mod estimator;
+mod plan;
+
+use std::sync::Arc;
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par};
+
+pub use estimator::{AtomEstimator, BumpEstimator, CoordinateNoise, MIN_ATTENUATION};
+pub use plan::MAX_PLAN_BYTES;
+
+use crate::data::Data;
+use crate::edmd::{map_tasks, select_columns};
+use crate::error::{KoopError, Result};
+use crate::features::FeatureMap;
+use crate::linalg::{GramInverse, Regularization};
+use crate::noise::NoiseModel;
+use plan::Plan;
+
+/// The deconvolved fit.
+#[derive(Clone, Debug)]
+pub struct DeconvolvedFit {
+    /// `K_dec = pinv(G_dec+) A_dec` (Q x Q), `G_dec+` the positive part of `G_dec`.
+    pub k: Mat<f64>,
+    /// `G_dec` (Q x Q, symmetric, possibly indefinite).
+    pub g: Mat<f64>,
+    /// `A_dec` (Q x Q).
+    pub a: Mat<f64>,
+    /// The inverse used for `K_dec` (of the positive part of `G_dec`).
+    pub inverse: GramInverse,
+    pub n_pairs: usize,
+    /// Number of non-positive eigenvalues of `G_dec` that were dropped (0 when it is PSD; values
+    /// within rounding of zero count too).
+    pub n_dropped: usize,
+    /// The leave-one-group-out fits `K_dec^(-j)`, `j = 0..J` (empty when `J = 1`).
+    pub jackknife: Vec<Mat<f64>>,
+    /// Pairs in each jackknife group (len `J`).
+    pub group_pairs: Vec<usize>,
+}
+
+impl DeconvolvedFit {
+    /// The jackknife members as ensemble columns of the online estimator:
+    /// `D_j = sqrt(J - 1) (K_dec^(-j) - mean_j K_dec^(-j)) B` (Q x nz each, `B` the columns of
+    /// `selection`), so that the root mean square over members of `Psi D_j` is the jackknife
+    /// standard deviation `sqrt((J - 1) / J sum_j (p_j - mean p)^2)` of `p_j = Psi K_dec^(-j) B`.
+    pub fn jackknife_ensemble(&self, selection: &[usize]) -> Vec<Mat<f64>> {
+        let n = self.jackknife.len();
+        if n == 0 {
+            return Vec::new();
+        }
+        let q = self.k.nrows();
+        let mut mean = Mat::<f64>::zeros(q, q);
+        for k in &self.jackknife {
+            mean += k;
+        }
+        mean *= faer::Scale(1.0 / n as f64);
+        let s = ((n - 1) as f64).sqrt();
+        self.jackknife
+            .iter()
+            .map(|k| select_columns((k - &mean).as_ref(), selection) * faer::Scale(s))
+            .collect()
+    }
+}
+
+/// The sums of one jackknife group: pairs, the Gram-term sums (the gather of which, divided by
+/// the pairs, is `G_dec`), and `sum_m Psi~(w_m)^T Psi~(w_m+1)`.
+#[derive(Clone, Debug)]
+struct GroupSums {
+    n_pairs: usize,
+    gram_terms: Vec<f64>,
+    a_sum: Mat<f64>,
+}
+
+impl GroupSums {
+    fn new(n_gram: usize, q: usize) -> Self {
+        GroupSums {
+            n_pairs: 0,
+            gram_terms: vec![0.0; n_gram],
+            a_sum: Mat::zeros(q, q),
+        }
+    }
+
+    fn add(&mut self, o: &GroupSums) {
+        self.n_pairs += o.n_pairs;
+        for (a, b) in self.gram_terms.iter_mut().zip(&o.gram_terms) {
+            *a += b;
+        }
+        self.a_sum += &o.a_sum;
+    }
+}
+
+/// Mergeable sums of the deconvolved fit, per jackknife group.
+#[derive(Clone, Debug)]
+pub struct DeconvolvedAccumulator {
+    plan: Arc<Plan>,
+    nx: usize,
+    nu: usize,
+    fingerprint: u64,
+    groups: Vec<GroupSums>,
+}
+
+/// Version tag of [`DeconvolvedAccumulator::state`].
+const STATE_VERSION: f64 = 1.0;
+const STATE_HEADER: usize = 8;
+
+/// FNV-1a over formatted text: a fingerprint of the dictionary and noise model that is the same
+/// in every process (for merging accumulators built elsewhere).
+struct Fnv(u64);
+
+impl std::fmt::Write for Fnv {
+    fn write_str(&mut self, s: &str) -> std::fmt::Result {
+        for b in s.bytes() {
+            self.0 ^= u64::from(b);
+            self.0 = self.0.wrapping_mul(0x0100_0000_01b3);
+        }
+        Ok(())
+    }
+}
+
+fn fingerprint(fm: &dyn FeatureMap, noise: &NoiseModel, nx: usize, nu: usize) -> u64 {
+    use std::fmt::Write;
+    let mut h = Fnv(0xcbf2_9ce4_8422_2325);
+    // Debug output of f64 round-trips, so equal text means equal parameters.
+    let _ = write!(h, "{:?}|{:?}|{nx}|{nu}", fm.dictionary(), noise);
+    h.0
+}
+
+/// Checks cheaply (no data pass) whether the deconvolved estimator exists for this dictionary and
+/// noise model on `z = [x, u]` (`nx` states, `nu` inputs); `Unsupported` says which feature (or
+/// Gram product), which coordinate and which condition fails.
+pub fn check_support(fm: &dyn FeatureMap, noise: &NoiseModel, nx: usize, nu: usize) -> Result<()> {
+    Plan::new(fm, noise, nx, nu).map(|_| ())
+}
+
+/// Fits the deconvolved EDMDc on noisy `data` in one streaming pass, with a block jackknife over
+/// `n_blocks` groups (`n_blocks = 1`: no jackknife).
+pub fn deconvolved_fit(
+    fm: &dyn FeatureMap,
+    data: &Data,
+    noise: &NoiseModel,
+    reg: Regularization,
+    n_blocks: usize,
+) -> Result<DeconvolvedFit> {
+    reg.validate()?;
+    let mut acc = DeconvolvedAccumulator::new(fm, noise, data.nx, data.nu, n_blocks)?;
+    acc.accumulate(data)?;
+    acc.fit(reg)
+}
+
+/// `M` pairs split into `J` groups: the group of pair `g`, and the first pair of group `j`.
+fn group_of(g: usize, j: usize, m: usize) -> usize {
+    ((g as u128 * j as u128) / m as u128) as usize
+}
+fn group_start(grp: usize, j: usize, m: usize) -> usize {
+    ((grp as u128 * m as u128).div_ceil(j as u128)) as usize
+}
+
+impl DeconvolvedAccumulator {
+    /// An empty accumulator for `fm` (a built-in dictionary) on `z = [x, u]` under `noise`, with
+    /// `n_blocks >= 1` jackknife groups. Fails with `Unsupported` where no estimator exists.
+    pub fn new(
+        fm: &dyn FeatureMap,
+        noise: &NoiseModel,
+        nx: usize,
+        nu: usize,
+        n_blocks: usize,
+    ) -> Result<Self> {
+        if n_blocks == 0 {
+            return Err(KoopError::InvalidArgument(
+                "n_blocks must be >= 1 (1 means no jackknife), got 0".into(),
+            ));
+        }
+        let plan = Plan::new(fm, noise, nx, nu)?;
+        let groups = vec![GroupSums::new(plan.n_gram, plan.q); n_blocks];
+        Ok(DeconvolvedAccumulator {
+            plan: Arc::new(plan),
+            nx,
+            nu,
+            fingerprint: fingerprint(fm, noise, nx, nu),
+            groups,
+        })
+    }
+
+    pub fn n_features(&self) -> usize {
+        self.plan.q
+    }
+
+    /// `J`, the number of jackknife groups.
+    pub fn n_blocks(&self) -> usize {
+        self.groups.len()
+    }
+
+    /// Pairs accumulated so far.
+    pub fn n_pairs(&self) -> usize {
+        self.groups.iter().map(|g| g.n_pairs).sum()
+    }
+
+    /// Distinct Gram terms whose means make up `G_dec`.
+    pub fn n_gram_terms(&self) -> usize {
+        self.plan.n_gram
+    }
+
+    /// Adds every snapshot pair of `data` (one chunk: its pairs are split into the `J` groups by
+    /// their index within `data`).
+    pub fn accumulate(&mut self, data: &Data) -> Result<()> {
+        if data.nx != self.nx || data.nu != self.nu {
+            return Err(KoopError::Shape(format!(
+                "the accumulator is for nx = {}, nu = {}, the data have nx = {}, nu = {}",
+                self.nx, self.nu, data.nx, data.nu
+            )));
+        }
+        let plan = &*self.plan;
+        let (q, nz, ng, nj) = (plan.q, plan.nz, plan.n_gram, self.groups.len());
+        let m = data.n_pairs();
+        let mut offsets = Vec::with_capacity(data.trajectories.len());
+        let mut o = 0;
+        for t in &data.trajectories {
+            offsets.push(o);
+            o += t.len.saturating_sub(1);
+        }
+        struct Task {
+            ws: plan::Workspace,
+            z: Vec<f64>,
+            parts: Vec<(usize, GroupSums)>,
+        }
+        let total = map_tasks(
+            data,
+            || {
+                let ws = plan.workspace();
+                Task {
+                    z: vec![0.0; ws.ld * nz],
+                    ws,
+                    parts: Vec::new(),
+                }
+            },
+            |t, b| {
+                data.gather_z(b, &mut t.z);
+                let (rows, p, ld) = (b.pairs + 1, b.pairs, t.ws.ld);
+                for c in 0..nz {
+                    let shift = plan.shifts[c];
+                    let v = &mut t.ws.v[c * ld..c * ld + rows];
+                    for (r, x) in v.iter_mut().enumerate() {
+                        *x = t.z[r * nz + c] - shift;
+                    }
+                }
+                // Segments of the block's pairs with one jackknife group each.
+                let g0 = offsets[b.trajectory] + b.start;
+                let mut segs: Vec<(usize, usize)> = Vec::new();
+                let mut r0 = 0;
+                while r0 < p {
+                    let grp = group_of(g0 + r0, nj, m);
+                    let r1 = (group_start(grp + 1, nj, m) - g0).min(p);
+                    if t.parts.last().is_none_or(|l| l.0 != grp) {
+                        t.parts.push((grp, GroupSums::new(ng, q)));
+                    }
+                    segs.push((r0, r1));
+                    r0 = r1;
+                }
+                let first = t.parts.len() - segs.len();
+                let mut sums: Vec<&mut [f64]> = t.parts[first..]
+                    .iter_mut()
+                    .map(|(_, s)| &mut s.gram_terms[..])
+                    .collect();
+                plan.eval_block(&mut t.ws, rows, &segs, &mut sums);
+                let psi = MatRef::from_column_major_slice_with_stride(&t.ws.slots, rows, q, ld);
+                for (&(r0, r1), (_, part)) in segs.iter().zip(&mut t.parts[first..]) {
+                    let x = psi.subrows(r0, r1 - r0);
+                    let y = psi.subrows(r0 + 1, r1 - r0);
+                    matmul(
+                        part.a_sum.as_mut(),
+                        Accum::Add,
+                        x.transpose(),
+                        y,
+                        1.0,
+                        Par::Seq,
+                    );
+                    part.n_pairs += r1 - r0;
+                }
+            },
+            |a, b| {
+                for (grp, s) in b.parts {
+                    match a.parts.last_mut() {
+                        Some(l) if l.0 == grp => l.1.add(&s),
+                        _ => a.parts.push((grp, s)),
+                    }
+                }
+            },
+        );
+        if let Some(t) = total {
+            for (grp, s) in &t.parts {
+                self.groups[*grp].add(s);
+            }
+        }
+        let bad = self.groups.iter().any(|g| {
+            g.gram_terms.iter().any(|v| !v.is_finite())
+                || g.a_sum.col_iter().any(|c| c.iter().any(|v| !v.is_finite()))
+        });
+        if bad {
+            return Err(KoopError::NonFinite(
+                "the deconvolved estimators are NaN or infinite on the data (values too large?)"
+                    .into(),
+            ));
+        }
+        Ok(())
+    }
+
+    fn check_compatible(&self, nx: usize, nu: usize, j: usize, fp: u64) -> Result<()> {
+        if nx != self.nx || nu != self.nu {
+            return Err(KoopError::InvalidArgument(format!(
+                "cannot merge deconvolved accumulators for (nx, nu) = ({}, {}) and ({nx}, {nu})",
+                self.nx, self.nu
+            )));
+        }
+        if j != self.groups.len() {
+            return Err(KoopError::InvalidArgument(format!(
+                "cannot merge deconvolved accumulators with n_blocks = {} and {j}",
+                self.groups.len()
+            )));
+        }
+        if fp != self.fingerprint {
+            return Err(KoopError::InvalidArgument(
+                "cannot merge deconvolved accumulators built with different dictionaries or noise \
+                 models"
+                    .into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Adds another accumulator's sums, group by group (another chunk of the data set); both must
+    /// have the same dictionary, noise model, `nx`, `nu` and number of groups.
+    pub fn merge(&mut self, other: &DeconvolvedAccumulator) -> Result<()> {
+        self.check_compatible(other.nx, other.nu, other.groups.len(), other.fingerprint)?;
+        for (a, b) in self.groups.iter_mut().zip(&other.groups) {
+            a.add(b);
+        }
+        Ok(())
+    }
+
+    /// `K_dec`, `G_dec`, `A_dec` and the jackknife members. With `J >= 2` every group needs at
+    /// least one pair.
+    pub fn fit(&self, reg: Regularization) -> Result<DeconvolvedFit> {
+        reg.validate()?;
+        let (q, ng) = (self.plan.q, self.plan.n_gram);
+        let mut total = GroupSums::new(ng, q);
+        for g in &self.groups {
+            total.add(g);
+        }
+        if total.n_pairs == 0 {
+            return Err(KoopError::NotEnoughData(
+                "no snapshot pair accumulated".into(),
+            ));
+        }
+        let (g, a, inverse, n_dropped, k) = self.solve(&total, reg)?;
+        let nj = self.groups.len();
+        let mut jackknife = Vec::new();
+        if nj >= 2 {
+            for (j, grp) in self.groups.iter().enumerate() {
+                if grp.n_pairs == 0 || grp.n_pairs == total.n_pairs {
+                    return Err(KoopError::NotEnoughData(format!(
+                        "jackknife group {j} of {nj} has {} of the {} pairs; every group needs at \
+                         least one pair and the others too (use fewer n_blocks or more data)",
+                        grp.n_pairs, total.n_pairs
+                    )));
+                }
+                let rest = GroupSums {
+                    n_pairs: total.n_pairs - grp.n_pairs,
+                    gram_terms: total
+                        .gram_terms
+                        .iter()
+                        .zip(&grp.gram_terms)
+                        .map(|(t, s)| t - s)
+                        .collect(),
+                    a_sum: &total.a_sum - &grp.a_sum,
+                };
+                jackknife.push(self.solve(&rest, reg)?.4);
+            }
+        }
+        Ok(DeconvolvedFit {
+            k,
+            g,
+            a,
+            inverse,
+            n_pairs: total.n_pairs,
+            n_dropped,
+            jackknife,
+            group_pairs: self.groups.iter().map(|g| g.n_pairs).collect(),
+        })
+    }
+
+    /// `G`, `A`, the inverse, the dropped count and `K` from one set of sums.
+    #[allow(clippy::type_complexity)]
+    fn solve(
+        &self,
+        s: &GroupSums,
+        reg: Regularization,
+    ) -> Result<(Mat<f64>, Mat<f64>, GramInverse, usize, Mat<f64>)> {
+        let inv_n = 1.0 / s.n_pairs as f64;
+        let g = self.plan.gather_gram(&s.gram_terms, inv_n);
+        let a = &s.a_sum * faer::Scale(inv_n);
+        let (inverse, n_dropped) = GramInverse::of_positive_part(g.as_ref(), reg)?;
+        let k = &inverse.h * &a;
+        Ok((g, a, inverse, n_dropped, k))
+    }
+
+    /// The sums as a plain vector (for pickling): a header `[version, nx, nu, J, Q, n_terms,
+    /// fingerprint high 32 bits, low 32 bits]`, then per group `[n_pairs, n_terms Gram-term sums,
+    /// Q x Q A sums column-major]`.
+    pub fn state(&self) -> Vec<f64> {
+        let (q, ng) = (self.plan.q, self.plan.n_gram);
+        let mut s = Vec::with_capacity(STATE_HEADER + self.groups.len() * (1 + ng + q * q));
+        s.extend_from_slice(&[
+            STATE_VERSION,
+            self.nx as f64,
+            self.nu as f64,
+            self.groups.len() as f64,
+            q as f64,
+            ng as f64,
+            (self.fingerprint >> 32) as f64,
+            (self.fingerprint & 0xffff_ffff) as f64,
+        ]);
+        for g in &self.groups {
+            s.push(g.n_pairs as f64);
+            s.extend_from_slice(&g.gram_terms);
+            for j in 0..q {
+                s.extend(g.a_sum.col(j).iter().copied());
+            }
+        }
+        s
+    }
+
+    /// Rebuilds an accumulator from [`state`](Self::state), for the same dictionary and noise
+    /// model (checked by fingerprint).
+    pub fn from_state(
+        fm: &dyn FeatureMap,
+        noise: &NoiseModel,
+        nx: usize,
+        nu: usize,
+        state: &[f64],
+    ) -> Result<Self> {
+        let bad = |m: &str| KoopError::InvalidArgument(format!("invalid accumulator state: {m}"));
+        if state.len() < STATE_HEADER || state[0] != STATE_VERSION {
+            return Err(bad("missing header or unknown version"));
+        }
+        let as_count = |v: f64, what: &str| -> Result<usize> {
+            if v.is_finite() && v >= 0.0 && v.fract() == 0.0 && v < 9.0e15 {
+                Ok(v as usize)
+            } else {
+                Err(bad(&format!("{what} = {v} is not a count")))
+            }
+        };
+        let j = as_count(state[3], "n_blocks")?;
+        let mut acc = DeconvolvedAccumulator::new(fm, noise, nx, nu, j.max(1))?;
+        let fp = (as_count(state[6], "fingerprint")? as u64) << 32
+            | as_count(state[7], "fingerprint")? as u64;
+        acc.check_compatible(as_count(state[1], "nx")?, as_count(state[2], "nu")?, j, fp)?;
+        let (q, ng) = (acc.plan.q, acc.plan.n_gram);
+        if as_count(state[4], "Q")? != q || as_count(state[5], "n_terms")? != ng {
+            return Err(bad(
+                "Q or the number of Gram terms differs from this dictionary's",
+            ));
+        }
+        let per = 1 + ng + q * q;
+        if state.len() != STATE_HEADER + j * per {
+            return Err(bad(&format!(
+                "length {} instead of {}",
+                state.len(),
+                STATE_HEADER + j * per
+            )));
+        }
+        crate::error::check_finite("accumulator state", state.iter().copied())?;
+        for (g, chunk) in acc
+            .groups
+            .iter_mut()
+            .zip(state[STATE_HEADER..].chunks_exact(per))
+        {
+            g.n_pairs = as_count(chunk[0], "n_pairs")?;
+            g.gram_terms.copy_from_slice(&chunk[1..1 + ng]);
+            g.a_sum = Mat::from_fn(q, q, |r, c| chunk[1 + ng + c * q + r]);
+        }
+        Ok(acc)
+    }
+}

@@ -1,0 +1,549 @@
+//! The compiled evaluation of every estimator a block needs, column by column.
+//!
+//! `G_dec` needs, per snapshot, the estimator of every product `Psi_i Psi_j`; each product is a
+//! sum of terms (products of one-coordinate atoms), so only the distinct terms are evaluated
+//! ("Gram terms": 84 for a degree-3 polynomial on nz = 3) and `G_dec` is a gather of their means.
+//! `A_dec` needs the estimator of every feature (itself a term). A term's estimator is the
+//! product of its atoms' estimators (noise independent across coordinates), and bump factors of
+//! all coordinates merge into one exponential. The plan lists column operations in dependency
+//! order (factor columns, bump columns, products sharing prefixes), each running down the rows
+//! of a block; the `Q` feature estimators land in slots `0..Q`, laid out as the column-major
+//! block `Psi~` the `A_dec` product reads directly.
+
+use std::collections::HashMap;
+
+use super::estimator::{AtomEstimator, CoordinateNoise};
+use crate::dictionary::{Dictionary, Term};
+use crate::error::{KoopError, Result};
+use crate::features::FeatureMap;
+use crate::noise::NoiseModel;
+
+/// Where an operation writes: a persistent slot (read by later operations or by `A_dec`), or
+/// the scratch column (a Gram term nothing else reads, summed right away).
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Out {
+    Slot(usize),
+    Scratch,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+enum Kind {
+    Ones,
+    /// `Re` / `Im` of `exp(i k v_c) (re + i im)(v_c)` (coefficients in increasing powers).
+    Factor {
+        coord: usize,
+        k: u32,
+        imag: bool,
+        re: Vec<f64>,
+        im: Vec<f64>,
+    },
+    /// `scale * exp(-sum_e b_e (v_{c_e} - center_e)^2)`.
+    Bump {
+        entries: Vec<(usize, f64, f64)>,
+        scale: f64,
+    },
+    /// Product of two slots.
+    Mul(usize, usize),
+    /// `scale` times a slot.
+    Scale(usize, f64),
+}
+
+#[derive(Clone, Debug, PartialEq)]
+struct Op {
+    kind: Kind,
+    out: Out,
+    /// The Gram term this column is, if any.
+    gram: Option<usize>,
+}
+
+/// The compiled plan for one dictionary and noise model.
+#[derive(Clone, Debug)]
+pub(crate) struct Plan {
+    pub q: usize,
+    pub nz: usize,
+    /// Per coordinate of `z`, the noise mean subtracted before evaluation (0 if noise-free).
+    pub shifts: Vec<f64>,
+    /// Per coordinate the highest wave frequency (0: none) and its first wave column.
+    kmax: Vec<u32>,
+    wave_col: Vec<usize>,
+    n_wave_cols: usize,
+    ops: Vec<Op>,
+    pub n_slots: usize,
+    pub n_gram: usize,
+    /// For each pair `i <= j`, in row-major upper-triangle order, the Gram terms (index,
+    /// coefficient) whose sum is the estimator of `Psi_i Psi_j`.
+    pub gather: Vec<Vec<(u32, f64)>>,
+}
+
+/// Upper bound on the per-task column memory of a plan (slots x rows x 8 bytes): a dictionary
+/// with very many features (e.g. thousands of RBF centers) must say so rather than exhaust memory.
+pub const MAX_PLAN_BYTES: usize = 256 << 20;
+
+fn bits(v: f64) -> u64 {
+    if v == 0.0 {
+        0
+    } else {
+        v.to_bits()
+    }
+}
+
+type FactorKey = (usize, u32, bool, Vec<(u64, u64)>);
+type BumpKey = (Vec<(usize, u64, u64)>, u64);
+
+#[derive(Default)]
+struct Builder {
+    kinds: Vec<Kind>,
+    factor_ids: HashMap<FactorKey, usize>,
+    bump_ids: HashMap<BumpKey, usize>,
+    mul_ids: HashMap<(usize, usize), usize>,
+    ones: Option<usize>,
+}
+
+impl Builder {
+    fn push(&mut self, k: Kind) -> usize {
+        self.kinds.push(k);
+        self.kinds.len() - 1
+    }
+
+    fn factor(&mut self, coord: usize, e: &AtomEstimator) -> usize {
+        let key = (
+            coord,
+            e.k,
+            e.imag,
+            e.coefs.iter().map(|c| (bits(c.re), bits(c.im))).collect(),
+        );
+        if let Some(&id) = self.factor_ids.get(&key) {
+            return id;
+        }
+        let id = self.push(Kind::Factor {
+            coord,
+            k: e.k,
+            imag: e.imag,
+            re: e.coefs.iter().map(|c| c.re).collect(),
+            im: e.coefs.iter().map(|c| c.im).collect(),
+        });
+        self.factor_ids.insert(key, id);
+        id
+    }
+
+    fn bump(&mut self, entries: Vec<(usize, f64, f64)>, scale: f64) -> usize {
+        let key = (
+            entries
+                .iter()
+                .map(|&(c, b, m)| (c, bits(b), bits(m)))
+                .collect(),
+            bits(scale),
+        );
+        if let Some(&id) = self.bump_ids.get(&key) {
+            return id;
+        }
+        let id = self.push(Kind::Bump { entries, scale });
+        self.bump_ids.insert(key, id);
+        id
+    }
+
+    fn mul(&mut self, a: usize, b: usize) -> usize {
+        if let Some(&id) = self.mul_ids.get(&(a, b)) {
+            return id;
+        }
+        let id = self.push(Kind::Mul(a, b));
+        self.mul_ids.insert((a, b), id);
+        id
+    }
+
+    fn ones(&mut self) -> usize {
+        match self.ones {
+            Some(id) => id,
+            None => {
+                let id = self.push(Kind::Ones);
+                self.ones = Some(id);
+                id
+            }
+        }
+    }
+
+    /// The entity whose column is the estimator of the product of `t`'s atoms (its coefficient
+    /// excluded); `context` names what needs it, for the error message.
+    fn term(
+        &mut self,
+        t: &Term,
+        coords: &[CoordinateNoise],
+        context: &dyn Fn() -> String,
+    ) -> Result<usize> {
+        let mut ids = Vec::with_capacity(t.factors.len() + 1);
+        let mut bump = Vec::new();
+        let mut scale = 1.0;
+        for (c, atom) in &t.factors {
+            let e = coords[*c]
+                .estimator(*c, atom)
+                .map_err(|r| KoopError::Unsupported(format!("{r} (needed by {})", context())))?;
+            if !e.is_unit_polynomial() {
+                ids.push(self.factor(*c, &e));
+            }
+            if let Some(b) = e.bump {
+                bump.push((*c, b.b, b.center));
+                scale *= b.scale;
+            }
+        }
+        if !bump.is_empty() {
+            ids.push(self.bump(bump, scale));
+        }
+        Ok(match ids.split_first() {
+            None => self.ones(),
+            Some((&first, rest)) => rest.iter().fold(first, |acc, &f| self.mul(acc, f)),
+        })
+    }
+}
+
+/// How many leading coordinates of `z` the noise covers: `nx` (states) or `nx + nu`.
+pub(crate) fn noisy_coordinates(noise: &NoiseModel, nx: usize, nu: usize) -> Result<usize> {
+    let n = noise.nx();
+    if n != nx && n != nx + nu {
+        return Err(KoopError::Shape(format!(
+            "the noise model has {n} entries; it needs nx = {nx} (noise on the states) or \
+             nx + nu = {} (states and inputs)",
+            nx + nu
+        )));
+    }
+    noise.validate(n)?;
+    Ok(n)
+}
+
+impl Plan {
+    /// Compiles the estimators for `fm` (a built-in dictionary on `z = [x, u]`, `nx + nu`
+    /// coordinates) under `noise` on the leading `noise.nx()` coordinates. `Unsupported` when some
+    /// needed estimator does not exist, naming the feature (or Gram product), the coordinate and
+    /// the condition.
+    pub fn new(fm: &dyn FeatureMap, noise: &NoiseModel, nx: usize, nu: usize) -> Result<Plan> {
+        let dict = fm.dictionary().ok_or_else(|| {
+            KoopError::Unsupported(
+                "the features are user-defined (precomputed values), so their structure is unknown \
+                 and no unbiased estimator can be formed; use a built-in dictionary"
+                    .into(),
+            )
+        })?;
+        let nz = nx + nu;
+        if Dictionary::dim_z(dict) != nz {
+            return Err(KoopError::Shape(format!(
+                "the dictionary takes z of length {}, but nx + nu = {nx} + {nu} = {nz}",
+                Dictionary::dim_z(dict)
+            )));
+        }
+        let n_noisy = noisy_coordinates(noise, nx, nu)?;
+        let coords: Vec<CoordinateNoise> = (0..nz)
+            .map(|c| {
+                if c < n_noisy {
+                    noise.marginal(c).map(|m| CoordinateNoise::of(&m))
+                } else {
+                    Ok(CoordinateNoise::noise_free())
+                }
+            })
+            .collect::<Result<_>>()?;
+        let feats = dict.separable()?;
+        let q = feats.len();
+        if q != Dictionary::n_features(dict) {
+            return Err(KoopError::Numerical(format!(
+                "the dictionary describes {q} separable features but has {}",
+                Dictionary::n_features(dict)
+            )));
+        }
+
+        let mut b = Builder::default();
+        // Feature estimators (for A_dec).
+        let mut feature_ids = Vec::with_capacity(q);
+        for (f, t) in feats.iter().enumerate() {
+            feature_ids.push(b.term(t, &coords, &|| format!("feature {f}"))?);
+        }
+        // Gram terms: the distinct terms of every product Psi_i Psi_j, i <= j.
+        let mut gram_index: HashMap<usize, u32> = HashMap::new();
+        let mut gram_ids: Vec<usize> = Vec::new();
+        let mut gather = Vec::with_capacity(q * (q + 1) / 2);
+        for i in 0..q {
+            for j in i..q {
+                let mut list = Vec::new();
+                for t in feats[i].times(&feats[j]) {
+                    let id = b.term(&t, &coords, &|| {
+                        format!("the Gram product of features {i} and {j}")
+                    })?;
+                    let next = gram_ids.len() as u32;
+                    let g = *gram_index.entry(id).or_insert(next);
+                    if g == next {
+                        gram_ids.push(id);
+                    }
+                    list.push((g, t.coef));
+                }
+                gather.push(list);
+            }
+        }
+
+        // Slots: features first (0..Q); an entity read by another operation or shared with a
+        // feature keeps a slot; a Gram-only leaf is computed into the scratch column.
+        let n_ent = b.kinds.len();
+        let mut read = vec![false; n_ent];
+        for k in &b.kinds {
+            if let Kind::Mul(x, y) = *k {
+                read[x] = true;
+                read[y] = true;
+            }
+        }
+        let mut slot: Vec<Option<usize>> = vec![None; n_ent];
+        let mut extra_ops = Vec::new();
+        for (f, (&id, t)) in feature_ids.iter().zip(&feats).enumerate() {
+            if slot[id].is_none() && t.coef == 1.0 {
+                slot[id] = Some(f);
+            } else {
+                read[id] = true;
+                extra_ops.push((f, id, t.coef));
+            }
+        }
+        let mut next = q;
+        for id in 0..n_ent {
+            if slot[id].is_none() && read[id] {
+                slot[id] = Some(next);
+                next += 1;
+            }
+        }
+        let n_slots = next;
+        let mut gram_of = vec![None; n_ent];
+        for (g, &id) in gram_ids.iter().enumerate() {
+            gram_of[id] = Some(g);
+        }
+        let mut ops: Vec<Op> = Vec::with_capacity(n_ent + extra_ops.len());
+        for (id, kind) in b.kinds.into_iter().enumerate() {
+            if slot[id].is_none() && gram_of[id].is_none() {
+                continue;
+            }
+            let kind = match kind {
+                Kind::Mul(x, y) => Kind::Mul(slot[x].expect("read"), slot[y].expect("read")),
+                k => k,
+            };
+            ops.push(Op {
+                kind,
+                out: slot[id].map_or(Out::Scratch, Out::Slot),
+                gram: gram_of[id],
+            });
+        }
+        for (f, id, coef) in extra_ops {
+            ops.push(Op {
+                kind: Kind::Scale(slot[id].expect("read"), coef),
+                out: Out::Slot(f),
+                gram: None,
+            });
+        }
+
+        let mut kmax = vec![0u32; nz];
+        for op in &ops {
+            if let Kind::Factor { coord, k, .. } = op.kind {
+                kmax[coord] = kmax[coord].max(k);
+            }
+        }
+        let mut wave_col = vec![0; nz];
+        let mut n_wave_cols = 0;
+        for c in 0..nz {
+            wave_col[c] = n_wave_cols;
+            n_wave_cols += 2 * kmax[c] as usize;
+        }
+        let plan = Plan {
+            q,
+            nz,
+            shifts: coords.iter().map(|c| c.shift).collect(),
+            kmax,
+            wave_col,
+            n_wave_cols,
+            ops,
+            n_slots,
+            n_gram: gram_ids.len(),
+            gather,
+        };
+        let bytes = plan
+            .columns()
+            .saturating_mul(crate::data::BLOCK_PAIRS + 1)
+            .saturating_mul(8);
+        if bytes > MAX_PLAN_BYTES {
+            return Err(KoopError::ResourceLimit(format!(
+                "the deconvolved estimator of this dictionary (Q = {q}) needs {} estimator columns, \
+                 {} MB per worker, above the limit of {} MB; use fewer features",
+                plan.columns(),
+                bytes >> 20,
+                MAX_PLAN_BYTES >> 20
+            )));
+        }
+        Ok(plan)
+    }
+
+    /// Columns of work space per block row (slots, scratch, waves, `v`, one temporary).
+    fn columns(&self) -> usize {
+        self.n_slots + self.n_wave_cols + self.nz + 2
+    }
+
+    pub fn workspace(&self) -> Workspace {
+        let ld = crate::data::BLOCK_PAIRS + 1;
+        Workspace {
+            ld,
+            v: vec![0.0; self.nz * ld],
+            waves: vec![0.0; self.n_wave_cols * ld],
+            tmp: vec![0.0; ld],
+            scratch: vec![0.0; ld],
+            slots: vec![0.0; self.n_slots * ld],
+        }
+    }
+
+    /// Evaluates every estimator on the `rows` rows whose shifted values `v` the caller wrote
+    /// into `ws.v` (column-major), and adds each Gram term's sum over the rows of every segment
+    /// `segs[s] = (r0, r1)` to `sums[s][term]`.
+    pub fn eval_block(
+        &self,
+        ws: &mut Workspace,
+        rows: usize,
+        segs: &[(usize, usize)],
+        sums: &mut [&mut [f64]],
+    ) {
+        let ld = ws.ld;
+        for c in 0..self.nz {
+            let kmax = self.kmax[c] as usize;
+            let v = &ws.v[c * ld..c * ld + rows];
+            for k in 1..=kmax {
+                let base = (self.wave_col[c] + 2 * (k - 1)) * ld;
+                let (cos, sin) = ws.waves[base..base + 2 * ld].split_at_mut(ld);
+                let kf = k as f64;
+                for r in 0..rows {
+                    let (s, co) = (kf * v[r]).sin_cos();
+                    cos[r] = co;
+                    sin[r] = s;
+                }
+            }
+        }
+        for op in &self.ops {
+            let (dst, before, after, at) = match op.out {
+                Out::Slot(s) => {
+                    let (before, rest) = ws.slots.split_at_mut(s * ld);
+                    let (d, after) = rest.split_at_mut(ld);
+                    (d, &before[..], &after[..], s)
+                }
+                Out::Scratch => (&mut ws.scratch[..], &ws.slots[..], &[][..], usize::MAX),
+            };
+            let src = |i: usize| -> &[f64] {
+                if i < at {
+                    &before[i * ld..i * ld + rows]
+                } else {
+                    &after[(i - at - 1) * ld..(i - at - 1) * ld + rows]
+                }
+            };
+            let out = &mut dst[..rows];
+            match &op.kind {
+                Kind::Ones => out.fill(1.0),
+                Kind::Factor {
+                    coord,
+                    k,
+                    imag,
+                    re,
+                    im,
+                } => {
+                    let v = &ws.v[coord * ld..coord * ld + rows];
+                    horner(re, v, out);
+                    if *k > 0 {
+                        let tmp = &mut ws.tmp[..rows];
+                        horner(im, v, tmp);
+                        let base = (self.wave_col[*coord] + 2 * (*k as usize - 1)) * ld;
+                        let cos = &ws.waves[base..base + rows];
+                        let sin = &ws.waves[base + ld..base + ld + rows];
+                        if *imag {
+                            for r in 0..rows {
+                                out[r] = sin[r] * out[r] + cos[r] * tmp[r];
+                            }
+                        } else {
+                            for r in 0..rows {
+                                out[r] = cos[r] * out[r] - sin[r] * tmp[r];
+                            }
+                        }
+                    }
+                }
+                Kind::Bump { entries, scale } => {
+                    out.fill(0.0);
+                    for &(c, b, m) in entries {
+                        let v = &ws.v[c * ld..c * ld + rows];
+                        for r in 0..rows {
+                            let d = v[r] - m;
+                            out[r] -= b * d * d;
+                        }
+                    }
+                    for o in out.iter_mut() {
+                        *o = scale * o.exp();
+                    }
+                }
+                Kind::Mul(a, b) => {
+                    let (x, y) = (src(*a), src(*b));
+                    for r in 0..rows {
+                        out[r] = x[r] * y[r];
+                    }
+                }
+                Kind::Scale(a, s) => {
+                    let x = src(*a);
+                    for r in 0..rows {
+                        out[r] = s * x[r];
+                    }
+                }
+            }
+            if let Some(g) = op.gram {
+                for (seg, sum) in segs.iter().zip(sums.iter_mut()) {
+                    sum[g] += column_sum(&out[seg.0..seg.1]);
+                }
+            }
+        }
+    }
+
+    /// `G[i, j] = sum_t coef_t s[t]` over the Gram terms of `Psi_i Psi_j`, times `scale`.
+    pub fn gather_gram(&self, s: &[f64], scale: f64) -> faer::Mat<f64> {
+        let q = self.q;
+        let mut g = faer::Mat::<f64>::zeros(q, q);
+        let mut idx = 0;
+        for i in 0..q {
+            for j in i..q {
+                let v: f64 = self.gather[idx]
+                    .iter()
+                    .map(|&(t, c)| c * s[t as usize])
+                    .sum();
+                g[(i, j)] = v * scale;
+                g[(j, i)] = v * scale;
+                idx += 1;
+            }
+        }
+        g
+    }
+}
+
+/// `out = sum_j c_j v^j` down the rows (Horner).
+fn horner(c: &[f64], v: &[f64], out: &mut [f64]) {
+    let n = c.len();
+    out.fill(c[n - 1]);
+    for j in (0..n - 1).rev() {
+        let cj = c[j];
+        for (o, &x) in out.iter_mut().zip(v) {
+            *o = *o * x + cj;
+        }
+    }
+}
+
+/// Sum in a fixed order with eight independent partial sums (vectorizable, and the same for any
+/// thread count).
+pub(crate) fn column_sum(x: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let mut chunks = x.chunks_exact(8);
+    for ch in &mut chunks {
+        for l in 0..8 {
+            acc[l] += ch[l];
+        }
+    }
+    let tail: f64 = chunks.remainder().iter().sum();
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+}
+
+/// Per-task buffers of a plan's evaluation (column-major, leading dimension `ld`).
+pub(crate) struct Workspace {
+    pub ld: usize,
+    pub v: Vec<f64>,
+    waves: Vec<f64>,
+    tmp: Vec<f64>,
+    scratch: Vec<f64>,
+    pub slots: Vec<f64>,
+}
