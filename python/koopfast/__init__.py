@@ -17,6 +17,7 @@ from ._core import (
     ShapeError,
     UnsupportedError,
 )
+from .deconvolution import DeconvolvedAccumulator, DeconvolvedEDMDc
 from .dictionary import Concat, CustomDictionary, Dictionary, Polynomial, RadialBasis, Trigonometric
 from .edmd import EDMDc, GramAccumulator, NotFittedError, RankWarning
 from .noise import GaussianNoise, SampledNoise, UniformNoise, add_noise, paper_uniform
@@ -35,6 +36,8 @@ __all__ = [
     "Concat",
     "CustomDictionary",
     "DeconvolutionWarning",
+    "DeconvolvedAccumulator",
+    "DeconvolvedEDMDc",
     "Dictionary",
     "EDMDc",
     "GaussianNoise",

@@ -368,3 +368,18 @@ def add_noise(
     arr = np.asarray(X, dtype=float)
     dX = _noise_for(arr, noise, gen)
     return (arr + dX, dX) if return_noise else arr + dX
+
+
+def core_noise(noise, n: int) -> _core.NoiseModel:
+    """The core noise model of a koopfast noise model on ``n`` noisy coordinates (a one-entry
+    model is broadcast to all of them)."""
+    if not isinstance(noise, (UniformNoise, GaussianNoise, SampledNoise)):
+        raise TypeError(
+            "noise must be a koopfast.noise model (UniformNoise, GaussianNoise, SampledNoise), "
+            f"got {type(noise).__name__}"
+        )
+    try:
+        noise = noise.expand(n)
+    except _core.ShapeError as e:
+        raise _core.ShapeError(f"the noise model does not fit {n} noisy coordinates: {e}") from e
+    return noise.core

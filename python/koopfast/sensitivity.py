@@ -12,7 +12,7 @@ import numpy as np
 from . import _core
 from ._validation import as_matrix, check_count, check_fraction
 from .edmd import EDMDc
-from .noise import GaussianNoise, SampledNoise, UniformNoise
+from .noise import core_noise
 
 ESTIMATORS = ("deconvolved", "second_order", "first_order")
 
@@ -40,21 +40,6 @@ def _fitted_with_data(model: EDMDc) -> _core.FittedModel:
             "GramAccumulator.to_model(X, U)"
         )
     return m
-
-
-def noise_model(noise, n: int) -> _core.NoiseModel:
-    """The core noise model of a koopfast noise model on ``n`` noisy coordinates (a one-entry
-    model is broadcast to all of them)."""
-    if not isinstance(noise, (UniformNoise, GaussianNoise, SampledNoise)):
-        raise TypeError(
-            "noise must be a koopfast.noise model (UniformNoise, GaussianNoise, SampledNoise), "
-            f"got {type(noise).__name__}"
-        )
-    try:
-        noise = noise.expand(n)
-    except _core.ShapeError as e:
-        raise _core.ShapeError(f"the noise model does not fit {n} noisy coordinates: {e}") from e
-    return noise.core
 
 
 def _seed(random_state) -> int:
@@ -187,9 +172,9 @@ class NoiseSensitivity:
         self.n_blocks = check_count(n_blocks, "n_blocks", 0, 100_000)
         self.gap_tol = check_fraction(gap_tol, "gap_tol")
         self.random_state, self.on_inputs = random_state, bool(on_inputs)
-        core_noise = noise_model(noise, m.nx + (m.nu if on_inputs else 0))
+        noise_core = core_noise(noise, m.nx + (m.nu if on_inputs else 0))
         self.core_ = m.noise_sensitivity(
-            core_noise,
+            noise_core,
             estimator,
             self.n_samples,
             _seed(random_state),
@@ -246,6 +231,11 @@ class NoiseSensitivity:
     @property
     def band_(self) -> str:
         return self.core_.band
+
+    @property
+    def deconvolution_(self) -> _core.Deconvolution | None:
+        """The deconvolved fit's details (``G_dec``, ``A_dec``, jackknife operators), or None."""
+        return self.core_.deconvolution
 
     # -- spectrum ------------------------------------------------------------------------------
     def _eigen(self):

@@ -136,6 +136,50 @@ impl FittedModel {
         )
     }
 
+    /// The deconvolved model of noisy `data` (method.md, last section): `K = K_deconvolved`,
+    /// `G`, `A` the deconvolved moments; the data are kept. Returns the fit's details too.
+    pub fn fit_deconvolved(
+        features: Features,
+        data: &Data<'_>,
+        noise: &crate::noise::NoiseModel,
+        reg: Regularization,
+        n_blocks: usize,
+    ) -> Result<(Self, crate::deconvolution::DeconvolvedFit)> {
+        let dec = crate::deconvolution::deconvolved_fit(
+            features.as_map(),
+            data,
+            noise,
+            reg,
+            n_blocks.max(1),
+        )?;
+        let m = Self::from_deconvolution(features, Some(data), data.nx, data.nu, &dec)?;
+        Ok((m, dec))
+    }
+
+    /// The model of a deconvolved fit (from a single pass or merged accumulators).
+    pub fn from_deconvolution(
+        features: Features,
+        training: Option<&Data<'_>>,
+        nx: usize,
+        nu: usize,
+        dec: &crate::deconvolution::DeconvolvedFit,
+    ) -> Result<Self> {
+        let fit = EdmdFit {
+            k: dec.k.clone(),
+            g: dec.g.clone(),
+            a: dec.a.clone(),
+            inverse: dec.inverse.clone(),
+            n_pairs: dec.n_pairs,
+        };
+        Self::new(
+            Arc::new(features),
+            training.map(|d| Arc::new(TrainingSet::copy_of(d))),
+            fit,
+            nx,
+            nu,
+        )
+    }
+
     /// The model of accumulated sums (chunked or distributed fitting); `training`, if given, must
     /// hold exactly the accumulated pairs (the sensitivities read it).
     pub fn from_accumulator(

@@ -7,6 +7,7 @@ use std::sync::OnceLock;
 
 use faer::{c64, Mat};
 
+use crate::deconvolution::{deconvolved_fit, DeconvolvedFit};
 use crate::edmd::select_columns;
 use crate::eigen_sensitivity::{power_delta, EigenSensitivity};
 use crate::error::{KoopError, Result};
@@ -84,6 +85,8 @@ pub struct NoiseSensitivity {
     pub clean_koopman: Mat<f64>,
     /// Non-positive eigenvalues of the deconvolved Gram matrix that were dropped.
     pub n_dropped: usize,
+    /// The deconvolved fit (`G_dec`, `A_dec`, jackknife members), for that estimator.
+    pub deconvolved: Option<DeconvolvedFit>,
     gap_tol: f64,
     eigen: OnceLock<Result<EigenSensitivity>>,
 }
@@ -166,6 +169,7 @@ impl FittedModel {
             band,
             clean_koopman,
             n_dropped: 0,
+            deconvolved: None,
             gap_tol: opts.gap_tol,
             eigen: OnceLock::new(),
         })
@@ -174,12 +178,39 @@ impl FittedModel {
     /// The deconvolved estimate; `Unsupported` where no unbiased estimator exists.
     fn deconvolved_sensitivity(
         &self,
-        _noise: &NoiseModel,
-        _opts: &SensitivityOptions,
+        noise: &NoiseModel,
+        opts: &SensitivityOptions,
     ) -> Result<NoiseSensitivity> {
-        Err(KoopError::Unsupported(
-            "the deconvolved estimator is not built into this version".into(),
-        ))
+        let data = self.training_data()?;
+        let reg = self.fit_result().inverse.regularization;
+        let dec = deconvolved_fit(
+            self.features().as_map(),
+            &data,
+            noise,
+            reg,
+            opts.n_blocks.max(1),
+        )?;
+        let members = dec.jackknife_ensemble(self.selection());
+        let band = if members.is_empty() {
+            Band::None
+        } else {
+            Band::Jackknife
+        };
+        Ok(NoiseSensitivity {
+            estimator: Estimator::Deconvolved,
+            fallback: None,
+            dk: self.koopman() - &dec.k,
+            dg: None,
+            da: None,
+            perturbed_rank: None,
+            members,
+            band,
+            clean_koopman: dec.k.clone(),
+            n_dropped: dec.n_dropped,
+            deconvolved: Some(dec),
+            gap_tol: opts.gap_tol,
+            eigen: OnceLock::new(),
+        })
     }
 }
 

@@ -4,6 +4,7 @@
 
 mod control;
 mod convert;
+mod deconvolution;
 mod dictionary;
 mod errors;
 mod model;
@@ -31,6 +32,9 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<sensitivity::PyNoiseSensitivity>()?;
     m.add_class::<sensitivity::PyEigenSensitivity>()?;
     m.add_class::<sensitivity::PyOnline>()?;
+    m.add_class::<deconvolution::PyDeconvolution>()?;
+    m.add_class::<deconvolution::PyDeconvolvedAccumulator>()?;
+    m.add_function(wrap_pyfunction!(deconvolution::fit_deconvolved, m)?)?;
     control::register(m)?;
     Ok(())
 }

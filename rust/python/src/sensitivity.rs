@@ -124,6 +124,14 @@ impl PyNoiseSensitivity {
     fn n_dropped(&self) -> usize {
         self.inner.n_dropped
     }
+    /// The deconvolved fit's details (None for the expansions).
+    #[getter]
+    fn deconvolution(&self) -> Option<crate::deconvolution::PyDeconvolution> {
+        self.inner
+            .deconvolved
+            .clone()
+            .map(|inner| crate::deconvolution::PyDeconvolution { inner })
+    }
     /// Band members `D_s` (S, Q, nz): the per-point std is their root mean square.
     #[getter]
     fn ensemble<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray3<f64>> {

@@ -209,6 +209,17 @@ impl DeconvolvedAccumulator {
         self.plan.q
     }
 
+    /// An empty accumulator of the same dictionary, noise model and blocks (the plan is shared).
+    pub fn empty_like(&self) -> Self {
+        DeconvolvedAccumulator {
+            plan: Arc::clone(&self.plan),
+            nx: self.nx,
+            nu: self.nu,
+            fingerprint: self.fingerprint,
+            groups: vec![GroupSums::new(self.plan.n_gram, self.plan.q); self.groups.len()],
+        }
+    }
+
     /// `J`, the number of jackknife groups.
     pub fn n_blocks(&self) -> usize {
         self.groups.len()

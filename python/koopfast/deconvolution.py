@@ -1,0 +1,123 @@
+"""EDMDc fitted directly on noisy data with a known noise model: the deconvolved (corrected-score)
+estimator of method.md's last section. ``G`` and ``A`` are replaced by unbiased estimates of the
+clean moments, so ``K = pinv(G_dec) A_dec`` is consistent for the clean operator."""
+
+from __future__ import annotations
+
+from . import _core
+from ._validation import check_count, trajectories
+from .dictionary import CustomDictionary
+from .edmd import EDMDc, _dictionary, _regularization
+from .noise import core_noise
+
+
+class DeconvolvedEDMDc(EDMDc):
+    """The clean Koopman model from noisy training states (and inputs, with ``on_inputs``).
+
+    Parameters
+    ----------
+    dictionary : Dictionary, default Polynomial(degree=3)
+        A built-in dictionary for which unbiased estimators exist: Polynomial, Trigonometric
+        (where the noise's characteristic function is not near zero), Gaussian RadialBasis under
+        Gaussian noise, and Concat of those; otherwise ``fit`` raises ``UnsupportedError`` naming
+        the feature and the condition.
+    noise : UniformNoise | GaussianNoise | SampledNoise
+        The noise on the training states, independent across snapshots and across coordinates.
+    rcond, alpha : as for ``EDMDc`` (applied to the positive part of ``G_dec``).
+    n_blocks : int, default 20
+        Contiguous blocks of pairs of the jackknife (1: none).
+    on_inputs : bool, default False
+        The noise model covers ``[x, u]``: the inputs were measured with noise too.
+
+    Fitted attributes
+    -----------------
+    Those of ``EDMDc`` (``koopman_operator_`` is ``K_deconvolved``, ``gram_`` and ``cross_`` are
+    ``G_dec`` and ``A_dec``), and ``deconvolution_`` (the fit's details), ``n_dropped_eigenvalues_``
+    (non-positive eigenvalues of ``G_dec`` dropped), ``jackknife_koopman_`` (J, Q, Q).
+    """
+
+    def __init__(
+        self,
+        dictionary=None,
+        noise=None,
+        rcond: float = 1e-12,
+        alpha=None,
+        n_blocks: int = 20,
+        on_inputs: bool = False,
+    ):
+        super().__init__(dictionary, rcond, alpha)
+        self.noise = noise
+        self.n_blocks = n_blocks
+        self.on_inputs = on_inputs
+
+    def fit(self, X, U=None) -> DeconvolvedEDMDc:
+        reg = _regularization(self.rcond, self.alpha)
+        d = _dictionary(self.dictionary)
+        if isinstance(d, CustomDictionary):
+            raise _core.UnsupportedError(
+                "a CustomDictionary reveals no structure, so no unbiased estimator of its features "
+                "exists; use a built-in dictionary or EDMDc with NoiseSensitivity"
+            )
+        n_blocks = check_count(self.n_blocks, "n_blocks", 1, 100_000)
+        xs, us = trajectories(X, U)
+        nx, nu = xs[0].shape[1], us[0].shape[1]
+        noise = core_noise(self.noise, nx + (nu if self.on_inputs else 0))
+        built = d.build(nx + nu)
+        model, details = _core.fit_deconvolved(built, xs, us, noise, **reg, n_blocks=n_blocks)
+        self._set_model(model, built)
+        self.deconvolution_ = details
+        return self
+
+    @property
+    def n_dropped_eigenvalues_(self) -> int:
+        self._m()
+        return self.deconvolution_.n_dropped
+
+    @property
+    def jackknife_koopman_(self):
+        self._m()
+        return self.deconvolution_.jackknife
+
+
+class DeconvolvedAccumulator:
+    """Chunk-and-merge (or distributed) deconvolved fitting, like ``GramAccumulator``:
+    ``acc = DeconvolvedAccumulator(DeconvolvedEDMDc(dict, noise), nx, nu)``; ``acc.add(X, U)``;
+    ``acc.merge(other)``; ``model = acc.to_model()``. Each chunk splits its own pairs into the
+    jackknife blocks; merging adds block ``j`` to block ``j``. Accumulators pickle."""
+
+    def __init__(self, template: DeconvolvedEDMDc, nx: int, nu: int):
+        if not isinstance(template, DeconvolvedEDMDc):
+            raise TypeError(f"template must be a DeconvolvedEDMDc, got {type(template).__name__}")
+        self.template = template
+        d = _dictionary(template.dictionary)
+        if isinstance(d, CustomDictionary):
+            raise _core.UnsupportedError("deconvolved fitting needs a built-in dictionary")
+        self._reg = _regularization(template.rcond, template.alpha)
+        nx, nu = int(nx), int(nu)
+        noise = core_noise(template.noise, nx + (nu if template.on_inputs else 0))
+        n_blocks = check_count(template.n_blocks, "n_blocks", 1, 100_000)
+        self._acc = _core.DeconvolvedAccumulator(d.build(nx + nu), noise, nx, nu, n_blocks)
+
+    def add(self, X, U=None) -> DeconvolvedAccumulator:
+        xs, us = trajectories(X, U)
+        self._acc.accumulate(xs, us)
+        return self
+
+    def merge(self, other: DeconvolvedAccumulator) -> DeconvolvedAccumulator:
+        if not isinstance(other, DeconvolvedAccumulator):
+            raise TypeError(f"can only merge a DeconvolvedAccumulator, got {type(other).__name__}")
+        self._acc.merge(other._acc)
+        return self
+
+    @property
+    def n_pairs(self) -> int:
+        return self._acc.n_pairs
+
+    def to_model(self, X=None, U=None) -> DeconvolvedEDMDc:
+        """The fitted deconvolved model; ``X``, ``U`` (the chunks' union) are kept on it."""
+        xs, us = trajectories(X, U) if X is not None else (None, None)
+        model, details = self._acc.to_model(**self._reg, xs=xs, us=us)
+        m = DeconvolvedEDMDc(**self.template.get_params(deep=False))
+        m._set_model(model, model.dictionary)
+        m.deconvolution_ = details
+        return m

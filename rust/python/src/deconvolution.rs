@@ -1,0 +1,250 @@
+//! The deconvolved fit: its details, and its mergeable accumulator.
+
+use std::sync::{Arc, Mutex};
+
+use koopfast::deconvolution::{DeconvolvedAccumulator, DeconvolvedFit};
+use koopfast::model::{regularization, Features, FittedModel};
+use numpy::{PyArray1, PyReadonlyArray2};
+use pyo3::prelude::*;
+use pyo3::types::PyTuple;
+
+use crate::convert::{np1, np2, np3};
+use crate::dictionary::PyDictionary;
+use crate::errors::{run, to_py, KoopfastError};
+use crate::model::{data, PyFittedModel};
+use crate::noise::PyNoiseModel;
+
+/// Details of a deconvolved fit: `K_dec`, `G_dec`, `A_dec` (Q, Q), the leave-one-block-out
+/// operators (J, Q, Q), the pairs per block and the dropped non-positive eigenvalues of `G_dec`.
+#[pyclass(module = "koopfast._core", name = "Deconvolution", frozen)]
+pub struct PyDeconvolution {
+    pub inner: DeconvolvedFit,
+}
+
+#[pymethods]
+impl PyDeconvolution {
+    #[getter]
+    fn koopman_operator<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray2<f64>> {
+        np2(py, self.inner.k.as_ref())
+    }
+    #[getter]
+    fn gram<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray2<f64>> {
+        np2(py, self.inner.g.as_ref())
+    }
+    #[getter]
+    fn cross<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray2<f64>> {
+        np2(py, self.inner.a.as_ref())
+    }
+    #[getter]
+    fn jackknife<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray3<f64>> {
+        let q = self.inner.k.nrows();
+        np3(py, &self.inner.jackknife, q, q)
+    }
+    #[getter]
+    fn group_pairs<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<u64>> {
+        np1(
+            py,
+            self.inner.group_pairs.iter().map(|&n| n as u64).collect(),
+        )
+    }
+    #[getter]
+    fn n_dropped(&self) -> usize {
+        self.inner.n_dropped
+    }
+    #[getter]
+    fn n_pairs(&self) -> usize {
+        self.inner.n_pairs
+    }
+}
+
+/// Fits the deconvolved model of noisy trajectories: `(model, details)`.
+#[pyfunction]
+#[pyo3(signature = (dictionary, xs, us, noise, rcond = None, alpha = None, n_blocks = 20))]
+#[allow(clippy::too_many_arguments)]
+pub fn fit_deconvolved(
+    py: Python<'_>,
+    dictionary: PyDictionary,
+    xs: Vec<PyReadonlyArray2<'_, f64>>,
+    us: Vec<PyReadonlyArray2<'_, f64>>,
+    noise: PyRef<'_, PyNoiseModel>,
+    rcond: Option<f64>,
+    alpha: Option<f64>,
+    n_blocks: usize,
+) -> PyResult<(PyFittedModel, PyDeconvolution)> {
+    let reg = regularization(rcond, alpha).map_err(to_py)?;
+    let d = data(&xs, &us)?;
+    let noise = noise.inner.clone();
+    let (m, dec) = run(py, || {
+        FittedModel::fit_deconvolved(
+            Features::Dictionary(dictionary.inner),
+            &d,
+            &noise,
+            reg,
+            n_blocks,
+        )
+    })?;
+    Ok((
+        PyFittedModel { inner: Arc::new(m) },
+        PyDeconvolution { inner: dec },
+    ))
+}
+
+/// Mergeable sums of a deconvolved fit, per jackknife block; safe to share between threads.
+#[pyclass(module = "koopfast._core", name = "DeconvolvedAccumulator", frozen)]
+pub struct PyDeconvolvedAccumulator {
+    dict: PyDictionary,
+    noise: koopfast::noise::NoiseModel,
+    nx: usize,
+    nu: usize,
+    inner: Mutex<DeconvolvedAccumulator>,
+}
+
+impl PyDeconvolvedAccumulator {
+    fn lock(&self) -> std::sync::MutexGuard<'_, DeconvolvedAccumulator> {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+#[pymethods]
+impl PyDeconvolvedAccumulator {
+    #[new]
+    #[pyo3(signature = (dictionary, noise, nx, nu, n_blocks = 20))]
+    fn new(
+        dictionary: PyDictionary,
+        noise: PyRef<'_, PyNoiseModel>,
+        nx: usize,
+        nu: usize,
+        n_blocks: usize,
+    ) -> PyResult<Self> {
+        let acc = DeconvolvedAccumulator::new(&dictionary.inner, &noise.inner, nx, nu, n_blocks)
+            .map_err(to_py)?;
+        Ok(PyDeconvolvedAccumulator {
+            dict: dictionary,
+            noise: noise.inner.clone(),
+            nx,
+            nu,
+            inner: Mutex::new(acc),
+        })
+    }
+
+    /// Adds every snapshot pair of the (noisy) trajectories `xs[k]` (T_k, nx), `us[k]` (T_k, nu).
+    fn accumulate(
+        &self,
+        py: Python<'_>,
+        xs: Vec<PyReadonlyArray2<'_, f64>>,
+        us: Vec<PyReadonlyArray2<'_, f64>>,
+    ) -> PyResult<()> {
+        let d = data(&xs, &us)?;
+        run(py, || {
+            // The chunk's sums are formed without the lock; only the merge holds it.
+            let mut part = self.lock().empty_like();
+            part.accumulate(&d)?;
+            self.lock().merge(&part)
+        })
+    }
+
+    /// Adds another accumulator's sums, block by block.
+    fn merge(&self, py: Python<'_>, other: &Bound<'_, PyDeconvolvedAccumulator>) -> PyResult<()> {
+        let o = other.get();
+        if std::ptr::eq(o, self) {
+            return Err(KoopfastError::new_err(
+                "cannot merge an accumulator with itself (its pairs would count twice)",
+            ));
+        }
+        let theirs = o.lock().clone();
+        run(py, || self.lock().merge(&theirs))
+    }
+
+    #[getter]
+    fn n_pairs(&self) -> usize {
+        self.lock().n_pairs()
+    }
+
+    #[getter]
+    fn n_blocks(&self) -> usize {
+        self.lock().n_blocks()
+    }
+
+    /// `(model, details)` of the sums; `xs`, `us` (the chunks' union), if given, are kept on it.
+    #[pyo3(signature = (rcond = None, alpha = None, xs = None, us = None))]
+    fn to_model(
+        &self,
+        py: Python<'_>,
+        rcond: Option<f64>,
+        alpha: Option<f64>,
+        xs: Option<Vec<PyReadonlyArray2<'_, f64>>>,
+        us: Option<Vec<PyReadonlyArray2<'_, f64>>>,
+    ) -> PyResult<(PyFittedModel, PyDeconvolution)> {
+        let reg = regularization(rcond, alpha).map_err(to_py)?;
+        let (xs, us) = (xs.unwrap_or_default(), us.unwrap_or_default());
+        let d = if xs.is_empty() {
+            None
+        } else {
+            Some(data(&xs, &us)?)
+        };
+        let acc = self.lock().clone();
+        let (dict, nx, nu) = (self.dict.inner.clone(), self.nx, self.nu);
+        let (m, dec) = run(py, || {
+            if let Some(d) = &d {
+                if d.n_pairs() != acc.n_pairs() || d.nx != nx || d.nu != nu {
+                    return Err(koopfast::KoopError::Shape(format!(
+                        "the training data hold {} pairs of (nx, nu) = ({}, {}), the accumulator {} of ({nx}, {nu})",
+                        d.n_pairs(), d.nx, d.nu, acc.n_pairs()
+                    )));
+                }
+            }
+            let dec = acc.fit(reg)?;
+            let m = FittedModel::from_deconvolution(
+                Features::Dictionary(dict),
+                d.as_ref(),
+                nx,
+                nu,
+                &dec,
+            )?;
+            Ok((m, dec))
+        })?;
+        Ok((
+            PyFittedModel { inner: Arc::new(m) },
+            PyDeconvolution { inner: dec },
+        ))
+    }
+
+    #[staticmethod]
+    fn _from_state(
+        dictionary: PyDictionary,
+        noise: PyRef<'_, PyNoiseModel>,
+        nx: usize,
+        nu: usize,
+        state: Vec<f64>,
+    ) -> PyResult<Self> {
+        let acc =
+            DeconvolvedAccumulator::from_state(&dictionary.inner, &noise.inner, nx, nu, &state)
+                .map_err(to_py)?;
+        Ok(PyDeconvolvedAccumulator {
+            dict: dictionary,
+            noise: noise.inner.clone(),
+            nx,
+            nu,
+            inner: Mutex::new(acc),
+        })
+    }
+
+    fn __reduce__<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+        let state = self.lock().state();
+        let noise = Bound::new(
+            py,
+            PyNoiseModel {
+                inner: self.noise.clone(),
+            },
+        )?;
+        let args = (self.dict.clone(), noise, self.nx, self.nu, state).into_pyobject(py)?;
+        Ok((
+            py.get_type::<PyDeconvolvedAccumulator>()
+                .getattr("_from_state")?,
+            args,
+        ))
+    }
+}
