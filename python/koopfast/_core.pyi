@@ -9,6 +9,7 @@ from numpy.typing import ArrayLike, NDArray
 __version__: str
 
 __all__ = [
+    "__version__",
     "KoopfastError",
     "ShapeError",
     "NonFiniteError",
@@ -28,6 +29,9 @@ __all__ = [
     "EigenSensitivity",
     "OnlineEstimator",
     "KoopmanRefiner",
+    "Deconvolution",
+    "DeconvolvedAccumulator",
+    "fit_deconvolved",
 ]
 
 _F64: TypeAlias = NDArray[np.float64]
@@ -160,6 +164,8 @@ class NoiseSensitivity:
     def n_dropped(self) -> int: ...
     @property
     def ensemble(self) -> _F64: ...
+    @property
+    def deconvolution(self) -> Deconvolution | None: ...
     def eigen(self) -> EigenSensitivity: ...
     def error_matrix(
         self, method: str = "direct", n_modes: int | None = None, horizon: int = 1
@@ -270,6 +276,56 @@ class GramAccumulator:
         xs: list[_F64] | None = None,
         us: list[_F64] | None = None,
     ) -> FittedModel: ...
+
+@final
+class Deconvolution:
+    """Details of a deconvolved fit."""
+
+    @property
+    def koopman_operator(self) -> _F64: ...
+    @property
+    def gram(self) -> _F64: ...
+    @property
+    def cross(self) -> _F64: ...
+    @property
+    def jackknife(self) -> _F64: ...
+    @property
+    def group_pairs(self) -> NDArray[np.uint64]: ...
+    @property
+    def n_dropped(self) -> int: ...
+    @property
+    def n_pairs(self) -> int: ...
+
+def fit_deconvolved(
+    dictionary: Dictionary,
+    xs: list[_F64],
+    us: list[_F64],
+    noise: NoiseModel,
+    rcond: float | None = None,
+    alpha: float | None = None,
+    n_blocks: int = 20,
+) -> tuple[FittedModel, Deconvolution]: ...
+
+@final
+class DeconvolvedAccumulator:
+    """Mergeable sums of a deconvolved fit, per jackknife block; pickles."""
+
+    def __new__(
+        cls, dictionary: Dictionary, noise: NoiseModel, nx: int, nu: int, n_blocks: int = 20
+    ) -> DeconvolvedAccumulator: ...
+    def accumulate(self, xs: list[_F64], us: list[_F64]) -> None: ...
+    def merge(self, other: DeconvolvedAccumulator) -> None: ...
+    @property
+    def n_pairs(self) -> int: ...
+    @property
+    def n_blocks(self) -> int: ...
+    def to_model(
+        self,
+        rcond: float | None = None,
+        alpha: float | None = None,
+        xs: list[_F64] | None = None,
+        us: list[_F64] | None = None,
+    ) -> tuple[FittedModel, Deconvolution]: ...
 
 @final
 class KoopmanRefiner:

@@ -32,8 +32,9 @@ class DeconvolvedEDMDc(EDMDc):
     Fitted attributes
     -----------------
     Those of ``EDMDc`` (``koopman_operator_`` is ``K_deconvolved``, ``gram_`` and ``cross_`` are
-    ``G_dec`` and ``A_dec``), and ``deconvolution_`` (the fit's details), ``n_dropped_eigenvalues_``
-    (non-positive eigenvalues of ``G_dec`` dropped), ``jackknife_koopman_`` (J, Q, Q).
+    ``G_dec`` and ``A_dec``), ``n_dropped_eigenvalues_`` (non-positive eigenvalues of ``G_dec``
+    dropped), ``jackknife_koopman_`` (J, Q, Q: the leave-one-block-out operators) and
+    ``block_pairs_`` (J,).
     """
 
     def __init__(
@@ -65,18 +66,13 @@ class DeconvolvedEDMDc(EDMDc):
         built = d.build(nx + nu)
         model, details = _core.fit_deconvolved(built, xs, us, noise, **reg, n_blocks=n_blocks)
         self._set_model(model, built)
-        self.deconvolution_ = details
+        self._set_details(details)
         return self
 
-    @property
-    def n_dropped_eigenvalues_(self) -> int:
-        self._m()
-        return self.deconvolution_.n_dropped
-
-    @property
-    def jackknife_koopman_(self):
-        self._m()
-        return self.deconvolution_.jackknife
+    def _set_details(self, details: _core.Deconvolution) -> None:
+        self.n_dropped_eigenvalues_ = details.n_dropped
+        self.jackknife_koopman_ = details.jackknife
+        self.block_pairs_ = details.group_pairs
 
 
 class DeconvolvedAccumulator:
@@ -119,5 +115,5 @@ class DeconvolvedAccumulator:
         model, details = self._acc.to_model(**self._reg, xs=xs, us=us)
         m = DeconvolvedEDMDc(**self.template.get_params(deep=False))
         m._set_model(model, model.dictionary)
-        m.deconvolution_ = details
+        m._set_details(details)
         return m
