@@ -91,12 +91,18 @@ def test_modal_truncated_online(sens, test_points):
     assert m.n_features_ > 4
 
 
-def test_no_samples(vdp_one):
+@pytest.mark.parametrize(
+    "band",
+    [{"estimator": "second_order", "n_samples": 0}, {"n_blocks": 1}],
+    ids=["expansion", "dec"],
+)
+def test_no_samples(vdp_one, band):
     X, U = vdp_one
     m = kf.EDMDc(kf.Polynomial(2)).fit(X, U)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", kf.RankChangeWarning)
-        s = kf.NoiseSensitivity(m, kf.UniformNoise(0.0, 0.01), n_samples=0)
+        s = kf.NoiseSensitivity(m, kf.UniformNoise(0.0, 0.01), **band)
+    assert s.band_ == "none"
     pred, err, std = s.online().step(X[3], U[3])
     np.testing.assert_array_equal(std, 0.0)
     _close(pred, m.predict(X[3], U[3]))

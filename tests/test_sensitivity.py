@@ -347,7 +347,7 @@ def test_ensemble_seeding(vdp_trajs):
     ).ensemble_
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a, c)
-    s0 = kf.NoiseSensitivity(m, noise, n_samples=0)
+    s0 = kf.NoiseSensitivity(m, noise, estimator="second_order", n_samples=0)
     assert s0.ensemble_.shape[0] == 0
     np.testing.assert_array_equal(s0.prediction_std(np.zeros((2, 2)), np.zeros((2, 1))), 0.0)
 
