@@ -1,12 +1,16 @@
-"""Per-step cost of the Koopman controller, measured from Python.
+"""Per-step cost of the Koopman layer, measured from Python.
 
 Run: ``python benches/bench_control.py``. Prints the median microseconds per call of the Rust
-refinement (``KoopmanRefiner.refine``) and of a whole controller step (nominal law, target,
-refinement), for the plain and the error-corrected (``F - D`` and online-offset) controllers.
+refinement (``KoopmanRefiner.refine``, the input held for H = 1 and H = 3 holds) and of a whole
+controller step (nominal law, target, refinement), for the plain and the error-corrected
+(``F - D``) controllers, on a model fitted like the robot study's (10 trials x 300 holds of
+chattering commands, v in [0, 0.6], omega in [-1.5, 1.5], held 3-9 holds). The refinement
+releases the GIL; the numbers are single-threaded calls.
 """
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
 
@@ -31,28 +35,39 @@ def median_us(fn, n: int = 5000, repeats: int = 7) -> float:
 
 def main() -> None:
     warnings.simplefilter("ignore")
-    X, U = collect_rosbot(10, 1000, rng=0, params=RosbotParams(process_noise_std=0.001))
+    X, U = collect_rosbot(
+        10,
+        300,
+        rng=0,
+        params=RosbotParams(process_noise_std=0.001),
+        v_range=(0.0, 0.6),
+        omega_range=(-1.5, 1.5),
+        hold_steps=(3, 9),
+        pose0=(0.0, 0.0, 0.0),
+    )
     d = kf.Trigonometric(angles=[2], multipliers=[3, 4])
-    noise = kf.paper_uniform(1.0, [1.0, 2.0, 0.0])
+    noise = kf.paper_uniform(0.5, [1.0, 2.0, 0.0])
     noisy = kf.EDMDc(d).fit(kf.add_noise(X, noise, rng=1), U)
     sens = kf.NoiseSensitivity(noisy, noise, order=2, n_samples=0)
     ref = semicircle_reference(20.0)
     pose = np.array([0.31, 0.05, 0.32])
     u_o = np.array([0.3, 0.35])
-    print(f"Q = {noisy.n_features_}, nz = 5, 3 predicted outputs, 2 inputs")
-    for name, ctrl in (
-        ("Noisy (F)", KoopmanController(noisy)),
-        ("Proposed (F - D)", KoopmanController(noisy, sens)),
-        ("Proposed (online offset)", KoopmanController(noisy, sens.online("all"))),
-    ):
-        tgt = ctrl.target(10, pose, ref)
-        r = median_us(lambda c=ctrl, t=tgt: c.refiner.refine(pose, u_o, t))
-        s = median_us(lambda c=ctrl: c.step(10, pose, ref))
-        ctrl.refiner.refine(pose, u_o, tgt)
-        print(
-            f"{name:26s} refine {r:7.2f} us   controller step {s:7.2f} us   "
-            f"(Gauss-Newton iterations: {ctrl.refiner.last_iterations})"
-        )
+    print(
+        f"Q = {noisy.n_features_}, nz = 5, 2 inputs; weights (1, 1, 0); "
+        f"one Python thread (RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'unset')}, "
+        f"{os.cpu_count()} cores)"
+    )
+    for horizon in (1, 3):
+        for name, corr in (("Noisy (F)", None), ("Proposed (F - D)", sens)):
+            ctrl = KoopmanController(noisy, corr, weights=(1.0, 1.0, 0.0), horizon=horizon)
+            tgt = ctrl.target(10, pose, ref)
+            r = median_us(lambda c=ctrl, t=tgt: c.refiner.refine(pose, u_o, t))
+            s = median_us(lambda c=ctrl: c.step(10, pose, ref))
+            ctrl.refiner.refine(pose, u_o, tgt)
+            print(
+                f"H = {horizon}  {name:18s} refine {r:7.2f} us   controller step {s:7.2f} us   "
+                f"(Gauss-Newton iterations: {ctrl.refiner.last_iterations})"
+            )
 
 
 if __name__ == "__main__":

@@ -125,6 +125,7 @@ class KoopmanController:
         rho=(0.002, 0.002),
         bounds=((-1.0, 1.0), (-3.0, 3.0)),
         iters: int = 20,
+        horizon: int = 1,
         target: str = "reference",
         hold: float = 0.1,
         name: str | None = None,
@@ -138,16 +139,16 @@ class KoopmanController:
             raise _core.ShapeError(f"weights must have 1..{model.nx_} entries, got shape {w.shape}")
         if target not in ("reference", "nominal"):
             raise _core.KoopfastError(f"target must be 'reference' or 'nominal', got {target!r}")
-        self.target_mode, self.hold = target, float(hold)
+        self.target_mode, self.hold, self.horizon = target, float(hold), int(horizon)
         self.model, self.correction = model, correction
         self.nominal_law = nominal if nominal is not None else NominalController()
         self.n_out = n_out
         self.name = name or ("Koopman" if correction is None else "Koopman (corrected)")
-        sel = model.selection_[:n_out]
+        sel = model.selection_[: model.nx_]
         f = model.koopman_operator_[:, sel]
         self._offset = None
         if isinstance(correction, NoiseSensitivity):
-            f = f - correction.error_matrix()[:, :n_out]
+            f = f - correction.error_matrix()[:, : model.nx_]
         elif isinstance(correction, OnlineEstimator):
             self._offset = correction
         elif correction is not None:
@@ -156,16 +157,19 @@ class KoopmanController:
                 f"got {type(correction).__name__}"
             )
         self.F_ = np.ascontiguousarray(f)
+        w_full = np.zeros(model.nx_)
+        w_full[:n_out] = w
         self.refiner = _core.KoopmanRefiner(
             model.dictionary_,
             self.F_,
             model.nx_,
-            w,
+            w_full,
             np.ascontiguousarray(rho, dtype=np.float64),
             np.ascontiguousarray(bounds, dtype=np.float64),
+            int(horizon),
             int(iters),
         )
-        self._target = np.empty(n_out)
+        self._target = np.empty(model.nx_)
 
     def target(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:
         """The target of the refinement (n_out,).
@@ -177,13 +181,12 @@ class KoopmanController:
         """
         t = self._target
         if self.target_mode == "reference":
-            j = min(k + 1, len(reference) - 1)
-            t[: min(2, self.n_out)] = reference.xy[j, : self.n_out]
-            if self.n_out > 2:
-                t[2] = _unwrap_near(reference.theta[j], float(pose[2]))
+            j = min(k + self.horizon, len(reference) - 1)
+            t[:2] = reference.xy[j]
+            t[2] = _unwrap_near(reference.theta[j], float(pose[2]))
         else:
             v, w = self.nominal_law.nominal(k, pose, reference)
-            t[:] = _ideal_step(pose, v, w, self.hold)[: self.n_out]
+            t[:] = _ideal_step(pose, v, w, self.horizon * self.hold)
         return t.copy()
 
     def refine(self, pose: np.ndarray, u_o: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -193,7 +196,7 @@ class KoopmanController:
         tg = np.ascontiguousarray(target, dtype=np.float64)
         if self._offset is not None:
             _, err, _ = self._offset.step(x, uo)
-            tg = tg + err[: self.n_out]
+            tg = tg + err[: self.model.nx_]
         return self.refiner.refine(x, uo, tg)
 
     def step(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:

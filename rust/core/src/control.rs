@@ -1,24 +1,34 @@
 //! The Koopman layer of the hierarchical controller (paper Fig. 1, Sec. VI-B): refine a nominal
-//! command `u_o` into
+//! command `u_o` into the input that, held for `H` holds, brings the model's state closest to a
+//! target (the reference `H` holds ahead):
 //!
 //! ```text
-//! u_hat = argmin_{lo <= u <= hi}  sum_i w_i (pred_i(x, u) - r_i)^2 + sum_j rho_j (u_j - u_o,j)^2
+//! u_hat = argmin_{lo <= u <= hi}  sum_i w_i (x^(H)_i(x, u) - r_i)^2 + sum_j rho_j (u_j - u_o,j)^2
+//! x^(0) = x,   x^(k+1) = Psi([x^(k), u]) F
 //! ```
 //!
-//! where `pred(x, u) = Psi([x, u]) F` is a one-step prediction of the Koopman model (`F` = the
-//! `n_out` leading columns of `K B`, or of `(K - dK) B` for the error-corrected model) and `r` the
-//! target (e.g. the next reference pose).
+//! `F` (Q x nx) is the state part of `K B` (or of `(K - dK) B` for the error-corrected model).
+//! `H = 1` is the one-step layer. Holding the input over several holds makes the layer aim at
+//! where the robot can be, not where a single 0.1 s hold can take it.
 //!
-//! Solved by projected Gauss-Newton: the Jacobian `d pred / du = J_Psi[:, nx..]^T F` comes from the
-//! dictionary's analytic Jacobian; each iteration solves the `nu x nu` normal equations on the
-//! variables not held at a bound (nalgebra's Cholesky, a singular pivot substituted), projects
-//! the step onto the box and backtracks (Armijo) until the cost decreases. Every buffer lives in
-//! the struct: a call allocates nothing.
+//! Solved by projected Gauss-Newton. The Jacobian of the rollout follows the chain rule through
+//! the holds, `S_0 = 0`, `S_k+1 = F^T (J_x(z_k) S_k + J_u(z_k))` with `S_k = dx^(k)/du` (nx x nu)
+//! and `J` the dictionary's analytic Jacobian at `z_k = [x^(k), u]`. Each iteration solves the
+//! `nu x nu` normal equations on the variables not held at a bound (nalgebra's Cholesky, a
+//! singular pivot substituted), projects the step onto the box and backtracks (Armijo) until the
+//! cost decreases. Every buffer lives in the struct: a call allocates nothing.
 
 use nalgebra::{Cholesky, DMatrix, DVector};
 
 use crate::dictionary::{AnyDictionary, Dictionary};
 use crate::error::{check_finite, KoopError, Result};
+
+/// The iteration stops once the Gauss-Newton step moves no input by more than this, relative to
+/// `1 + |u_j|` (the remaining error is then of that order, far below any actuator's resolution).
+const STEP_TOL: f64 = 1e-10;
+/// ... or once the decrease of the cost it predicts is below this fraction of the cost (the
+/// rounding error of the cost itself is a few 1e-16 of it).
+const DECREASE_TOL: f64 = 1e-13;
 
 /// Outcome of one refinement.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -36,8 +46,8 @@ pub struct KoopmanRefiner {
     q: usize,
     nx: usize,
     nu: usize,
-    n_out: usize,
-    /// Row-major `Q x n_out`.
+    horizon: usize,
+    /// Row-major `Q x nx`: `x^(k+1) = Psi(z_k) F`.
     f: Vec<f64>,
     weights: Vec<f64>,
     rho: Vec<f64>,
@@ -47,10 +57,15 @@ pub struct KoopmanRefiner {
     // scratch
     z: Vec<f64>,
     psi: Vec<f64>,
+    /// Row-major `Q x nz` dictionary Jacobian at `z_k`.
     jac: Vec<f64>,
-    pred: Vec<f64>,
-    /// Row-major `n_out x nu`: `d pred_i / d u_j`.
-    dp: Vec<f64>,
+    /// Row-major `Q x nu`: `J_x S_k + J_u`.
+    chain: Vec<f64>,
+    /// `x^(k)` during the rollout, then `x^(H)`.
+    state: Vec<f64>,
+    next: Vec<f64>,
+    /// Row-major `nx x nu`: `S_k = d x^(k) / d u` during the rollout, then `S_H`.
+    sens: Vec<f64>,
     grad: Vec<f64>,
     hess: Vec<f64>,
     /// The `nu x nu` normal-equation matrix, factorized in place.
@@ -63,16 +78,17 @@ pub struct KoopmanRefiner {
 
 impl KoopmanRefiner {
     /// - `dict`: the model's dictionary on `z = [x, u]`, `nz = nx + nu`.
-    /// - `f`: row-major `Q x n_out` prediction coefficients (`pred = Psi(z) F`), `n_out >= 1`.
-    /// - `weights` (`n_out`), `rho` (`nu`): finite, `>= 0`.
+    /// - `f`: row-major `Q x nx` state-prediction coefficients (`x+ = Psi(z) F`).
+    /// - `horizon >= 1`: holds `H` the input is held for; the target is `x^(H)`.
+    /// - `weights` (`nx`), `rho` (`nu`): finite, `>= 0`.
     /// - `lo`, `hi` (`nu`): bounds on `u`, `lo <= hi`, not NaN (infinite = unbounded).
     /// - `iters >= 1`: maximal Gauss-Newton iterations.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         dict: AnyDictionary,
         f: &[f64],
-        n_out: usize,
         nx: usize,
+        horizon: usize,
         weights: &[f64],
         rho: &[f64],
         lo: &[f64],
@@ -86,20 +102,22 @@ impl KoopmanRefiner {
             )));
         }
         let nu = nz - nx;
-        if n_out == 0 {
-            return Err(KoopError::Shape("F must have at least one column".into()));
-        }
-        if f.len() != q * n_out {
+        if f.len() != q * nx {
             return Err(KoopError::Shape(format!(
-                "F must be {q} x {n_out} ({} values), got {}",
-                q * n_out,
+                "F must be Q x nx = {q} x {nx} ({} values, the state columns of K B), got {}",
+                q * nx,
                 f.len()
             )));
         }
         check_finite("F", f.iter().copied())?;
-        if weights.len() != n_out {
+        if horizon == 0 {
+            return Err(KoopError::InvalidArgument(
+                "horizon must be >= 1 (holds the input is held for)".into(),
+            ));
+        }
+        if weights.len() != nx {
             return Err(KoopError::Shape(format!(
-                "weights must have {n_out} entries (one per column of F), got {}",
+                "weights must have nx = {nx} entries (one per state), got {}",
                 weights.len()
             )));
         }
@@ -137,7 +155,7 @@ impl KoopmanRefiner {
             q,
             nx,
             nu,
-            n_out,
+            horizon,
             f: f.to_vec(),
             weights: weights.to_vec(),
             rho: rho.to_vec(),
@@ -147,8 +165,10 @@ impl KoopmanRefiner {
             z: vec![0.0; nz],
             psi: vec![0.0; q],
             jac: vec![0.0; q * nz],
-            pred: vec![0.0; n_out],
-            dp: vec![0.0; n_out * nu],
+            chain: vec![0.0; q * nu],
+            state: vec![0.0; nx],
+            next: vec![0.0; nx],
+            sens: vec![0.0; nx * nu],
             grad: vec![0.0; nu],
             hess: vec![0.0; nu * nu],
             normal: DMatrix::zeros(nu, nu),
@@ -165,51 +185,76 @@ impl KoopmanRefiner {
     pub fn nu(&self) -> usize {
         self.nu
     }
-    pub fn n_out(&self) -> usize {
-        self.n_out
+    pub fn horizon(&self) -> usize {
+        self.horizon
     }
 
-    /// `pred = Psi([x, u]) F` into `self.pred`, and `self.dp` if `with_jac`.
+    /// The rollout `x^(H)` into `self.state`, and `S_H = dx^(H)/du` into `self.sens` if
+    /// `with_jac`.
     fn evaluate(&mut self, x: &[f64], u: &[f64], with_jac: bool) {
-        let (q, nx, nu, no) = (self.q, self.nx, self.nu, self.n_out);
+        let (q, nx, nu) = (self.q, self.nx, self.nu);
         let nz = nx + nu;
-        self.z[..nx].copy_from_slice(x);
+        self.state.copy_from_slice(x);
         self.z[nx..].copy_from_slice(u);
-        let jac = if with_jac {
-            Some(&mut self.jac[..])
-        } else {
-            None
-        };
-        self.dict.eval(&self.z, &mut self.psi, jac, None);
-        self.pred.fill(0.0);
-        for r in 0..q {
-            let p = self.psi[r];
-            let row = &self.f[r * no..(r + 1) * no];
-            for (o, c) in self.pred.iter_mut().zip(row) {
-                *o += p * c;
-            }
-        }
         if with_jac {
-            self.dp.fill(0.0);
+            self.sens.fill(0.0);
+        }
+        for k in 0..self.horizon {
+            self.z[..nx].copy_from_slice(&self.state);
+            let jac = if with_jac {
+                Some(&mut self.jac[..])
+            } else {
+                None
+            };
+            self.dict.eval(&self.z, &mut self.psi, jac, None);
+            self.next.fill(0.0);
             for r in 0..q {
-                let jrow = &self.jac[r * nz + nx..r * nz + nz];
-                if jrow.iter().all(|&v| v == 0.0) {
-                    continue;
+                let p = self.psi[r];
+                let row = &self.f[r * nx..(r + 1) * nx];
+                for (o, c) in self.next.iter_mut().zip(row) {
+                    *o += p * c;
                 }
-                let frow = &self.f[r * no..(r + 1) * no];
-                for (i, &fi) in frow.iter().enumerate() {
-                    for (j, &dj) in jrow.iter().enumerate() {
-                        self.dp[i * nu + j] += dj * fi;
+            }
+            if with_jac {
+                // chain = J_x S_k + J_u (S_0 = 0), then S_k+1 = F^T chain.
+                for r in 0..q {
+                    let jrow = &self.jac[r * nz..(r + 1) * nz];
+                    let crow = &mut self.chain[r * nu..(r + 1) * nu];
+                    crow.copy_from_slice(&jrow[nx..]);
+                    if k > 0 {
+                        for (i, &ji) in jrow[..nx].iter().enumerate() {
+                            if ji != 0.0 {
+                                let srow = &self.sens[i * nu..(i + 1) * nu];
+                                for (c, s) in crow.iter_mut().zip(srow) {
+                                    *c += ji * s;
+                                }
+                            }
+                        }
+                    }
+                }
+                self.sens.fill(0.0);
+                for r in 0..q {
+                    let crow = &self.chain[r * nu..(r + 1) * nu];
+                    if crow.iter().all(|&v| v == 0.0) {
+                        continue;
+                    }
+                    let frow = &self.f[r * nx..(r + 1) * nx];
+                    for (i, &fi) in frow.iter().enumerate() {
+                        let srow = &mut self.sens[i * nu..(i + 1) * nu];
+                        for (s, c) in srow.iter_mut().zip(crow) {
+                            *s += fi * c;
+                        }
                     }
                 }
             }
+            std::mem::swap(&mut self.state, &mut self.next);
         }
     }
 
     fn cost_at(&self, u: &[f64], u_o: &[f64], target: &[f64]) -> f64 {
         let mut c = 0.0;
-        for i in 0..self.n_out {
-            let r = self.pred[i] - target[i];
+        for i in 0..self.nx {
+            let r = self.state[i] - target[i];
             c += self.weights[i] * r * r;
         }
         for j in 0..self.nu {
@@ -238,21 +283,41 @@ impl KoopmanRefiner {
         check_finite(what_u, u.iter().copied())
     }
 
-    /// The model's prediction `Psi([x, u]) F` (len `n_out`) into `out`.
-    pub fn predict(&mut self, x: &[f64], u: &[f64], out: &mut [f64]) -> Result<()> {
+    /// The model's state after holding `u` for `H` holds from `x`, `x^(H)` (len `nx`), into
+    /// `out`; with `jac` (len `nx * nu`, row-major) also `d x^(H) / d u`.
+    pub fn rollout(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        out: &mut [f64],
+        jac: Option<&mut [f64]>,
+    ) -> Result<()> {
         self.check(x, u, "u")?;
-        if out.len() != self.n_out {
+        if out.len() != self.nx {
             return Err(KoopError::Shape(format!(
-                "out must have {} entries",
-                self.n_out
+                "out must have nx = {} entries, got {}",
+                self.nx,
+                out.len()
             )));
         }
-        self.evaluate(x, u, false);
-        out.copy_from_slice(&self.pred);
+        if let Some(j) = &jac {
+            if j.len() != self.nx * self.nu {
+                return Err(KoopError::Shape(format!(
+                    "jac must have nx * nu = {} entries, got {}",
+                    self.nx * self.nu,
+                    j.len()
+                )));
+            }
+        }
+        self.evaluate(x, u, jac.is_some());
+        out.copy_from_slice(&self.state);
+        if let Some(j) = jac {
+            j.copy_from_slice(&self.sens);
+        }
         Ok(())
     }
 
-    /// The refined input for state `x` (nx), nominal input `u_o` (nu) and target (n_out), into
+    /// The refined input for state `x` (nx), nominal input `u_o` (nu) and target (nx), into
     /// `u` (nu). Starts from `u_o` clipped to the bounds.
     pub fn refine(
         &mut self,
@@ -262,10 +327,10 @@ impl KoopmanRefiner {
         u: &mut [f64],
     ) -> Result<RefineInfo> {
         self.check(x, u_o, "u_o")?;
-        if target.len() != self.n_out {
+        if target.len() != self.nx {
             return Err(KoopError::Shape(format!(
-                "target must have {} entries (one per column of F), got {}",
-                self.n_out,
+                "target must have nx = {} entries (one per state), got {}",
+                self.nx,
                 target.len()
             )));
         }
@@ -276,7 +341,7 @@ impl KoopmanRefiner {
                 self.nu
             )));
         }
-        let (nu, no) = (self.nu, self.n_out);
+        let (nx, nu) = (self.nx, self.nu);
         for j in 0..nu {
             u[j] = u_o[j].clamp(self.lo[j], self.hi[j]);
         }
@@ -287,14 +352,14 @@ impl KoopmanRefiner {
             // Gradient (half of it) and Gauss-Newton Hessian of the cost.
             for j in 0..nu {
                 let mut g = self.rho[j] * (u[j] - u_o[j]);
-                for i in 0..no {
-                    g += self.weights[i] * self.dp[i * nu + j] * (self.pred[i] - target[i]);
+                for i in 0..nx {
+                    g += self.weights[i] * self.sens[i * nu + j] * (self.state[i] - target[i]);
                 }
                 self.grad[j] = g;
                 for k in 0..nu {
                     let mut h = if j == k { self.rho[j] } else { 0.0 };
-                    for i in 0..no {
-                        h += self.weights[i] * self.dp[i * nu + j] * self.dp[i * nu + k];
+                    for i in 0..nx {
+                        h += self.weights[i] * self.sens[i * nu + j] * self.sens[i * nu + k];
                     }
                     self.hess[j * nu + k] = h;
                 }
@@ -312,10 +377,23 @@ impl KoopmanRefiner {
                 break;
             }
             self.solve_free();
-            // Projected backtracking line search.
+            // Converged once the Gauss-Newton correction is negligible, in the inputs or in the
+            // decrease it predicts (`-grad . step`, the model's decrease of the cost): further
+            // iterations would only chase rounding errors, and their line search would fail
+            // after many halvings.
+            let mut largest = 0.0f64;
+            let mut predicted = 0.0;
+            for j in 0..nu {
+                largest = largest.max(self.step[j].abs() / (1.0 + u[j].abs()));
+                predicted -= self.grad[j] * self.step[j];
+            }
+            if largest <= STEP_TOL || predicted <= DECREASE_TOL * cost {
+                break;
+            }
+            // Projected backtracking line search, down to steps of STEP_TOL.
             let mut alpha = 1.0;
             let mut accepted = false;
-            for _ in 0..40 {
+            while alpha * largest > STEP_TOL {
                 let mut dec = 0.0;
                 for j in 0..nu {
                     self.trial[j] = (u[j] + alpha * self.step[j]).clamp(self.lo[j], self.hi[j]);
@@ -334,24 +412,18 @@ impl KoopmanRefiner {
                 alpha *= 0.5;
             }
             if !accepted {
-                self.evaluate(x, u, false);
                 break;
             }
-            let mut moved = 0.0f64;
-            for j in 0..nu {
-                moved = moved.max((self.trial[j] - u[j]).abs() / (1.0 + u[j].abs()));
-                u[j] = self.trial[j];
-            }
+            u.copy_from_slice(&self.trial);
             iterations += 1;
-            if moved <= 1e-15 {
-                break;
-            }
             self.evaluate(x, u, true);
         }
         if !u.iter().all(|v| v.is_finite()) || !cost.is_finite() {
-            return Err(KoopError::Numerical(
-                "the refinement produced a non-finite input".into(),
-            ));
+            return Err(KoopError::Numerical(format!(
+                "the refinement produced a non-finite input or cost (the model's {}-hold rollout \
+                 diverges from this state)",
+                self.horizon
+            )));
         }
         Ok(RefineInfo { iterations, cost })
     }
@@ -399,121 +471,195 @@ impl KoopmanRefiner {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dictionary::Trigonometric;
+    use crate::dictionary::{Concat, Polynomial, Trigonometric};
 
     /// A unicycle-like model on `z = [x, y, theta, v, omega]` with the dictionary
-    /// `[1, z, sin th, cos th, v sin th, v cos th, w sin th, w cos th]` (Q = 12): outputs x, y, th.
+    /// `[1, z, sin th, cos th, v sin th, v cos th, w sin th, w cos th]` (Q = 12), row-major
+    /// `Q x 3` (x, y, theta); nonlinear in theta, so the rollout's chain rule is exercised.
     fn unicycle() -> (AnyDictionary, Vec<f64>) {
         let d: AnyDictionary = Trigonometric::new(5, vec![2], vec![3, 4]).unwrap().into();
         let q = d.n_features();
         let mut f = vec![0.0; q * 3];
         let h = 0.1;
-        // x' = x + h v cos th - 0.3 h w sin th ; y' = y + h v sin th + 0.2 h w cos th; th' = th + h w
+        // x' = x + h v cos th - 0.3 h w sin th ; y' = y + h v sin th + 0.2 h w cos th;
+        // th' = 0.98 th + h w + 0.05 sin th
         f[3] = 1.0; // psi[1] = x -> out 0
         f[2 * 3 + 1] = 1.0; // psi[2] = y -> out 1
-        f[3 * 3 + 2] = 1.0; // psi[3] = th -> out 2
+        f[3 * 3 + 2] = 0.98; // psi[3] = th -> out 2
         f[5 * 3 + 2] = h; // psi[5] = w -> th
+        f[6 * 3 + 2] = 0.05; // sin th -> th
         f[9 * 3] = h; // v cos th -> x
         f[8 * 3 + 1] = h; // v sin th -> y
         f[10 * 3] = -0.3 * h; // w sin th -> x
         f[11 * 3 + 1] = 0.2 * h; // w cos th -> y
-        f[3] = 1.0;
         (d, f)
     }
 
-    fn f_cols(f: &[f64], q: usize, cols: &[usize]) -> Vec<f64> {
-        let mut out = Vec::with_capacity(q * cols.len());
-        for r in 0..q {
-            for &c in cols {
-                out.push(f[r * 3 + c]);
+    /// Naive rollout: `H` plain one-step predictions `Psi([x, u]) F` from the dictionary's values.
+    fn naive_rollout(d: &AnyDictionary, f: &[f64], x: &[f64], u: &[f64], h: usize) -> Vec<f64> {
+        let (q, nx) = (d.n_features(), x.len());
+        let mut s = x.to_vec();
+        let mut psi = vec![0.0; q];
+        for _ in 0..h {
+            let z: Vec<f64> = s.iter().chain(u).copied().collect();
+            d.eval(&z, &mut psi, None, None);
+            s = (0..nx)
+                .map(|i| (0..q).map(|r| psi[r] * f[r * nx + i]).sum())
+                .collect();
+        }
+        s
+    }
+
+    fn refiner(h: usize, w: &[f64], rho: &[f64], lo: &[f64], hi: &[f64]) -> KoopmanRefiner {
+        let (d, f) = unicycle();
+        KoopmanRefiner::new(d, &f, 3, h, w, rho, lo, hi, 50).unwrap()
+    }
+
+    #[test]
+    fn rollout_matches_repeated_one_step_predictions() {
+        let (d, f) = unicycle();
+        for h in [1, 2, 3, 7] {
+            let mut r = refiner(h, &[1.0; 3], &[0.0; 2], &[-1.0; 2], &[1.0; 2]);
+            let (x, u) = ([0.3, -0.2, 0.7], [0.4, -0.9]);
+            let mut out = [0.0; 3];
+            r.rollout(&x, &u, &mut out, None).unwrap();
+            let want = naive_rollout(&d, &f, &x, &u, h);
+            for i in 0..3 {
+                assert!(
+                    (out[i] - want[i]).abs() < 1e-14,
+                    "H = {h}: {out:?} vs {want:?}"
+                );
             }
         }
-        out
+    }
+
+    #[test]
+    fn rollout_jacobian_matches_finite_differences() {
+        // Also on a polynomial-plus-trigonometric dictionary, where J_x has many nonzeros.
+        let (du, fu) = unicycle();
+        let dc: AnyDictionary = Concat::new(vec![
+            Polynomial::new(5, 2).unwrap().into(),
+            Trigonometric::new(5, vec![2], vec![3, 4]).unwrap().into(),
+        ])
+        .unwrap()
+        .into();
+        let qc = dc.n_features();
+        let mut fc = vec![0.0; qc * 3];
+        for (k, v) in fc.iter_mut().enumerate() {
+            // Small pseudo-random coefficients keep the rollout bounded.
+            *v = 0.03 * ((k as f64 * 0.7548776662).fract() - 0.5);
+        }
+        for i in 0..3 {
+            fc[(1 + i) * 3 + i] += 1.0; // identity on the state part of [1, z, ...]
+        }
+        for (d, f) in [(du, fu), (dc, fc)] {
+            for h in [1, 3, 5] {
+                let mut r = KoopmanRefiner::new(
+                    d.clone(),
+                    &f,
+                    3,
+                    h,
+                    &[1.0; 3],
+                    &[0.0; 2],
+                    &[-1.0; 2],
+                    &[1.0; 2],
+                    5,
+                )
+                .unwrap();
+                let (x, u) = ([0.3, -0.2, 0.7], [0.4, -0.9]);
+                let (mut out, mut jac) = ([0.0; 3], [0.0; 6]);
+                r.rollout(&x, &u, &mut out, Some(&mut jac)).unwrap();
+                let e = 1e-6;
+                for j in 0..2 {
+                    let (mut up, mut um) = (u, u);
+                    up[j] += e;
+                    um[j] -= e;
+                    let p = naive_rollout(&d, &f, &x, &up, h);
+                    let m = naive_rollout(&d, &f, &x, &um, h);
+                    for i in 0..3 {
+                        let fd = (p[i] - m[i]) / (2.0 * e);
+                        let a = jac[i * 2 + j];
+                        assert!(
+                            (a - fd).abs() <= 1e-7 * (1.0 + fd.abs()),
+                            "H = {h}, d x{i} / d u{j}: analytic {a} vs fd {fd}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
     fn meets_a_reachable_target_exactly_without_regularization() {
-        let (d, f) = unicycle();
-        let q = d.n_features();
-        let f2 = f_cols(&f, q, &[0, 1]);
-        let mut r = KoopmanRefiner::new(
-            d,
-            &f2,
-            2,
-            3,
-            &[1.0, 1.0],
-            &[0.0, 0.0],
-            &[-1.0, -3.0],
-            &[1.0, 3.0],
-            50,
-        )
-        .unwrap();
-        let x = [0.3, -0.2, 0.7];
-        for u_star in [[0.4, 0.9], [-0.6, -2.1], [0.95, 0.1]] {
-            let mut target = [0.0; 2];
-            r.predict(&x, &u_star, &mut target).unwrap();
-            let mut u = [0.0; 2];
-            let info = r.refine(&x, &[0.0, 0.0], &target, &mut u).unwrap();
-            for j in 0..2 {
-                assert!(
-                    (u[j] - u_star[j]).abs() < 1e-8,
-                    "u = {u:?}, u* = {u_star:?}, {info:?}"
-                );
+        for h in [1, 3] {
+            let mut r = refiner(h, &[1.0, 1.0, 0.0], &[0.0, 0.0], &[-1.0, -3.0], &[1.0, 3.0]);
+            let x = [0.3, -0.2, 0.7];
+            for u_star in [[0.4, 0.9], [-0.6, -2.1], [0.95, 0.1]] {
+                let mut target = [0.0; 3];
+                r.rollout(&x, &u_star, &mut target, None).unwrap();
+                let mut u = [0.0; 2];
+                let info = r.refine(&x, &[0.0, 0.0], &target, &mut u).unwrap();
+                for j in 0..2 {
+                    assert!(
+                        (u[j] - u_star[j]).abs() < 1e-8,
+                        "H = {h}: u = {u:?}, u* = {u_star:?}, {info:?}"
+                    );
+                }
+                assert!(info.cost < 1e-20);
             }
-            assert!(info.cost < 1e-20);
         }
     }
 
     #[test]
     fn matches_a_grid_search_with_regularization_and_bounds() {
         let (d, f) = unicycle();
-        let mut r = KoopmanRefiner::new(
-            d,
-            &f,
-            3,
-            3,
-            &[1.0, 1.0, 0.3],
-            &[0.02, 0.005],
-            &[-0.2, -1.0],
-            &[0.8, 1.0],
-            30,
-        )
-        .unwrap();
-        let cases = [
-            ([0.0, 0.0, 0.3], [0.2, 0.1], [0.05, 0.02, 0.35]),
-            ([1.0, 0.5, -2.0], [0.6, -0.5], [0.9, 0.4, -2.2]),
-            ([0.0, 0.0, 0.0], [0.5, 0.0], [0.3, 0.0, 0.5]), // pushes both inputs onto bounds
-        ];
-        for (x, uo, t) in cases {
-            let mut u = [0.0; 2];
-            let info = r.refine(&x, &uo, &t, &mut u).unwrap();
-            let mut best = (f64::INFINITY, [0.0; 2]);
-            let n = 1000;
-            let mut p = [0.0; 3];
-            for a in 0..=n {
-                for b in 0..=n {
-                    let uu = [
-                        -0.2 + a as f64 * 1.0 / n as f64,
-                        -1.0 + b as f64 * 2.0 / n as f64,
-                    ];
-                    r.predict(&x, &uu, &mut p).unwrap();
-                    let c = (p[0] - t[0]).powi(2)
-                        + (p[1] - t[1]).powi(2)
-                        + 0.3 * (p[2] - t[2]).powi(2)
-                        + 0.02 * (uu[0] - uo[0]).powi(2)
-                        + 0.005 * (uu[1] - uo[1]).powi(2);
-                    if c < best.0 {
-                        best = (c, uu);
+        let (w, rho) = ([1.0, 1.0, 0.3], [0.02, 0.005]);
+        let (lo, hi) = ([-0.2, -1.0], [0.8, 1.0]);
+        for h in [1, 3] {
+            let mut r = refiner(h, &w, &rho, &lo, &hi);
+            let s = h as f64;
+            let cases = [
+                ([0.0, 0.0, 0.3], [0.2, 0.1], [0.05 * s, 0.02 * s, 0.35]),
+                (
+                    [1.0, 0.5, -2.0],
+                    [0.6, -0.5],
+                    [1.0 - 0.03 * s, 0.5 - 0.04 * s, -2.2],
+                ),
+                // pushes both inputs onto bounds
+                ([0.0, 0.0, 0.0], [0.5, 0.0], [0.3 * s, 0.0, 0.5 * s]),
+            ];
+            for (x, uo, t) in cases {
+                let mut u = [0.0; 2];
+                let info = r.refine(&x, &uo, &t, &mut u).unwrap();
+                let mut best = (f64::INFINITY, [0.0; 2]);
+                let n = 800;
+                for a in 0..=n {
+                    for b in 0..=n {
+                        let uu = [
+                            lo[0] + a as f64 * (hi[0] - lo[0]) / n as f64,
+                            lo[1] + b as f64 * (hi[1] - lo[1]) / n as f64,
+                        ];
+                        let p = naive_rollout(&d, &f, &x, &uu, h);
+                        let c = (0..3).map(|i| w[i] * (p[i] - t[i]).powi(2)).sum::<f64>()
+                            + (0..2)
+                                .map(|j| rho[j] * (uu[j] - uo[j]).powi(2))
+                                .sum::<f64>();
+                        if c < best.0 {
+                            best = (c, uu);
+                        }
                     }
                 }
-            }
-            assert!(info.cost <= best.0 + 1e-12, "{info:?} vs grid {best:?}");
-            for j in 0..2 {
                 assert!(
-                    (u[j] - best.1[j]).abs() < 3e-3,
-                    "u = {u:?} grid = {:?}",
-                    best.1
+                    info.cost <= best.0 + 1e-12,
+                    "H = {h}: {info:?} vs grid {best:?}"
                 );
+                for j in 0..2 {
+                    assert!(
+                        (u[j] - best.1[j]).abs() < 4e-3,
+                        "H = {h}: u = {u:?} grid = {:?}",
+                        best.1
+                    );
+                }
             }
         }
     }
@@ -522,32 +668,34 @@ mod tests {
     fn validates_inputs() {
         let (d, f) = unicycle();
         let q = d.n_features();
-        let mk = |f: &[f64], no: usize, w: &[f64], lo: &[f64], hi: &[f64]| {
-            KoopmanRefiner::new(d.clone(), f, no, 3, w, &[0.1, 0.1], lo, hi, 5).map(|_| ())
+        let mk = |f: &[f64], h: usize, w: &[f64], lo: &[f64], hi: &[f64]| {
+            KoopmanRefiner::new(d.clone(), f, 3, h, w, &[0.1, 0.1], lo, hi, 5).map(|_| ())
         };
         assert!(matches!(
-            mk(&f[..q * 3 - 1], 3, &[1.0; 3], &[-1.0; 2], &[1.0; 2]),
+            mk(&f[..q * 3 - 1], 1, &[1.0; 3], &[-1.0; 2], &[1.0; 2]),
             Err(KoopError::Shape(_))
         ));
         assert!(matches!(
-            mk(&f, 3, &[1.0; 2], &[-1.0; 2], &[1.0; 2]),
+            mk(&f, 0, &[1.0; 3], &[-1.0; 2], &[1.0; 2]),
+            Err(KoopError::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            mk(&f, 1, &[1.0; 2], &[-1.0; 2], &[1.0; 2]),
             Err(KoopError::Shape(_))
         ));
         assert!(matches!(
-            mk(&f, 3, &[1.0, -1.0, 1.0], &[-1.0; 2], &[1.0; 2]),
+            mk(&f, 1, &[1.0, -1.0, 1.0], &[-1.0; 2], &[1.0; 2]),
             Err(KoopError::InvalidArgument(_))
         ));
         assert!(matches!(
-            mk(&f, 3, &[1.0; 3], &[1.0; 2], &[-1.0; 2]),
+            mk(&f, 1, &[1.0; 3], &[1.0; 2], &[-1.0; 2]),
             Err(KoopError::InvalidArgument(_))
         ));
         assert!(matches!(
-            mk(&f, 3, &[1.0; 3], &[f64::NAN; 2], &[1.0; 2]),
+            mk(&f, 1, &[1.0; 3], &[f64::NAN; 2], &[1.0; 2]),
             Err(KoopError::NonFinite(_))
         ));
-        let mut r =
-            KoopmanRefiner::new(d, &f, 3, 3, &[1.0; 3], &[0.1; 2], &[-1.0; 2], &[1.0; 2], 5)
-                .unwrap();
+        let mut r = refiner(3, &[1.0; 3], &[0.1; 2], &[-1.0; 2], &[1.0; 2]);
         let mut u = [0.0; 2];
         assert!(matches!(
             r.refine(&[0.0, f64::NAN, 0.0], &[0.0; 2], &[0.0; 3], &mut u),
@@ -560,6 +708,28 @@ mod tests {
         assert!(matches!(
             r.refine(&[0.0; 2], &[0.0; 2], &[0.0; 3], &mut u),
             Err(KoopError::Shape(_))
+        ));
+        let mut out = [0.0; 3];
+        assert!(matches!(
+            r.rollout(&[0.0; 3], &[0.0; 2], &mut out, Some(&mut [0.0; 5])),
+            Err(KoopError::Shape(_))
+        ));
+    }
+
+    #[test]
+    fn a_diverging_rollout_is_a_numerical_error_not_a_panic() {
+        // x+ = 10 x^2: overflows within a few holds from x = 1e30.
+        let d: AnyDictionary = Polynomial::new(2, 2).unwrap().into();
+        let q = d.n_features();
+        let mut f = vec![0.0; q];
+        let e = Polynomial::new(2, 2).unwrap();
+        let sq = e.exponents().iter().position(|p| p == &vec![2, 0]).unwrap();
+        f[sq] = 10.0;
+        let mut r = KoopmanRefiner::new(d, &f, 1, 4, &[1.0], &[0.0], &[-1.0], &[1.0], 5).unwrap();
+        let mut u = [0.0];
+        assert!(matches!(
+            r.refine(&[1e30], &[0.0], &[0.0], &mut u),
+            Err(KoopError::Numerical(_))
         ));
     }
 }
