@@ -16,8 +16,8 @@ import warnings
 
 import koopfast as kf
 import numpy as np
-from koopfast.control import KoopmanController
-from koopfast.systems.rosbot import RosbotParams, collect_rosbot, semicircle_reference
+from koopfast.robot import KoopmanController, semicircle_reference
+from koopfast.systems.rosbot import RosbotParams, collect_rosbot
 
 
 def median_us(fn, n: int = 5000, repeats: int = 7) -> float:

@@ -1,12 +1,12 @@
-"""The Koopman refinement layer and the hierarchical controller (koopfast.control)."""
+"""The Koopman refinement layer and the hierarchical controller (koopfast.robot)."""
 
 from __future__ import annotations
 
 import koopfast as kf
 import numpy as np
 import pytest
-from koopfast.control import KoopmanController, NominalController, track
-from koopfast.systems.rosbot import Rosbot, RosbotParams, collect_rosbot, semicircle_reference
+from koopfast.robot import KoopmanController, NominalController, semicircle_reference, track
+from koopfast.systems.rosbot import Rosbot, RosbotParams, collect_rosbot
 
 UNICYCLE = kf.Trigonometric(angles=[2], multipliers=[3, 4])
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 S = importlib.import_module("koopfast.systems")
+R = importlib.import_module("koopfast.robot")
 VanderPol = S.VanderPol
 RosbotParams = S.RosbotParams
 Rosbot = S.Rosbot
@@ -312,7 +313,7 @@ def test_collect_rosbot_chattering():
 
 def test_semicircle_reference_geometry_and_feedforward():
     T = 20.0
-    ref = S.semicircle_reference(T, dt=0.1)
+    ref = R.semicircle_reference(T, dt=0.1)
     assert len(ref) == 101 and ref.xy.shape == (101, 2) and ref.poses.shape == (101, 3)
     np.testing.assert_allclose(ref.t[-1], T / 2)
     np.testing.assert_allclose(ref.xy[0], [0, 0], atol=1e-15)
@@ -330,27 +331,27 @@ def test_semicircle_reference_geometry_and_feedforward():
 
 
 def test_kanayama_zero_error_and_signs():
-    v, w = S.kanayama([1, 2, 0.5], [1, 2, 0.5], 0.4, 0.3)
+    v, w = R.kanayama([1, 2, 0.5], [1, 2, 0.5], 0.4, 0.3)
     assert (v, w) == pytest.approx((0.4, 0.3))
     # reference ahead -> faster; reference to the left -> turn left
-    v, _ = S.kanayama([0, 0, 0], [0.1, 0, 0], 0.4, 0.0)
+    v, _ = R.kanayama([0, 0, 0], [0.1, 0, 0], 0.4, 0.0)
     assert v > 0.4
-    _, w = S.kanayama([0, 0, 0], [0, 0.1, 0], 0.4, 0.0)
+    _, w = R.kanayama([0, 0, 0], [0, 0.1, 0], 0.4, 0.0)
     assert w > 0
     # angle error uses the wrapped difference
-    _, w = S.kanayama([0, 0, 2 * np.pi - 0.1], [0, 0, 0.0], 0.4, 0.0)
+    _, w = R.kanayama([0, 0, 2 * np.pi - 0.1], [0, 0, 0.0], 0.4, 0.0)
     assert w > 0
 
 
 def _track(gains, pose0):
-    ref = S.semicircle_reference(20.0, dt=0.1)
+    ref = R.semicircle_reference(20.0, dt=0.1)
     bot = Rosbot(RosbotParams.ideal())
     bot.reset(pose0)
     err = []
     for k in range(len(ref) - 1):
         pose = bot.pose
         err.append(np.linalg.norm(pose[:2] - ref.xy[k]))
-        v, w = S.kanayama(pose, ref.poses[k], ref.v[k], ref.omega[k], **gains)
+        v, w = R.kanayama(pose, ref.poses[k], ref.v[k], ref.omega[k], **gains)
         bot.step([v, w])
     err.append(np.linalg.norm(bot.pose[:2] - ref.xy[-1]))
     return np.array(err)

@@ -9,7 +9,7 @@ A simulated ROSbot 2.0 (:mod:`koopfast.systems.rosbot`) stands in for the paper'
   (``x+ = x + h v cos th``, ``y+ = y + h v sin th``, ``th+ = th + h omega``).
 * Training: 10 open-loop trials of random chattering ``(v, omega)`` on the non-ideal plant; noise
   on x and y uniform on ``[0, c max|reference|]`` (``paper_uniform(c, [1, 2, 0])``).
-* Controllers (:mod:`koopfast.control`): Kanayama gives ``u_o``; the Koopman layer picks the input
+* Controllers (:mod:`koopfast.robot`): Kanayama gives ``u_o``; the Koopman layer picks the input
   whose one-step prediction best meets the next reference pose, regularized towards ``u_o``.
   Nominal (K from clean data), Noisy (K from noisy data), Proposed (noisy K corrected by the
   second-order noise-mean estimate ``D = dK B``); plain Kanayama for context.
@@ -33,11 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from .. import dictionary as kd
-from ..control import KoopmanController, NominalController, Trajectory, track
 from ..edmd import EDMDc
 from ..noise import add_noise, paper_uniform
+from ..robot.control import KoopmanController, Trajectory, track
+from ..robot.reference import semicircle_reference
+from ..robot.tracking import NominalController
 from ..sensitivity import NoiseSensitivity
-from ..systems.rosbot import Rosbot, RosbotParams, collect_rosbot, semicircle_reference
+from ..systems.rosbot import Rosbot, RosbotParams, collect_rosbot
 
 __all__ = ["RobotStudyConfig", "run_study", "write_outputs", "add_arguments", "main"]
 

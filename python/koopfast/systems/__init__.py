@@ -3,10 +3,7 @@
 from .rosbot import (
     Rosbot,
     RosbotParams,
-    SemicircleReference,
     collect_rosbot,
-    kanayama,
-    semicircle_reference,
     wrap_angle,
 )
 from .vanderpol import VanderPol, collect_vanderpol
@@ -16,9 +13,6 @@ __all__ = [
     "collect_vanderpol",
     "Rosbot",
     "RosbotParams",
-    "SemicircleReference",
     "collect_rosbot",
-    "kanayama",
-    "semicircle_reference",
     "wrap_angle",
 ]

@@ -1,4 +1,4 @@
-"""Tests of koopfast.io.read_rosbag with ROS 1 and ROS 2 bags written by rosbags."""
+"""Tests of koopfast.robot.rosbag.read_rosbag with ROS 1 and ROS 2 bags written by rosbags."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from rosbags.rosbag2 import StoragePlugin  # noqa: E402
 from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
-kio = importlib.import_module("koopfast.io")
+kio = importlib.import_module("koopfast.robot.rosbag")
 
 T0_NS = 1_700_000_000 * 10**9  # absolute bag times, like a real recording
 W = 0.5  # rad/s, circle of radius 1 travelled at 0.5 m/s

@@ -33,46 +33,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _core
-from .edmd import EDMDc
-from .sensitivity import NoiseSensitivity, OnlineEstimator
-from .systems.rosbot import Rosbot, SemicircleReference, kanayama
+from .. import _core
+from ..edmd import EDMDc
+from ..sensitivity import NoiseSensitivity, OnlineEstimator
+from ..systems.rosbot import Rosbot
+from .reference import SemicircleReference
+from .tracking import NominalController
 
-__all__ = ["NominalController", "KoopmanController", "Trajectory", "track"]
-
-
-class NominalController:
-    """Kanayama tracking law on the ideal unicycle: ``u_o = kanayama(pose, ref_t, v_ref, w_ref)``.
-
-    Parameters
-    ----------
-    kx, ky, ktheta : float
-        Gains of :func:`koopfast.systems.rosbot.kanayama`.
-    """
-
-    name = "Kanayama"
-
-    def __init__(self, kx: float = 2.0, ky: float = 9.0, ktheta: float = 6.0):
-        self.kx, self.ky, self.ktheta = float(kx), float(ky), float(ktheta)
-
-    def nominal(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:
-        """``u_o`` (2,) at step ``k`` for ``pose`` (3,)."""
-        v, w = kanayama(
-            pose,
-            reference.poses[k],
-            reference.v[k],
-            reference.omega[k],
-            self.kx,
-            self.ky,
-            self.ktheta,
-        )
-        return np.array([v, w])
-
-    def step(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:
-        """The command (2,) to hold over ``[t_k, t_k+1)``."""
-        self.last_nominal = self.nominal(k, pose, reference)
-        self.last_target = None
-        return self.last_nominal
+__all__ = ["KoopmanController", "Trajectory", "track"]
 
 
 def _unwrap_near(angle: float, ref: float) -> float:
