@@ -16,7 +16,7 @@ import warnings
 
 import koopfast as kf
 import numpy as np
-from koopfast.robot import KoopmanController, semicircle_reference
+from koopfast.robot import KoopmanController, semicircle
 from koopfast.systems.rosbot import RosbotParams, collect_rosbot
 
 
@@ -49,7 +49,7 @@ def main() -> None:
     noise = kf.paper_uniform(0.5, [1.0, 2.0, 0.0])
     noisy = kf.EDMDc(d).fit(kf.add_noise(X, noise, rng=1), U)
     sens = kf.NoiseSensitivity(noisy, noise, order=2, n_samples=0)
-    ref = semicircle_reference(20.0)
+    ref = semicircle(20.0)
     pose = np.array([0.31, 0.05, 0.32])
     u_o = np.array([0.3, 0.35])
     print(

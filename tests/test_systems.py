@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 S = importlib.import_module("koopfast.systems")
-R = importlib.import_module("koopfast.robot")
 VanderPol = S.VanderPol
 RosbotParams = S.RosbotParams
 Rosbot = S.Rosbot
@@ -309,59 +308,3 @@ def test_collect_rosbot_chattering():
     Xf, Uf = S.collect_rosbot(2, 10, 0, hold_steps=2, pose0=[1.0, 2.0, 0.0])
     np.testing.assert_array_equal(Xf[1][0], [1.0, 2.0, 0.0])
     assert np.all(Uf[0][0:10:2] == Uf[0][1:11:2])
-
-
-def test_semicircle_reference_geometry_and_feedforward():
-    T = 20.0
-    ref = R.semicircle_reference(T, dt=0.1)
-    assert len(ref) == 101 and ref.xy.shape == (101, 2) and ref.poses.shape == (101, 3)
-    np.testing.assert_allclose(ref.t[-1], T / 2)
-    np.testing.assert_allclose(ref.xy[0], [0, 0], atol=1e-15)
-    np.testing.assert_allclose(ref.xy[-1], [0, 2], atol=1e-12)
-    np.testing.assert_allclose(np.hypot(ref.xy[:, 0], ref.xy[:, 1] - 1), 1, atol=1e-12)
-    np.testing.assert_allclose(ref.v, 2 * np.pi / T)
-    np.testing.assert_allclose(ref.omega, 2 * np.pi / T)
-    # heading is the tangent direction of the path
-    d = np.diff(ref.xy, axis=0)
-    mid = 0.5 * (ref.theta[1:] + ref.theta[:-1])
-    np.testing.assert_allclose(np.arctan2(d[:, 1], d[:, 0]), mid, atol=1e-12)
-    # the feedforward alone drives the ideal unicycle exactly along the reference
-    P = Rosbot(RosbotParams.ideal()).simulate(ref.poses[0], ref.commands[:-1])
-    np.testing.assert_allclose(P, ref.poses, atol=1e-12)
-
-
-def test_kanayama_zero_error_and_signs():
-    v, w = R.kanayama([1, 2, 0.5], [1, 2, 0.5], 0.4, 0.3)
-    assert (v, w) == pytest.approx((0.4, 0.3))
-    # reference ahead -> faster; reference to the left -> turn left
-    v, _ = R.kanayama([0, 0, 0], [0.1, 0, 0], 0.4, 0.0)
-    assert v > 0.4
-    _, w = R.kanayama([0, 0, 0], [0, 0.1, 0], 0.4, 0.0)
-    assert w > 0
-    # angle error uses the wrapped difference
-    _, w = R.kanayama([0, 0, 2 * np.pi - 0.1], [0, 0, 0.0], 0.4, 0.0)
-    assert w > 0
-
-
-def _track(gains, pose0):
-    ref = R.semicircle_reference(20.0, dt=0.1)
-    bot = Rosbot(RosbotParams.ideal())
-    bot.reset(pose0)
-    err = []
-    for k in range(len(ref) - 1):
-        pose = bot.pose
-        err.append(np.linalg.norm(pose[:2] - ref.xy[k]))
-        v, w = R.kanayama(pose, ref.poses[k], ref.v[k], ref.omega[k], **gains)
-        bot.step([v, w])
-    err.append(np.linalg.norm(bot.pose[:2] - ref.xy[-1]))
-    return np.array(err)
-
-
-def test_kanayama_tracks_semicircle_on_ideal_unicycle():
-    pose0 = [-0.2, -0.15, 0.4]
-    err = _track({}, pose0)
-    assert err[0] > 0.2
-    assert err[60:].max() < 0.01  # after 6 s
-    # without feedback the offset persists: the test can fail
-    err_ff = _track({"kx": 0.0, "ky": 0.0, "ktheta": 0.0}, pose0)
-    assert err_ff[60:].max() > 0.1

@@ -5,15 +5,26 @@ and the rosbag reader (:mod:`~koopfast.robot.rosbag`, needs the optional ``rosba
 The plants themselves live in :mod:`koopfast.systems`."""
 
 from .control import KoopmanController, Trajectory, track
-from .reference import SemicircleReference, semicircle_reference
+from .reference import (
+    BUILTIN,
+    Reference,
+    as_reference,
+    figure_eight,
+    line_with_turn,
+    semicircle,
+)
 from .tracking import NominalController, kanayama
 
 __all__ = [
+    "BUILTIN",
     "KoopmanController",
     "NominalController",
-    "SemicircleReference",
+    "Reference",
     "Trajectory",
+    "as_reference",
+    "figure_eight",
     "kanayama",
-    "semicircle_reference",
+    "line_with_turn",
+    "semicircle",
     "track",
 ]

@@ -2,23 +2,32 @@
 
 Two layers, one command per hold (0.1 s):
 
-1. a nominal tracking law designed on the ideal unicycle (Kanayama et al. 1990) gives ``u_o``;
-2. a Koopman layer refines it to the input whose one-step prediction best meets the next
-   reference, regularized towards ``u_o`` and kept within the actuator bounds::
+1. a nominal tracking law designed on the ideal unicycle (:class:`~.tracking.NominalController`,
+   Kanayama et al. 1990) gives ``u_o``;
+2. a Koopman layer refines it to the input that, held for ``H`` holds, brings the model's state
+   closest to the reference ``H`` holds ahead, regularized towards ``u_o`` and kept within the
+   actuator bounds::
 
-       u_hat = argmin_{lo <= u <= hi}  sum_i w_i (pred_i(x_t, u) - r_i,t+1)^2
+       u_hat = argmin_{lo <= u <= hi}  sum_i w_i (x^(H)_i(x_t, u) - r_i,t+H)^2
                                        + sum_j rho_j (u_j - u_o,j)^2
+       x^(0) = x_t,   x^(k+1) = Psi([x^(k), u]) F
 
-   with ``pred(x, u) = Psi([x, u]) F``, ``F = K B`` restricted to the predicted states
-   (``(x, y, theta)`` by default). Solved in Rust (:class:`koopfast._core.KoopmanRefiner`,
-   projected Gauss-Newton on the dictionary's analytic Jacobian), one call per step.
+   with ``F`` the state columns of ``K B``. Solved in Rust (:class:`koopfast._core.KoopmanRefiner`,
+   projected Gauss-Newton with the Jacobian propagated through the rollout), one call per step;
+   only the first hold of ``u_hat`` is applied, the next step solves again.
 
-With an error estimate (``correction``) the Koopman layer uses the corrected prediction: from a
-:class:`~koopfast.sensitivity.NoiseSensitivity`, ``F - D`` with ``D = dK B`` (the prediction of the
-estimated clean model, exact as a function of ``u``); from an
-:class:`~koopfast.sensitivity.OnlineEstimator`, the error evaluated at ``(x_t, u_o)`` each step and
-subtracted from the prediction as a constant offset (the paper's "use the learned prediction error
-to complement the model constraints"), i.e. the target moves by ``+err``.
+Defaults, and why: position-only weights ``(1, 1, 0)``, because a heading term competes with the
+nominal law's cross-track steering (the law turns the robot towards the path, away from the path's
+heading); ``H = 3``, because one 0.1 s hold moves the robot a few centimetres, so a one-step target
+mostly measures the robot's inertia rather than where the input takes it.
+
+With an error estimate (``correction``) the layer uses the corrected model: from a
+:class:`~koopfast.sensitivity.NoiseSensitivity`, ``F - D`` with ``D`` the state columns of
+``dK B`` (the estimated clean model, exact as a function of ``u`` along the whole rollout); from an
+:class:`~koopfast.sensitivity.OnlineEstimator` (``H = 1`` only), the error evaluated at
+``(x_t, u_o)`` each step and subtracted from the prediction as a constant offset (the paper's "use
+the learned prediction error to complement the model constraints"), i.e. the target moves by
+``+err``.
 
 Why not the input part of the prediction: the paper writes ``u_hat = u(K, u_o)``, and the last
 ``nu`` entries of ``Psi(z_t) K B`` predict the *next input*. The models here are trained on
@@ -37,7 +46,7 @@ from .. import _core
 from ..edmd import EDMDc
 from ..sensitivity import NoiseSensitivity, OnlineEstimator
 from ..systems.rosbot import Rosbot
-from .reference import SemicircleReference
+from .reference import Reference, as_reference
 from .tracking import NominalController
 
 __all__ = ["KoopmanController", "Trajectory", "track"]
@@ -48,16 +57,6 @@ def _unwrap_near(angle: float, ref: float) -> float:
     return float(angle + 2.0 * np.pi * np.round((ref - angle) / (2.0 * np.pi)))
 
 
-def _ideal_step(pose: np.ndarray, v: float, w: float, h: float) -> np.ndarray:
-    """Pose (3,) of the ideal unicycle after holding ``(v, w)`` for ``h`` (exact arc)."""
-    half = 0.5 * w * h
-    chord = v * h * (np.sin(half) / half if abs(half) > 1e-12 else 1.0)
-    th = float(pose[2])
-    return np.array(
-        [pose[0] + chord * np.cos(th + half), pose[1] + chord * np.sin(th + half), th + 2 * half]
-    )
-
-
 class KoopmanController:
     """Nominal law refined by a Koopman model, optionally corrected by an estimated error.
 
@@ -66,20 +65,25 @@ class KoopmanController:
     model : EDMDc
         Fitted model on ``z = [x, y, theta, v, omega]`` with a built-in dictionary.
     correction : NoiseSensitivity or OnlineEstimator or None
-        ``None``: the model as fitted. ``NoiseSensitivity``: prediction with ``F - D``,
-        ``D = error_matrix()``. ``OnlineEstimator``: prediction minus the estimated error at
-        ``(x_t, u_o)`` (a per-step offset).
+        ``None``: the model as fitted. ``NoiseSensitivity``: the rollout uses ``F - D``,
+        ``D = error_matrix()``. ``OnlineEstimator`` (only with ``horizon=1``): prediction minus
+        the estimated error at ``(x_t, u_o)`` (a per-step offset).
     nominal : NominalController, optional
         The lower layer (default Kanayama with its default gains).
-    weights : sequence of float, default (1, 1, 0.05)
-        ``w_i`` of the predicted outputs; their number selects the outputs (2: x, y; 3: x, y,
-        theta, targeting the reference heading).
+    weights : sequence of float, default (1, 1, 0)
+        ``w_i`` of the states ``(x, y, theta)`` at the end of the rollout; fewer than ``nx``
+        entries are padded with zeros.
     rho : sequence of float, default (0.002, 0.002)
         Regularization towards ``u_o`` per input.
     bounds : array_like, shape (nu, 2), default ((-1, 1), (-3, 3))
         ``[lo, hi]`` per input (the ROSbot's speed and yaw-rate limits).
+    horizon : int, default 3
+        Holds ``H`` the candidate input is held for; the target is the reference ``H`` holds
+        ahead. ``horizon=1`` is the one-step layer.
     iters : int, default 20
         Maximal Gauss-Newton iterations per step.
+    hold : float, default 0.1
+        Command hold [s] (the sampling period of the references the controller accepts).
     name : str, optional
         Label in reports.
     """
@@ -89,35 +93,37 @@ class KoopmanController:
         model: EDMDc,
         correction: NoiseSensitivity | OnlineEstimator | None = None,
         nominal: NominalController | None = None,
-        weights=(1.0, 1.0, 0.05),
+        weights=(1.0, 1.0, 0.0),
         rho=(0.002, 0.002),
         bounds=((-1.0, 1.0), (-3.0, 3.0)),
+        horizon: int = 3,
         iters: int = 20,
-        horizon: int = 1,
-        target: str = "reference",
         hold: float = 0.1,
         name: str | None = None,
     ):
         model._check_fitted()
         if model._custom:
             raise _core.KoopfastError("the Koopman controller needs a built-in (Rust) dictionary")
-        w = np.ascontiguousarray(weights, dtype=np.float64)
-        n_out = w.size
-        if w.ndim != 1 or not 1 <= n_out <= model.nx_:
-            raise _core.ShapeError(f"weights must have 1..{model.nx_} entries, got shape {w.shape}")
-        if target not in ("reference", "nominal"):
-            raise _core.KoopfastError(f"target must be 'reference' or 'nominal', got {target!r}")
-        self.target_mode, self.hold, self.horizon = target, float(hold), int(horizon)
+        nx = model.nx_
+        w = np.asarray(weights, dtype=np.float64)
+        if w.ndim != 1 or not 1 <= w.size <= nx:
+            raise _core.ShapeError(f"weights must have 1..{nx} entries, got shape {w.shape}")
+        if int(horizon) != horizon or horizon < 1:
+            raise _core.KoopfastError(f"horizon must be a positive integer, got {horizon!r}")
         self.model, self.correction = model, correction
+        self.horizon, self.hold = int(horizon), float(hold)
         self.nominal_law = nominal if nominal is not None else NominalController()
-        self.n_out = n_out
         self.name = name or ("Koopman" if correction is None else "Koopman (corrected)")
-        sel = model.selection_[: model.nx_]
-        f = model.koopman_operator_[:, sel]
+        f = model.koopman_operator_[:, model.selection_[:nx]]
         self._offset = None
         if isinstance(correction, NoiseSensitivity):
-            f = f - correction.error_matrix()[:, : model.nx_]
+            f = f - correction.error_matrix()[:, :nx]
         elif isinstance(correction, OnlineEstimator):
+            if self.horizon != 1:
+                raise _core.KoopfastError(
+                    "an OnlineEstimator correction is a one-step offset: it needs horizon=1 "
+                    "(pass the NoiseSensitivity for a corrected multi-hold rollout)"
+                )
             self._offset = correction
         elif correction is not None:
             raise TypeError(
@@ -125,37 +131,25 @@ class KoopmanController:
                 f"got {type(correction).__name__}"
             )
         self.F_ = np.ascontiguousarray(f)
-        w_full = np.zeros(model.nx_)
-        w_full[:n_out] = w
+        self.weights_ = np.zeros(nx)
+        self.weights_[: w.size] = w
         self.refiner = _core.KoopmanRefiner(
             model.dictionary_,
             self.F_,
-            model.nx_,
-            w_full,
+            nx,
+            self.weights_,
             np.ascontiguousarray(rho, dtype=np.float64),
             np.ascontiguousarray(bounds, dtype=np.float64),
-            int(horizon),
+            self.horizon,
             int(iters),
         )
-        self._target = np.empty(model.nx_)
 
-    def target(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:
-        """The target of the refinement (n_out,).
-
-        ``target="reference"``: the next reference ``r_k+1`` (position, then the reference heading
-        unwrapped near ``pose``). ``target="nominal"``: where the ideal unicycle would be after
-        one hold under ``u_o`` (the refinement then makes the real robot behave like the model
-        the nominal law was designed on).
-        """
-        t = self._target
-        if self.target_mode == "reference":
-            j = min(k + self.horizon, len(reference) - 1)
-            t[:2] = reference.xy[j]
-            t[2] = _unwrap_near(reference.theta[j], float(pose[2]))
-        else:
-            v, w = self.nominal_law.nominal(k, pose, reference)
-            t[:] = _ideal_step(pose, v, w, self.horizon * self.hold)
-        return t.copy()
+    def target(self, k: int, pose: np.ndarray, reference: Reference) -> np.ndarray:
+        """The target (nx,): the reference pose ``H`` holds after step ``k`` (continued past the
+        end along the last feedforward arc), its heading unwrapped near ``pose``."""
+        t = reference.pose_ahead(k, self.horizon)
+        t[2] = _unwrap_near(t[2], float(pose[2]))
+        return t
 
     def refine(self, pose: np.ndarray, u_o: np.ndarray, target: np.ndarray) -> np.ndarray:
         """``u_hat`` (2,) for the given nominal input and target."""
@@ -167,11 +161,12 @@ class KoopmanController:
             tg = tg + err[: self.model.nx_]
         return self.refiner.refine(x, uo, tg)
 
-    def step(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:
+    def step(self, k: int, pose: np.ndarray, reference: Reference) -> np.ndarray:
         """The command (2,) to hold over ``[t_k, t_k+1)``.
 
         Records ``last_nominal`` (``u_o``) and ``last_target``.
         """
+        reference = as_reference(reference, self.hold)
         pose = np.ascontiguousarray(pose, dtype=np.float64)
         u_o = self.nominal_law.nominal(k, pose, reference)
         tg = self.target(k, pose, reference)
@@ -193,9 +188,9 @@ class Trajectory:
         Applied commands.
     nominal : ndarray, shape (n - 1, 2)
         The nominal law's ``u_o`` at each step.
-    targets : ndarray, shape (n - 1, n_out) or None
+    targets : ndarray, shape (n - 1, nx) or None
         The Koopman layer's targets (None for the nominal law alone).
-    reference : SemicircleReference
+    reference : Reference
     """
 
     t: np.ndarray
@@ -203,7 +198,7 @@ class Trajectory:
     commands: np.ndarray
     nominal: np.ndarray
     targets: np.ndarray | None
-    reference: SemicircleReference
+    reference: Reference
 
     def mse(self) -> np.ndarray:
         """Mean squared position error ``[MSE_x, MSE_y]`` against the reference, shape (2,)."""
@@ -211,7 +206,11 @@ class Trajectory:
 
 
 def track(
-    plant: Rosbot, controller, reference: SemicircleReference, pose0=(0.0, 0.0, 0.0)
+    plant: Rosbot,
+    controller,
+    reference,
+    pose0=None,
+    duration: float | None = None,
 ) -> Trajectory:
     """Closed loop: reset ``plant`` at ``pose0`` (at rest), then one command per reference sample.
 
@@ -220,18 +219,22 @@ def track(
     plant : Rosbot
         The plant (its own generator drives the process noise).
     controller : NominalController or KoopmanController
-        Anything with ``step(k, pose, reference) -> (2,)``.
-    reference : SemicircleReference
-        ``n`` samples; ``n - 1`` commands are applied.
-    pose0 : array_like, shape (3,)
-        Initial pose.
+        Anything with ``step(k, pose, reference) -> (2,)`` and ``last_nominal``.
+    reference : Reference, (t, poses[, velocities]) or callable t -> pose
+        Sampled every ``plant.params.hold`` (see :func:`~.reference.as_reference`; a callable
+        needs ``duration``). ``n`` samples; ``n - 1`` commands are applied.
+    pose0 : array_like, shape (3,), optional
+        Initial pose; default: the reference's start pose.
+    duration : float, optional
+        Length [s] of a reference given as a callable.
 
     Returns
     -------
     Trajectory
     """
+    reference = as_reference(reference, plant.params.hold, duration)
     n = len(reference)
-    plant.reset(pose0)
+    plant.reset(reference.start_pose if pose0 is None else pose0)
     poses = np.empty((n, 3))
     cmds = np.empty((n - 1, 2))
     nom = np.empty((n - 1, 2))

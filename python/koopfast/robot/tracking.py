@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..systems.rosbot import _as_pose, wrap_angle
-from .reference import SemicircleReference
+from .reference import Reference
 
 __all__ = ["kanayama", "NominalController"]
 
@@ -66,34 +66,30 @@ def kanayama(
 
 
 class NominalController:
-    """Kanayama tracking law on the ideal unicycle: ``u_o = kanayama(pose, ref_t, v_ref, w_ref)``.
+    """The Kanayama law alone: ``u_o = kanayama(pose, r_k, v_ref,k, omega_ref,k)``.
 
     Parameters
     ----------
     kx, ky, ktheta : float
-        Gains of :func:`koopfast.systems.rosbot.kanayama`.
+        Gains of :func:`kanayama`.
+    name : str, default "Kanayama"
+        Label in reports.
     """
 
-    name = "Kanayama"
-
-    def __init__(self, kx: float = 2.0, ky: float = 9.0, ktheta: float = 6.0):
+    def __init__(
+        self, kx: float = 2.0, ky: float = 9.0, ktheta: float = 6.0, name: str = "Kanayama"
+    ):
         self.kx, self.ky, self.ktheta = float(kx), float(ky), float(ktheta)
+        self.name = name
 
-    def nominal(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:
-        """``u_o`` (2,) at step ``k`` for ``pose`` (3,)."""
-        v, w = kanayama(
-            pose,
-            reference.poses[k],
-            reference.v[k],
-            reference.omega[k],
-            self.kx,
-            self.ky,
-            self.ktheta,
-        )
+    def nominal(self, k: int, pose: np.ndarray, reference: Reference) -> np.ndarray:
+        """``u_o`` (2,) at step ``k`` for ``pose`` (3,) on ``reference`` (sampled every hold)."""
+        r = (reference.xy[k, 0], reference.xy[k, 1], reference.theta[k])
+        v, w = kanayama(pose, r, reference.v[k], reference.omega[k], self.kx, self.ky, self.ktheta)
         return np.array([v, w])
 
-    def step(self, k: int, pose: np.ndarray, reference: SemicircleReference) -> np.ndarray:
-        """The command (2,) to hold over ``[t_k, t_k+1)``."""
+    def step(self, k: int, pose: np.ndarray, reference: Reference) -> np.ndarray:
+        """The command (2,) to hold over ``[t_k, t_k+1)``; records ``last_nominal``."""
         self.last_nominal = self.nominal(k, pose, reference)
         self.last_target = None
         return self.last_nominal

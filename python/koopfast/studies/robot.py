@@ -36,7 +36,7 @@ from .. import dictionary as kd
 from ..edmd import EDMDc
 from ..noise import add_noise, paper_uniform
 from ..robot.control import KoopmanController, Trajectory, track
-from ..robot.reference import semicircle_reference
+from ..robot.reference import semicircle
 from ..robot.tracking import NominalController
 from ..sensitivity import NoiseSensitivity
 from ..systems.rosbot import Rosbot, RosbotParams, collect_rosbot
@@ -192,9 +192,9 @@ def run_study(cfg: RobotStudyConfig, progress=None) -> dict:
         omega_range=cfg.omega_range,
         hold_steps=cfg.hold_steps,
     )
-    ref = semicircle_reference(cfg.period, params.hold)
+    ref = semicircle(cfg.period, params.hold)
     scale = np.array([np.max(np.abs(ref.xy[:, 0])), np.max(np.abs(ref.xy[:, 1])), 0.0])
-    kw = dict(weights=cfg.weights, rho=cfg.rho, bounds=cfg.bounds, iters=cfg.iters)
+    kw = dict(weights=cfg.weights, rho=cfg.rho, bounds=cfg.bounds, iters=cfg.iters, horizon=1)
     clean = EDMDc(_dictionary(cfg)).fit(X, U)
     cases = _test_cases(cfg)
     n_work = cfg.n_test_trials * (2 + 2 * len(cfg.noise_levels))
