@@ -558,6 +558,7 @@ def _traj_row(c, name, est, plant, m: np.ndarray, draws_vary: bool = True) -> di
         "mse_y": float(per_draw[:, 1].mean()),
         "mse_xy": float(xy.mean()),
         "std_xy": _mean_std(xy)[1] if draws_vary else 0.0,
+        "median_xy": float(np.median(xy)),
         "std_x": _mean_std(per_draw[:, 0])[1] if draws_vary else 0.0,
         "std_y": _mean_std(per_draw[:, 1])[1] if draws_vary else 0.0,
         "std_trials_xy": float(m.sum(axis=2).std(axis=1, ddof=1).mean()) if m.shape[1] > 1 else 0.0,
@@ -992,7 +993,10 @@ def _markdown(results, summary, chk, figs, command) -> str:
         "the rest (the random part of one draw, which no estimate from noise statistics can "
         "predict). `systematic` = |E e|^2 and `random` = E|e - E e|^2 (unbiased over "
         f"{cfg.n_draws} draws), `ceiling` = systematic / MSE(true): the best explained share an "
-        "estimate that does not depend on the particular draw can reach.\n"
+        "estimate that does not depend on the particular draw can reach. The estimators here are "
+        "computed from the noisy training data themselves, so they can see part of the draw's "
+        "random part and exceed it (an explained share above the ceiling is that, not an "
+        "error).\n"
     )
     lines.append(
         rp.markdown_table(
@@ -1017,6 +1021,7 @@ def _markdown(results, summary, chk, figs, command) -> str:
                 ("mse_y", "MSE y"),
                 ("mse_xy", "MSE x + y"),
                 ("std_xy", "std over draws"),
+                ("median_xy", "median over draws"),
                 ("std_trials_xy", "std over trials"),
             ],
         )
@@ -1031,7 +1036,7 @@ def _markdown(results, summary, chk, figs, command) -> str:
         lines.append(
             "\nAn explained share far below its ceiling is the estimator's miss (the systematic "
             "part is there to be predicted); a ceiling below the target means the random part of "
-            "one noise draw dominates, which no estimate from noise statistics can reach.\n"
+            "one noise draw dominates, which no draw-independent estimate can reach.\n"
         )
     if figs:
         lines.append("\n### Figures\n")
