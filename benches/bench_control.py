@@ -3,7 +3,9 @@
 Run: ``python benches/bench_control.py``. Prints the median microseconds per call of the Rust
 refinement (``KoopmanRefiner.refine``, the input held for H = 1 and H = 3 holds) and of a whole
 controller step (nominal law, target, refinement), for the plain and the error-corrected
-(``F - D``) controllers, on a model fitted like the robot study's (10 trials x 300 holds of
+(``F - D``) controllers at one off-track pose, then the distribution of the refinement's time
+along closed-loop runs on the semicircle (what the study's control loop sees), on a model fitted
+like the robot study's (10 trials x 300 holds of
 chattering commands, v in [0, 0.6], omega in [-1.5, 1.5], held 3-9 holds). The refinement
 releases the GIL; the numbers are single-threaded calls.
 """
@@ -17,7 +19,7 @@ import warnings
 import koopfast as kf
 import numpy as np
 from koopfast.robot import KoopmanController, semicircle
-from koopfast.systems.rosbot import RosbotParams, collect_rosbot
+from koopfast.systems.rosbot import Rosbot, RosbotParams, collect_rosbot
 
 
 def median_us(fn, n: int = 5000, repeats: int = 7) -> float:
@@ -68,6 +70,34 @@ def main() -> None:
                 f"H = {horizon}  {name:18s} refine {r:7.2f} us   controller step {s:7.2f} us   "
                 f"(Gauss-Newton iterations: {ctrl.refiner.last_iterations})"
             )
+
+    print("closed loop on the semicircle (100 steps x 5 runs, offsets up to 10 cm), H = 3:")
+    clean = kf.EDMDc(d).fit(X, U)
+    rng = np.random.default_rng(2)
+    for name, ctrl in (
+        ("Nominal (clean F)", KoopmanController(clean)),
+        ("Noisy (F), c = 0.5", KoopmanController(noisy)),
+        ("Proposed (F - D), c = 0.5", KoopmanController(noisy, sens)),
+    ):
+        times, iters = [], []
+        for _ in range(5):
+            bot = Rosbot(RosbotParams(process_noise_std=0.001), rng=rng)
+            bot.reset(ref.start_pose + rng.uniform(-0.1, 0.1, 3))
+            pose = bot.pose
+            for k in range(len(ref) - 1):
+                u0 = ctrl.nominal_law.nominal(k, pose, ref)
+                tgt = ctrl.target(k, pose, ref)
+                t0 = time.perf_counter()
+                u = ctrl.refiner.refine(pose, u0, tgt)
+                times.append(time.perf_counter() - t0)
+                iters.append(ctrl.refiner.last_iterations)
+                pose = bot.step(u)
+        t = 1e6 * np.array(times)
+        print(
+            f"  {name:26s} refine median {np.median(t):6.2f} us, 99% {np.quantile(t, 0.99):6.2f} "
+            f"us, max {t.max():6.2f} us; iterations mean {np.mean(iters):.1f}, "
+            f"at the cap (20) {np.mean(np.array(iters) == 20):.0%}"
+        )
 
 
 if __name__ == "__main__":
