@@ -1,19 +1,25 @@
-"""Per-step cost of the Koopman controller, measured from Python.
+"""Per-step cost of the Koopman layer, measured from Python.
 
 Run: ``python benches/bench_control.py``. Prints the median microseconds per call of the Rust
-refinement (``KoopmanRefiner.refine``) and of a whole controller step (nominal law, target,
-refinement), for the plain and the error-corrected (``F - D`` and online-offset) controllers.
+refinement (``KoopmanRefiner.refine``, the input held for H = 1 and H = 3 holds) and of a whole
+controller step (nominal law, target, refinement), for the plain and the error-corrected
+(``F - D``) controllers at one off-track pose, then the distribution of the refinement's time
+along closed-loop runs on the semicircle (what the study's control loop sees), on a model fitted
+like the robot study's (10 trials x 300 holds of
+chattering commands, v in [0, 0.6], omega in [-1.5, 1.5], held 3-9 holds). The refinement
+releases the GIL; the numbers are single-threaded calls.
 """
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
 
 import koopfast as kf
 import numpy as np
-from koopfast.control import KoopmanController
-from koopfast.systems.rosbot import RosbotParams, collect_rosbot, semicircle_reference
+from koopfast.robot import KoopmanController, semicircle
+from koopfast.systems.rosbot import Rosbot, RosbotParams, collect_rosbot
 
 
 def median_us(fn, n: int = 5000, repeats: int = 7) -> float:
@@ -31,27 +37,66 @@ def median_us(fn, n: int = 5000, repeats: int = 7) -> float:
 
 def main() -> None:
     warnings.simplefilter("ignore")
-    X, U = collect_rosbot(10, 1000, rng=0, params=RosbotParams(process_noise_std=0.001))
+    X, U = collect_rosbot(
+        10,
+        300,
+        rng=0,
+        params=RosbotParams(process_noise_std=0.001),
+        v_range=(0.0, 0.6),
+        omega_range=(-1.5, 1.5),
+        hold_steps=(3, 9),
+        pose0=(0.0, 0.0, 0.0),
+    )
     d = kf.Trigonometric(angles=[2], multipliers=[3, 4])
-    noise = kf.paper_uniform(1.0, [1.0, 2.0, 0.0])
+    noise = kf.paper_uniform(0.5, [1.0, 2.0, 0.0])
     noisy = kf.EDMDc(d).fit(kf.add_noise(X, noise, rng=1), U)
-    sens = kf.NoiseSensitivity(noisy, noise, estimator="second_order", n_samples=0)
-    ref = semicircle_reference(20.0)
+    sens = kf.NoiseSensitivity(noisy, noise)
+    ref = semicircle(20.0)
     pose = np.array([0.31, 0.05, 0.32])
     u_o = np.array([0.3, 0.35])
-    print(f"Q = {noisy.n_features_}, nz = 5, 3 predicted outputs, 2 inputs")
+    print(
+        f"Q = {noisy.n_features_}, nz = 5, 2 inputs; weights (1, 1, 0); "
+        f"one Python thread (RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'unset')}, "
+        f"{os.cpu_count()} cores)"
+    )
+    for horizon in (1, 3):
+        for name, corr in (("Noisy (F)", None), ("Proposed (F - D)", sens)):
+            ctrl = KoopmanController(noisy, corr, weights=(1.0, 1.0, 0.0), horizon=horizon)
+            tgt = ctrl.target(10, pose, ref)
+            r = median_us(lambda c=ctrl, t=tgt: c.refiner.refine(pose, u_o, t))
+            s = median_us(lambda c=ctrl: c.step(10, pose, ref))
+            ctrl.refiner.refine(pose, u_o, tgt)
+            print(
+                f"H = {horizon}  {name:18s} refine {r:7.2f} us   controller step {s:7.2f} us   "
+                f"(Gauss-Newton iterations: {ctrl.refiner.last_iterations})"
+            )
+
+    print("closed loop on the semicircle (100 steps x 5 runs, offsets up to 10 cm), H = 3:")
+    clean = kf.EDMDc(d).fit(X, U)
+    rng = np.random.default_rng(2)
     for name, ctrl in (
-        ("Noisy (F)", KoopmanController(noisy)),
-        ("Proposed (F - D)", KoopmanController(noisy, sens)),
-        ("Proposed (online offset)", KoopmanController(noisy, sens.online("all"))),
+        ("Nominal (clean F)", KoopmanController(clean)),
+        ("Noisy (F), c = 0.5", KoopmanController(noisy)),
+        ("Proposed (F - D), c = 0.5", KoopmanController(noisy, sens)),
     ):
-        tgt = ctrl.target(10, pose, ref)
-        r = median_us(lambda c=ctrl, t=tgt: c.refiner.refine(pose, u_o, t))
-        s = median_us(lambda c=ctrl: c.step(10, pose, ref))
-        ctrl.refiner.refine(pose, u_o, tgt)
+        times, iters = [], []
+        for _ in range(5):
+            bot = Rosbot(RosbotParams(process_noise_std=0.001), rng=rng)
+            bot.reset(ref.start_pose + rng.uniform(-0.1, 0.1, 3))
+            pose = bot.pose
+            for k in range(len(ref) - 1):
+                u0 = ctrl.nominal_law.nominal(k, pose, ref)
+                tgt = ctrl.target(k, pose, ref)
+                t0 = time.perf_counter()
+                u = ctrl.refiner.refine(pose, u0, tgt)
+                times.append(time.perf_counter() - t0)
+                iters.append(ctrl.refiner.last_iterations)
+                pose = bot.step(u)
+        t = 1e6 * np.array(times)
         print(
-            f"{name:26s} refine {r:7.2f} us   controller step {s:7.2f} us   "
-            f"(Gauss-Newton iterations: {ctrl.refiner.last_iterations})"
+            f"  {name:26s} refine median {np.median(t):6.2f} us, 99% {np.quantile(t, 0.99):6.2f} "
+            f"us, max {t.max():6.2f} us; iterations mean {np.mean(iters):.1f}, "
+            f"at the cap (20) {np.mean(np.array(iters) == 20):.0%}"
         )
 
 

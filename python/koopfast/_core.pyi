@@ -329,8 +329,10 @@ class DeconvolvedAccumulator:
 
 @final
 class KoopmanRefiner:
-    """Per-step input refinement:
-    argmin_u sum w_i (pred_i(x, u) - target_i)^2 + sum rho_j (u_j - u_o_j)^2."""
+    """The multi-hold Koopman layer: the input held for ``horizon`` holds whose rollout
+    ``x^(k+1) = Psi([x^(k), u]) F`` best meets ``target``,
+    argmin_u sum w_i (x^(H)_i(x, u) - target_i)^2 + sum rho_j (u_j - u_o_j)^2 within bounds.
+    Thread-safe (one mutex per object); the GIL is released during the solve."""
 
     def __new__(
         cls,
@@ -340,10 +342,12 @@ class KoopmanRefiner:
         weights: _F64,
         rho: _F64,
         bounds: _F64,
+        horizon: int = 1,
         iters: int = 20,
     ) -> KoopmanRefiner: ...
     def refine(self, x: _F64, u_o: _F64, target: _F64) -> _F64: ...
-    def predict(self, x: _F64, u: _F64) -> _F64: ...
+    def rollout(self, x: _F64, u: _F64) -> _F64: ...
+    def rollout_jacobian(self, x: _F64, u: _F64) -> tuple[_F64, _F64]: ...
     @property
     def last_iterations(self) -> int: ...
     @property
@@ -353,4 +357,4 @@ class KoopmanRefiner:
     @property
     def nu(self) -> int: ...
     @property
-    def n_out(self) -> int: ...
+    def horizon(self) -> int: ...
