@@ -16,7 +16,7 @@ use pyo3::prelude::*;
 // Names the control binding uses.
 pub(crate) use convert::slice2;
 pub(crate) use dictionary::PyDictionary;
-pub(crate) use errors::{to_py, ShapeError};
+pub(crate) use errors::{run, to_py, ShapeError};
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
