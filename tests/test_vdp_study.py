@@ -6,9 +6,11 @@ import csv
 import io
 import itertools
 import json
+import math
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import koopfast.report as rp
@@ -25,16 +27,23 @@ def _spec(**kw):
     return vdp.TrialSpec(**(base | kw))
 
 
-def _flat(res: dict) -> np.ndarray:
-    """Every number of a trial result that must be reproducible, as one vector."""
+def _flat(res: dict, exclude: tuple[str, ...] = ()) -> np.ndarray:
+    """Every number of a trial result that must be reproducible, as one vector (without the
+    bands and arrays named in ``exclude``)."""
     vals = [
         res["metrics"][e][s][k]
         for e in vdp.ESTIMATORS
         for s in vdp.STATES
         for k in ("mse", "mse_true", "ratio")
     ]
-    vals += [res["band"][s][k] for s in vdp.STATES for k in ("coverage", "width")]
-    arrs = [np.ravel(res["arrays"][k]) for k in sorted(res["arrays"])]
+    vals += [
+        res["bands"][b][s][k]
+        for b in vdp.BANDS
+        for s in vdp.STATES
+        for k in ("coverage", "width", "calibration")
+        if b not in exclude
+    ]
+    arrs = [np.ravel(res["arrays"][k]) for k in sorted(res["arrays"]) if k not in exclude]
     return np.concatenate([np.asarray(vals, float), *arrs])
 
 
@@ -80,20 +89,98 @@ def test_trial_true_error_matches_an_independent_numpy_fit():
             assert m["ratio"] == pytest.approx(
                 mse / np.mean(res["arrays"]["true"][:, i] ** 2), rel=1e-12
             )
-    sd = res["arrays"]["std"]
-    assert sd.shape == (20, 2) and np.all(sd >= 0) and np.any(sd > 0)
-    for i, s in enumerate(vdp.STATES):
-        inside = (
-            np.abs(res["arrays"]["true"][:, i] - res["arrays"]["second_order"][:, i])
-            <= 2 * sd[:, i]
+    for band, center in vdp.BANDS.items():
+        sd = res["arrays"]["std" if band == vdp.BAND else "jackknife_std"]
+        assert sd.shape == (20, 2) and np.all(sd >= 0) and np.any(sd > 0)
+        for i, s in enumerate(vdp.STATES):
+            miss = res["arrays"]["true"][:, i] - res["arrays"][center][:, i]
+            got = res["bands"][band][s]
+            assert got["coverage"] == pytest.approx(np.mean(np.abs(miss) <= 2 * sd[:, i]))
+            assert got["calibration"] == pytest.approx(
+                np.sqrt(np.mean(miss**2) / np.mean(sd[:, i] ** 2))
+            )
+
+
+def test_deconvolved_estimate_is_k_noisy_minus_an_independent_deconvolved_fit():
+    """The study's deconvolved estimate is Psi (K_noisy - K_dec) B with K_dec from a numpy
+    transcription of method.md (unbiased monomial estimators from the uniform noise's raw
+    moments), and its jackknife std comes from leave-one-block-out numpy refits."""
+    spec = _spec(n_pairs=400, c=0.3, n_blocks=5)
+    res = vdp.run_trial(spec)
+    d = vdp.make_data(spec)
+    lo, hi = np.zeros(2), np.asarray(d.noise.high, float)
+    # raw moments E[e^k] of U[lo, hi], k = 0..6
+    mu = [(hi ** (k + 1) - lo ** (k + 1)) / ((k + 1) * (hi - lo)) for k in range(7)]
+
+    def t(w, a, i):  # unbiased estimator of x_i^a from w_i = x_i + e_i (triangular recursion)
+        ts = [np.ones_like(w)]
+        for b in range(1, a + 1):
+            ts.append(w**b - sum(math.comb(b, j) * mu[b - j][i] * ts[j] for j in range(b)))
+        return ts[a]
+
+    exps = [np.zeros(3, int)]
+    for deg in range(1, 4):
+        for idx in itertools.combinations_with_replacement(range(3), deg):
+            exps.append(np.bincount(idx, minlength=3))
+
+    def feature(W, U, e):  # unbiased estimate of x1^e0 x2^e1 u^e2
+        return t(W[:, 0], e[0], 0) * t(W[:, 1], e[1], 1) * U[:, 0] ** e[2]
+
+    def k_dec(pieces):
+        G = sum(
+            np.array([[feature(W[:-1], U[:-1], a + b).sum() for b in exps] for a in exps])
+            for W, U in pieces
         )
-        assert res["band"][s]["coverage"] == pytest.approx(inside.mean())
+        A = sum(
+            np.column_stack([feature(W[:-1], U[:-1], a) for a in exps]).T
+            @ np.column_stack([feature(W[1:], U[1:], b) for b in exps])
+            for W, U in pieces
+        )
+        # G_dec may be indefinite: invert its positive part (method.md: drop the non-positive
+        # eigenvalues), with the fit's relative cut-off
+        lam, V = np.linalg.eigh(G)
+        keep = lam > max(1e-12 * lam.max(), 0.0)
+        return (V[:, keep] / lam[keep]) @ V[:, keep].T @ A
+
+    Kn = _numpy_K(d.Xn, d.U)
+    Pt = _poly_features(np.hstack([d.Xt[:-1], d.Ut[:-1]]))
+    want = Pt @ (Kn - k_dec([(d.Xn, d.U)]))[:, 1:3]
+    scale = np.abs(res["arrays"]["true"]).max()
+    np.testing.assert_allclose(res["arrays"]["deconvolved"], want, rtol=0, atol=1e-6 * scale)
+    # the jackknife: leave out the contiguous block j of pairs, refit, spread of the predictions
+    M, J = spec.n_pairs, spec.n_blocks
+    preds = []
+    for j in range(J):
+        a, b = j * M // J, (j + 1) * M // J  # pairs a .. b-1 left out
+        pieces = [(d.Xn[: a + 1], d.U[: a + 1]), (d.Xn[b:], d.U[b:])]
+        preds.append(Pt @ k_dec([p for p in pieces if len(p[0]) > 1])[:, 1:3])
+    preds = np.array(preds)
+    sd = np.sqrt((J - 1) / J * ((preds - preds.mean(axis=0)) ** 2).sum(axis=0))
+    np.testing.assert_allclose(res["arrays"]["jackknife_std"], sd, rtol=1e-6, atol=1e-9 * scale)
+
+
+def test_jackknife_std_of_merged_members_is_the_librarys_band():
+    """``vdp.jackknife_std`` (for fits merged from chunks) equals ``prediction_std`` of the
+    library's own deconvolved sensitivity on the same (unchunked) data."""
+    import koopfast as kf
+
+    spec = _spec()
+    d = vdp.make_data(spec)
+    noisy = kf.EDMDc(kf.Polynomial(3)).fit(d.Xn, d.U)
+    sens = kf.NoiseSensitivity(noisy, d.noise, n_blocks=spec.n_blocks)
+    dec = kf.DeconvolvedEDMDc(kf.Polynomial(3), d.noise, n_blocks=spec.n_blocks).fit(d.Xn, d.U)
+    x, u = d.Xt[:-1], d.Ut[:-1]
+    want = sens.prediction_std(x, u)
+    got = vdp.jackknife_std(noisy, x, u, dec.jackknife_koopman_)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
 
 
 def test_band_is_undefined_without_an_ensemble():
     res = vdp.run_trial(_spec(n_samples=0))
     assert np.all(res["arrays"]["std"] == 0)
-    assert all(np.isnan(res["band"][s]["coverage"]) for s in vdp.STATES)
+    assert all(np.isnan(res["bands"][vdp.BAND][s]["coverage"]) for s in vdp.STATES)
+    # the jackknife band does not depend on the ensemble
+    assert all(np.isfinite(res["bands"][vdp.JACKKNIFE][s]["coverage"]) for s in vdp.STATES)
 
 
 def test_trials_do_not_depend_on_order_grid_or_workers():
@@ -119,10 +206,53 @@ def test_chunks_cover_every_pair_once(M, N):
 
 
 def test_chunked_fit_matches_the_full_fit():
+    """Everything but the jackknife equals the unchunked trial to rounding (K_deconvolved
+    included); the jackknife members differ with chunking (block j is the union of the j-th
+    sub-range of every chunk), see the next test."""
     full = vdp.run_trial(_spec())
     chunked = vdp.run_trial(_spec(chunk_pairs=97))
-    a, b = _flat(full), _flat(chunked)
+    jk = (vdp.JACKKNIFE, "jackknife_std")
+    a, b = _flat(full, exclude=jk), _flat(chunked, exclude=jk)
     np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-9 * np.abs(a).max())
+    # one chunk holding every pair: the same blocks, so the same jackknife
+    one = vdp.run_trial(_spec(chunk_pairs=300))
+    a, b = _flat(full), _flat(one)
+    np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-9 * np.abs(a).max())
+
+
+def test_chunked_jackknife_leaves_out_the_union_of_the_chunks_sub_blocks():
+    """With chunks the jackknife member j is the deconvolved fit without the j-th sub-range of
+    every chunk (each chunk of n pairs puts its pair g in block floor(g J / n)): checked against
+    refits that leave exactly those pairs out."""
+    import koopfast as kf
+
+    spec = _spec(chunk_pairs=97, n_blocks=6)
+    res = vdp.run_trial(spec)
+    d = vdp.make_data(spec)
+    M, J = spec.n_pairs, spec.n_blocks
+    block = np.concatenate(
+        [np.arange(b - 1 - a) * J // (b - 1 - a) for a, b in vdp.chunk_bounds(M, 97)]
+    )
+    assert block.shape == (M,)
+    noisy = kf.EDMDc(kf.Polynomial(3)).fit(d.Xn, d.U)
+    members = []
+    for j in range(J):
+        keep = np.flatnonzero(block != j)  # pairs (m, m + 1) kept
+        runs = np.split(keep, np.flatnonzero(np.diff(keep) > 1) + 1)
+        xs = [d.Xn[r[0] : r[-1] + 2] for r in runs]
+        us = [d.U[r[0] : r[-1] + 2] for r in runs]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", kf.RankWarning)  # a short leave-out refit
+            fit = kf.DeconvolvedEDMDc(kf.Polynomial(3), d.noise, n_blocks=1).fit(xs, us)
+        members.append(fit.koopman_operator_)
+    x, u = d.Xt[:-1], d.Ut[:-1]
+    want = vdp.jackknife_std(noisy, x, u, np.array(members))
+    np.testing.assert_allclose(
+        res["arrays"]["jackknife_std"], want, rtol=1e-6, atol=1e-9 * np.abs(want).max()
+    )
+    # and it is not the unchunked jackknife (contiguous blocks of the whole trajectory)
+    full = vdp.run_trial(_spec(n_blocks=6))
+    assert not np.allclose(full["arrays"]["jackknife_std"], want, rtol=1e-3)
 
 
 # -- study folder ---------------------------------------------------------------------------------
@@ -151,11 +281,11 @@ def test_study_writes_complete_outputs(study_dir):
     assert res["complete"] is True and len(res["trials"]) == 8
     with open(out / "trials.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 8 * 4
-    assert {r["estimator"] for r in rows} == {*vdp.ESTIMATORS, vdp.BAND}
+    assert len(rows) == 8 * 6
+    assert {r["estimator"] for r in rows} == {*vdp.ESTIMATORS, *vdp.BANDS}
     with open(out / "summary.csv") as f:
         summary = list(csv.DictReader(f))
-    assert len(summary) == 2 * 2 * 4
+    assert len(summary) == 2 * 2 * 6
     for p in ("fig4_mse_ratio.png", doc["files"]["fig3"]):
         assert (out / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = (out / "report.md").read_text()
