@@ -13,11 +13,11 @@ import sys
 import warnings
 from pathlib import Path
 
-import koopfast.report as rp
 import numpy as np
 import pytest
 from koopfast.cli import main
 from koopfast.studies import STUDIES, load_study, vdp
+from koopfast.studies import report as rp
 
 SMALL = ["--pairs", "200,400", "--noise", "0.1,0.3", "--trials", "2", "--samples", "4"]
 

@@ -16,8 +16,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from . import __version__
-from . import report as rp
 from .studies import STUDIES, StudyNotAvailable, StudyUsageError, load_study
+from .studies import report as rp
 
 __all__ = ["main"]
 

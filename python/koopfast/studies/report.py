@@ -1,4 +1,5 @@
-"""Generic helpers for study reports: atomic file writes, CSV and Markdown tables, a progress bar.
+"""Report helpers shared by the studies: atomic file writes, JSON, CSV, Markdown and text
+tables, the output folder check, a progress bar. (Figures: :mod:`koopfast.studies.figures`.)
 
 Every writer here goes through :func:`atomic_write_bytes`: the content is written to a temporary
 file in the target's folder, flushed to disk and renamed over the target, so an interrupted run
@@ -30,7 +31,6 @@ __all__ = [
     "ensure_writable_dir",
     "format_value",
     "markdown_table",
-    "save_figure",
     "text_table",
     "to_jsonable",
     "write_csv",
@@ -209,13 +209,6 @@ def text_table(rows: Sequence[Mapping], columns=None, floatfmt: str = "{:.3g}") 
 
     lines = [fmt(heads), "  ".join("-" * w for w in widths)] + [fmt(c) for c in cells]
     return "\n".join(line.rstrip() for line in lines) + "\n"
-
-
-def save_figure(fig, path: str | os.PathLike, dpi: int = 130) -> Path:
-    """Render a matplotlib figure to PNG in memory and write it atomically."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
-    return atomic_write_bytes(path, buf.getvalue())
 
 
 def ensure_writable_dir(path: str | os.PathLike) -> Path:

@@ -1,0 +1,203 @@
+"""The robot study's tables: the input-error rows (paper Fig. 6), the trajectory rows (Fig. 7),
+the split of the true input error into systematic and random parts, and issue 10's checks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .config import RobotStudyConfig
+from .trials import INPUTS, NOISE_FREE, PROPOSED
+
+__all__ = ["checks", "decompose", "explained", "find_row", "summarize"]
+
+
+def decompose(true: np.ndarray) -> dict:
+    """Splits input errors over noise draws into their systematic and random parts.
+
+    Parameters
+    ----------
+    true : ndarray, shape (D, N, k)
+        The true error at ``N`` evaluation points for ``D >= 2`` independent noise draws.
+
+    Returns
+    -------
+    dict of ndarrays (k,): ``total`` = mean squared error ``E|e|^2``; ``systematic`` = the mean
+    square of its mean over draws, ``|E e|^2`` (unbiased: the sample mean's own variance,
+    ``random / D``, is subtracted); ``random`` = ``E|e - E e|^2`` (unbiased sample variance);
+    ``ceiling`` = ``systematic / total``, the share of the true error's MSE that an estimate
+    not depending on the particular draw (a function of the noise statistics) can explain at
+    best, since it cannot predict the random part. Averages run over the points too.
+    """
+    e = np.asarray(true, dtype=float)
+    if e.ndim != 3 or e.shape[0] < 2:
+        raise ValueError(f"true must have shape (D >= 2, N, k), got {e.shape}")
+    d = e.shape[0]
+    mean = e.mean(axis=0)  # (N, k)
+    random = ((e - mean) ** 2).sum(axis=0).mean(axis=0) / (d - 1)
+    systematic = (mean**2).mean(axis=0) - random / d
+    total = (e**2).mean(axis=(0, 1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ceiling = np.where(total > 0, systematic / total, np.nan)
+    return {"total": total, "systematic": systematic, "random": random, "ceiling": ceiling}
+
+
+def explained(est: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """``1 - MSE(est - true) / MSE(true)`` per input (k,), pooled over the points."""
+    return 1.0 - np.mean((est - true) ** 2, axis=0) / np.mean(true**2, axis=0)
+
+
+def _mean_std(v) -> tuple[float, float]:
+    a = np.asarray(v, dtype=float)
+    return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
+def summarize(results: dict) -> dict:
+    """Tables of the study: input-error rows (Fig. 6), trajectory rows (Fig. 7) and the
+    decomposition of the true input error."""
+    cfg: RobotStudyConfig = results["config"]
+    plant = cfg.plant
+    draws = results["draws"]
+    ests = results["estimators"]
+    du_rows, traj_rows, dec_rows = [], [], []
+    for c in cfg.noise_levels:
+        lv = [d for d in draws if d["c"] == float(c)]
+        true = np.stack([d["true"] for d in lv])  # (D, N, 2)
+        dec = decompose(true) if len(lv) > 1 else None
+        for j, name in enumerate(INPUTS):
+            if dec is not None:
+                dec_rows.append(
+                    {
+                        "c": float(c),
+                        "input": name,
+                        "plant": plant,
+                        "mse_true": float(dec["total"][j]),
+                        "systematic": float(dec["systematic"][j]),
+                        "random": float(dec["random"][j]),
+                        "ceiling": float(dec["ceiling"][j]),
+                    }
+                )
+            for est in ests:
+                per = np.array([explained(d["estimated"][est], d["true"])[j] for d in lv])
+                mse_t = np.array([np.mean(d["true"][:, j] ** 2) for d in lv])
+                mse_d = np.array(
+                    [np.mean((d["estimated"][est][:, j] - d["true"][:, j]) ** 2) for d in lv]
+                )
+                m, s = _mean_std(per)
+                du_rows.append(
+                    {
+                        "c": float(c),
+                        "input": name,
+                        "estimator": est,
+                        "plant": plant,
+                        "explained": m,
+                        "explained_std": s,
+                        "mse_true": float(mse_t.mean()),
+                        "mse_true_std": _mean_std(mse_t)[1],
+                        "mse_est_minus_true": float(mse_d.mean()),
+                        "mse_est_minus_true_std": _mean_std(mse_d)[1],
+                        "ceiling": float(dec["ceiling"][j]) if dec is not None else math.nan,
+                        "dF_relative_error": _mean_std([d["dF_relative_error"][est] for d in lv])[
+                            0
+                        ],
+                    }
+                )
+        # Trajectories: the noise-free controllers once per level (their rows repeat), the
+        # noisy ones as mean and std over draws of the mean over test trials.
+        for name in NOISE_FREE:
+            runs = np.array([t.mse() for t in results["base"][name]])  # (trials, 2)
+            traj_rows.append(
+                _traj_row(c, name, "", plant, runs[None], draws_vary=False),
+            )
+        for name, key in [("Noisy", "Noisy")] + [(PROPOSED, e) for e in ests]:
+            runs = np.array([d["trajectory_mse"][key] for d in lv])  # (D, trials, 2)
+            traj_rows.append(_traj_row(c, name, "" if name == "Noisy" else key, plant, runs))
+    return {"input_error": du_rows, "trajectory": traj_rows, "decomposition": dec_rows}
+
+
+def _traj_row(c, name, est, plant, m: np.ndarray, draws_vary: bool = True) -> dict:
+    """``m`` (D, trials, 2): per-draw means over trials, then mean and std over draws."""
+    per_draw = m.mean(axis=1)  # (D, 2)
+    xy = per_draw.sum(axis=1)
+    return {
+        "c": float(c),
+        "controller": name,
+        "estimator": est,
+        "plant": plant,
+        "mse_x": float(per_draw[:, 0].mean()),
+        "mse_y": float(per_draw[:, 1].mean()),
+        "mse_xy": float(xy.mean()),
+        "std_xy": _mean_std(xy)[1] if draws_vary else 0.0,
+        "median_xy": float(np.median(xy)),
+        "std_x": _mean_std(per_draw[:, 0])[1] if draws_vary else 0.0,
+        "std_y": _mean_std(per_draw[:, 1])[1] if draws_vary else 0.0,
+        "std_trials_xy": float(m.sum(axis=2).std(axis=1, ddof=1).mean()) if m.shape[1] > 1 else 0.0,
+    }
+
+
+def find_row(rows, **match):
+    return next(r for r in rows if all(r[k] == v for k, v in match.items()))
+
+
+def checks(results: dict, summary: dict) -> list[dict]:
+    """The study's targets (issue 10), evaluated on the means over draws (never tuned on)."""
+    cfg: RobotStudyConfig = results["config"]
+    tr, du = summary["trajectory"], summary["input_error"]
+    default = results["requested"].get("default", results["estimators"][0])
+    c0 = cfg.noise_levels[0]
+    out = []
+
+    def add(criterion, value, ok, detail=""):
+        out.append({"criterion": criterion, "value": value, "pass": bool(ok), "detail": detail})
+
+    kan = find_row(tr, c=c0, controller="Kanayama")["mse_xy"]
+    nom = find_row(tr, c=c0, controller="Nominal")["mse_xy"]
+    ide = find_row(tr, c=c0, controller="Ideal")["mse_xy"]
+    add(
+        "Nominal <= 0.6 x Kanayama (trajectory MSE)",
+        nom / kan,
+        nom <= 0.6 * kan,
+        f"Nominal {nom:.3g}, Kanayama {kan:.3g}",
+    )
+    if cfg.plant == "degraded":
+        add(
+            "degraded plant: Nominal < Ideal (no-data layer)",
+            nom / ide,
+            nom < ide,
+            f"Nominal {nom:.3g}, Ideal {ide:.3g}",
+        )
+    for c in cfg.noise_levels:
+        p = find_row(tr, c=c, controller=PROPOSED, estimator=default)
+        n = find_row(tr, c=c, controller="Noisy")
+        add(
+            f"Proposed [{default}] <= 0.5 x Noisy, c={c:g}",
+            p["mse_xy"] / n["mse_xy"],
+            p["mse_xy"] <= 0.5 * n["mse_xy"],
+            f"Proposed {p['mse_xy']:.3g} +- {p['std_xy']:.2g}, Noisy {n['mse_xy']:.3g} +- "
+            f"{n['std_xy']:.2g}",
+        )
+        if c == c0:
+            add(
+                f"Proposed [{default}] <= 1.5 x Nominal, c={c:g}",
+                p["mse_xy"] / nom,
+                p["mse_xy"] <= 1.5 * nom,
+                f"Proposed {p['mse_xy']:.3g}, Nominal {nom:.3g}",
+            )
+    for r in du:
+        if r["estimator"] != default:
+            continue
+        if r["input"] == "v":
+            need = 0.7
+        elif r["c"] <= 0.75:
+            need = 0.5
+        else:
+            continue
+        add(
+            f"explained share of the {r['input']} error >= {need}, c={r['c']:g}",
+            r["explained"],
+            r["explained"] >= need,
+            f"{r['explained']:.2f} +- {r['explained_std']:.2f} over draws; ceiling (systematic "
+            f"share) {r['ceiling']:.2f}",
+        )
+    return out

@@ -1,0 +1,175 @@
+"""The robot study's trials: the seeds, the test cases, the controllers, and one noise draw
+(noisy fit, Noisy and Proposed runs, input errors at the evaluation points)."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...edmd import EDMDc
+from ...noise import add_noise, paper_uniform
+from ...robot.control import KoopmanController, Trajectory, track
+from ...robot.reference import Reference
+from ...sensitivity import NoiseSensitivity
+from ...systems.rosbot import Rosbot, RosbotParams
+from .config import RobotStudyConfig, dictionary, plant_params, reference
+
+__all__ = [
+    "INPUTS",
+    "NOISE_FREE",
+    "PROPOSED",
+    "DrawTask",
+    "controller",
+    "estimator_order",
+    "fit",
+    "refine_all",
+    "run_draw",
+    "run_trials",
+    "seeds",
+    "test_cases",
+]
+
+#: Controllers whose runs do not depend on the training noise.
+NOISE_FREE = ("Kanayama", "Ideal", "Nominal")
+PROPOSED = "Proposed"
+INPUTS = ("v", "omega")
+
+
+def sensitivity(model: EDMDc, noise, estimator: str) -> tuple[NoiseSensitivity, str]:
+    """``NoiseSensitivity`` with ``estimator`` ("default" = the library's default), and the name
+    of the estimator actually used."""
+    # No band is needed here (the study scores the estimate itself).
+    if estimator == "default":
+        sens = NoiseSensitivity(model, noise, n_samples=0, n_blocks=1)
+    else:
+        sens = NoiseSensitivity(model, noise, estimator=estimator, n_samples=0, n_blocks=1)
+    return sens, str(sens.estimator_)
+
+
+# =================================================================================================
+# trials
+# =================================================================================================
+def seeds(seed: int) -> dict[str, np.random.SeedSequence]:
+    train, noise, test, ideal = np.random.SeedSequence([int(seed), 2021]).spawn(4)
+    return {"train": train, "noise": noise, "test": test, "ideal": ideal}
+
+
+def test_cases(
+    cfg: RobotStudyConfig, start: np.ndarray
+) -> list[tuple[np.ndarray, np.random.SeedSequence]]:
+    """(initial pose, process-noise seed) of every test trial."""
+    ss_pose, ss_plant = seeds(cfg.seed)["test"].spawn(2)
+    rng = np.random.default_rng(ss_pose)
+    cases = []
+    for child in ss_plant.spawn(cfg.n_test_trials):
+        off = rng.uniform(
+            [-cfg.offset[0], -cfg.offset[0], -cfg.offset[1]],
+            [cfg.offset[0], cfg.offset[0], cfg.offset[1]],
+        )
+        cases.append((start + off, child))
+    return cases
+
+
+def run_trials(ctrl, params: RosbotParams, ref: Reference, cases) -> list[Trajectory]:
+    return [track(Rosbot(params, rng=np.random.default_rng(ss)), ctrl, ref, p0) for p0, ss in cases]
+
+
+def controller(model, cfg: RobotStudyConfig, correction=None, name=None) -> KoopmanController:
+    return KoopmanController(
+        model,
+        correction,
+        weights=cfg.weights,
+        rho=cfg.rho,
+        bounds=cfg.bounds,
+        horizon=cfg.horizon,
+        iters=cfg.iters,
+        name=name,
+    )
+
+
+def refine_all(ctrl: KoopmanController, points: dict) -> np.ndarray:
+    """``u_hat`` (N, 2) of ``ctrl`` at every evaluation point."""
+    return np.array(
+        [
+            ctrl.refine(x, uo, t)
+            for x, uo, t in zip(points["x"], points["u_o"], points["target"], strict=True)
+        ]
+    )
+
+
+def fit(X, U, cfg: RobotStudyConfig) -> EDMDc:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # rank warnings show up in the numbers
+        return EDMDc(dictionary(cfg)).fit(X, U)
+
+
+@dataclass(frozen=True)
+class DrawTask:
+    """One noise draw at one level: everything a worker needs (picklable)."""
+
+    cfg: RobotStudyConfig
+    c: float
+    draw: int
+    noise_seed: np.random.SeedSequence
+    X: list
+    U: list
+    scale: np.ndarray
+    points: dict
+    u_clean: np.ndarray
+    k_clean: np.ndarray
+
+
+def run_draw(task: DrawTask) -> dict:
+    """Fits the noisy model of one draw, runs the Noisy and Proposed controllers on every test
+    trial and evaluates the input errors at the evaluation points."""
+    cfg = task.cfg
+    params = plant_params(cfg.plant, cfg.process_noise_std)
+    ref = reference(cfg, params.hold)
+    cases = test_cases(cfg, ref.start_pose)
+    noise = paper_uniform(task.c, task.scale)
+    Xn = add_noise(task.X, noise, rng=np.random.default_rng(task.noise_seed))
+    noisy = fit(Xn, task.U, cfg)
+    sens: dict[str, NoiseSensitivity] = {}
+    requested: dict[str, str] = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for est in cfg.estimators:
+            s, used = sensitivity(noisy, noise, est)
+            requested[est] = used
+            sens.setdefault(used, s)
+    c_noisy = controller(noisy, cfg, name="Noisy")
+    u_noisy = refine_all(c_noisy, task.points)
+    sel = noisy.selection_[: noisy.nx_]
+    dk_true = noisy.koopman_operator_ - task.k_clean
+    out = {
+        "c": task.c,
+        "draw": task.draw,
+        "requested": requested,
+        "trajectory_mse": {"Noisy": [t.mse() for t in run_trials(c_noisy, params, ref, cases)]},
+        "true": u_noisy - task.u_clean,
+        "estimated": {},
+        "dF_relative_error": {},
+        "delta_koopman": {},
+        "k_noisy": noisy.koopman_operator_,
+        "paths": {},
+    }
+    out["paths"]["Noisy"] = run_trials(c_noisy, params, ref, cases[:1])[0].poses
+    for used, s in sens.items():
+        ctrl = controller(noisy, cfg, s, name=f"{PROPOSED} [{used}]")
+        runs = run_trials(ctrl, params, ref, cases)
+        out["trajectory_mse"][used] = [t.mse() for t in runs]
+        out["paths"][used] = runs[0].poses
+        out["estimated"][used] = u_noisy - refine_all(ctrl, task.points)
+        out["delta_koopman"][used] = s.delta_koopman_
+        out["dF_relative_error"][used] = float(
+            np.linalg.norm(s.delta_koopman_[:, sel] - dk_true[:, sel])
+            / np.linalg.norm(dk_true[:, sel])
+        )
+    return out
+
+
+def estimator_order(name: str) -> tuple[int, str]:
+    order = ("deconvolved", "second_order", "first_order")
+    return (order.index(name) if name in order else len(order), name)
