@@ -18,6 +18,7 @@ from pathlib import Path
 from . import __version__
 from .studies import STUDIES, StudyNotAvailable, StudyUsageError, load_study
 from .studies import report as rp
+from .studies.options import check_out, integer, output_folder
 
 __all__ = ["main"]
 
@@ -59,8 +60,8 @@ def _all_parser() -> _Parser:
     )
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quick", action="store_true", help="small grids (smoke run)")
-    p.add_argument("--seed", type=int, help="root seed passed to every study")
-    p.add_argument("--workers", type=int, help="local worker processes passed to every study")
+    p.add_argument("--seed", type=integer, help="root seed passed to every study")
+    p.add_argument("--workers", type=integer, help="local worker processes passed to every study")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler passed to every study")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
@@ -72,11 +73,7 @@ def _options_of(parser: argparse.ArgumentParser) -> set[str]:
 
 def _run_all(argv: Sequence[str]) -> int:
     args = _all_parser().parse_args(argv)
-    try:
-        top = rp.ensure_writable_dir(args.out)
-    except OSError as e:
-        raise StudyUsageError(f"--out: {e}") from None
-    (top / "report.md").unlink(missing_ok=True)
+    top = check_out(args.out)
     shared = {
         "--quick": args.quick,
         "--no-progress": args.no_progress,
@@ -102,7 +99,12 @@ def _run_all(argv: Sequence[str]) -> int:
             sub_argv += [opt] if val is True else [opt, str(val)]
         sub_args = parser.parse_args(sub_argv)
         sub_args.command_line = f"{PROG} study {name} " + shlex.join(sub_argv)
+        check = getattr(mod, "config_from_args", None)
+        if callable(check):
+            check(sub_args)  # every study's options are checked before any study runs
         plan.append((name, mod, sub_args))
+    top = output_folder(top)
+    (top / "report.md").unlink(missing_ok=True)
     codes = {}
     for name, mod, sub_args in plan:
         print(f"== {name} ==", file=sys.stderr)

@@ -5,7 +5,12 @@ Each study is a module of this package exposing
 * ``add_arguments(parser)`` -- adds its options to an ``argparse.ArgumentParser``
   (``--out`` included);
 * ``main(args) -> int`` -- validates ``args`` (raising :class:`StudyUsageError` before any work
-  on bad input), runs the study, writes its folder and returns an exit code.
+  on bad input), runs the study, writes its folder and returns an exit code;
+* optionally ``config_from_args(args)`` -- the validation alone: ``koopfast study all`` calls it
+  for every study before running any of them.
+
+Shared by the studies: :mod:`.executors` (where tasks run), :mod:`.figures` (matplotlib),
+:mod:`.report` (files and tables) and :mod:`.options` (parsing and bounds of the options).
 
 Study modules are imported lazily by :func:`load_study`, so a study with missing optional
 dependencies (or not written yet) does not break the others.

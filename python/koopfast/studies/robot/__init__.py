@@ -45,10 +45,10 @@ import numpy as np
 from ...robot.control import Trajectory
 from ...robot.tracking import NominalController
 from ...systems.rosbot import RosbotParams
-from .. import StudyUsageError
 from .. import report as rp
 from ..executors import run_tasks
 from ..figures import save_figure
+from ..options import output_folder
 from .cli import add_arguments, config_from_args
 from .config import PLANTS, RobotStudyConfig, dictionary, plant_params, reference
 from .figures import (
@@ -238,10 +238,7 @@ def write_outputs(
 def main(args: argparse.Namespace) -> int:
     """Runs ``koopfast study robot``; returns the exit code (0)."""
     cfg = config_from_args(args)
-    try:
-        out = rp.ensure_writable_dir(args.out)
-    except OSError as e:
-        raise StudyUsageError(f"--out: {e}") from None
+    out = output_folder(args.out)
     progress = None
     if not getattr(args, "no_progress", False):
 

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import math
 from dataclasses import replace
 from typing import Any
 
 from ...robot.reference import BUILTIN
-from .. import StudyUsageError
 from ..figures import require_matplotlib
-from ..options import parse_list
-from .config import PLANTS, RobotStudyConfig
+from ..options import check_distinct, check_length, check_range, integer, parse_list
+from .config import LIMITS, PLANTS, RobotStudyConfig
 
 __all__ = ["add_arguments", "config_from_args"]
 
@@ -31,19 +29,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--noise", help="noise levels c, comma-separated (default 0.25,0.5,0.75,1.0)"
     )
-    parser.add_argument("--draws", type=int, help="noise draws per level (default 10)")
-    parser.add_argument("--trials", type=int, help="test trials (default 10)")
-    parser.add_argument("--train-trials", type=int, help="open-loop training trials (default 10)")
+    parser.add_argument("--draws", type=integer, help="noise draws per level (default 10)")
+    parser.add_argument("--trials", type=integer, help="test trials (default 10)")
+    parser.add_argument(
+        "--train-trials", type=integer, help="open-loop training trials (default 10)"
+    )
     parser.add_argument(
         "--train-steps",
-        type=int,
+        type=integer,
         help="holds per open-loop training trial (default 300). Longer trials spread the "
         "training positions, which shrinks the noise-induced bias against the random part",
     )
-    parser.add_argument("--horizon", type=int, help="holds H of the Koopman layer (default 3)")
-    parser.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    parser.add_argument("--horizon", type=integer, help="holds H of the Koopman layer (default 3)")
+    parser.add_argument("--seed", type=integer, default=0, help="root seed (default 0)")
     parser.add_argument(
-        "--workers", type=int, default=1, help="local worker processes for the noise draws"
+        "--workers", type=integer, default=1, help="local worker processes for the noise draws"
     )
     parser.add_argument("--quick", action="store_true", help="small grid (smoke run)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -51,40 +51,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> RobotStudyConfig:
-    """The configuration given by the command line; raises ``StudyUsageError`` on bad input."""
+    """The configuration given by the command line; every option is checked against its bounds
+    (:data:`LIMITS`) and raises ``StudyUsageError`` before any work."""
+    L = LIMITS
     cfg = RobotStudyConfig.quick() if getattr(args, "quick", False) else RobotStudyConfig()
+    check_range(args.seed, "--seed", *L["seed"])
     changes: dict = {"seed": int(args.seed)}
     for opt in ("plant", "reference"):
         if getattr(args, opt, None) is not None:
             changes[opt] = getattr(args, opt)
-    if getattr(args, "noise", None):
+    if getattr(args, "noise", None) is not None:
         levels = parse_list(args.noise, float, "--noise")
-        if any(not (math.isfinite(c) and c >= 0) for c in levels):
-            raise StudyUsageError(
-                f"--noise: levels must be finite numbers >= 0, got {args.noise!r}"
-            )
+        check_length(levels, "--noise", L["values"])
+        for c in levels:
+            check_range(c, "--noise: c", L["noise"][0], L["noise"][1], kind="a finite number")
+        check_distinct(levels, "--noise")
         changes["noise_levels"] = levels
-    for opt, key, least in (
-        ("draws", "n_draws", 2),
-        ("trials", "n_test_trials", 1),
-        ("horizon", "horizon", 1),
-    ):
+    for opt, key in (("draws", "n_draws"), ("trials", "n_test_trials"), ("horizon", "horizon")):
         val = getattr(args, opt, None)
         if val is not None:
-            if val < least:
-                raise StudyUsageError(f"--{opt} must be >= {least}, got {val}")
+            check_range(val, f"--{opt}", *L[opt])
             changes[key] = int(val)
     proto: dict[str, Any] = {}
-    for opt, key, least in (("train_trials", "n_trials", 1), ("train_steps", "n_holds", 2)):
+    for opt, key in (("train_trials", "n_trials"), ("train_steps", "n_holds")):
         val = getattr(args, opt, None)
         if val is not None:
-            if val < least:
-                raise StudyUsageError(f"--{opt.replace('_', '-')} must be >= {least}, got {val}")
+            check_range(val, f"--{opt.replace('_', '-')}", *L[opt])
             proto[key] = int(val)
     if proto:
         changes["protocol"] = replace(cfg.protocol, **proto)
-    if getattr(args, "workers", 1) < 1:
-        raise StudyUsageError(f"--workers must be >= 1, got {args.workers}")
+    check_range(getattr(args, "workers", 1), "--workers", *L["workers"])
     if not getattr(args, "no_figures", False):
         require_matplotlib()
     cfg = replace(cfg, **changes)

@@ -5,14 +5,33 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 from ... import dictionary as kd
 from ...robot.reference import BUILTIN, Reference
 from ...robot.training import TrainingProtocol
 from ...systems.rosbot import RosbotParams
 from .. import StudyUsageError
+from ..options import check_distinct, check_length, check_range, show
 
-__all__ = ["PLANTS", "RobotStudyConfig", "dictionary", "plant_params", "reference"]
+__all__ = ["LIMITS", "PLANTS", "RobotStudyConfig", "dictionary", "plant_params", "reference"]
+
+#: bounds of the settings (inclusive; the command line's option in the key), which keep a run
+#: within the memory and time a study can sensibly use
+LIMITS: dict[str, Any] = {
+    "values": 100,  # noise levels
+    "noise": (0.0, 10.0),  # c, of max |reference|
+    "draws": (2, 1000),  # at least 2: the decomposition needs two draws
+    "trials": (1, 1000),  # test trials
+    "train_trials": (1, 1000),
+    "train_steps": (2, 100_000),  # holds per training trial
+    "train_pairs": 2_000_000,  # training trials x holds
+    "horizon": (1, 100),
+    "iters": (1, 10_000),
+    "seed": (0, 2**64 - 1),
+    "workers": (1, 256),
+    "draw_tasks": 10_000,  # noise levels x draws
+}
 
 
 def plant_params(name: str, process_noise_std: float) -> RosbotParams:
@@ -93,7 +112,9 @@ class RobotStudyConfig:
         return replace(base, **changes)
 
     def validate(self) -> None:
-        """Raises ``StudyUsageError`` naming the first bad setting."""
+        """Raises ``StudyUsageError`` naming the first bad setting and its bounds
+        (:data:`LIMITS`)."""
+        L = LIMITS
         if self.plant not in PLANTS:
             raise StudyUsageError(f"plant must be one of {', '.join(PLANTS)}, got {self.plant!r}")
         if self.reference not in BUILTIN:
@@ -104,9 +125,32 @@ class RobotStudyConfig:
             not (math.isfinite(c) and c >= 0) for c in self.noise_levels
         ):
             raise StudyUsageError(f"noise levels must be finite and >= 0, got {self.noise_levels}")
-        for what in ("n_draws", "n_test_trials", "horizon", "iters"):
-            if getattr(self, what) < 1:
-                raise StudyUsageError(f"{what} must be >= 1, got {getattr(self, what)}")
+        check_length(self.noise_levels, "noise_levels", L["values"])
+        for c in self.noise_levels:
+            check_range(c, "noise level c", *L["noise"])
+        check_distinct(self.noise_levels, "noise_levels")
+        for what, low, key in (
+            ("n_draws", 1, "draws"),  # 1 draw: no decomposition (the command line asks for 2)
+            ("n_test_trials", 1, "trials"),
+            ("horizon", 1, "horizon"),
+            ("iters", 1, "iters"),
+            ("seed", 0, "seed"),
+        ):
+            check_range(getattr(self, what), what, low, L[key][1])
+        n_tasks = len(self.noise_levels) * self.n_draws
+        if n_tasks > L["draw_tasks"]:
+            raise StudyUsageError(
+                f"--noise x --draws: {show(n_tasks)} noise draws, at most "
+                f"{show(L['draw_tasks'])} are allowed"
+            )
+        pr = self.protocol
+        check_range(pr.n_trials, "protocol.n_trials", 1, L["train_trials"][1])
+        check_range(pr.n_holds, "protocol.n_holds", 1, L["train_steps"][1])
+        if pr.n_trials * pr.n_holds > L["train_pairs"]:
+            raise StudyUsageError(
+                f"--train-trials x --train-steps: {show(pr.n_trials * pr.n_holds)} training "
+                f"pairs, at most {show(L['train_pairs'])} are allowed"
+            )
         if not self.estimators:
             raise StudyUsageError("estimators must name at least one estimator")
 

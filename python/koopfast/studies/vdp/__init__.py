@@ -65,10 +65,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import StudyUsageError
 from .. import report as rp
 from ..executors import connect_scheduler, executor_name, run_tasks
 from ..figures import save_figure
+from ..options import output_folder
 from .cli import add_arguments, config_from_args
 from .config import StudyConfig, trial_specs
 from .figures import figure_case, figure_error, figure_ratio
@@ -112,6 +112,7 @@ __all__ = [
     "accumulate_chunk",
     "add_arguments",
     "aggregate",
+    "array_tag",
     "band_scores",
     "checks",
     "chunk_bounds",
@@ -151,13 +152,23 @@ def run_trials(
     )
 
 
+def array_tag(n_pairs: int, c: float, trial: int) -> str:
+    """The prefix ``M{M}_c{c}_t{trial}`` of a trial's arrays in ``arrays.npz``: ``c`` in its
+    shortest exact form (``repr``), so distinct noise levels never share a key (``0.1`` stays
+    ``0.1``; ``0.1000001`` is not rounded onto it)."""
+    return f"M{int(n_pairs)}_c{float(c)!r}_t{int(trial)}"
+
+
 def _save_arrays(path: Path, results: Sequence[dict]) -> None:
     arrays = {}
     for r in results:
         sp = r["spec"]
-        tag = f"M{sp['n_pairs']}_c{sp['c']:g}_t{sp['trial']}"
+        tag = array_tag(sp["n_pairs"], sp["c"], sp["trial"])
         for key, a in r["arrays"].items():
-            arrays[f"{tag}/{key}"] = np.asarray(a)
+            name = f"{tag}/{key}"
+            if name in arrays:  # unreachable with distinct specs; never overwrite silently
+                raise RuntimeError(f"two trials share the array key {name!r}")
+            arrays[name] = np.asarray(a)
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]  # names, not flags
     rp.atomic_write_bytes(path, buf.getvalue())
@@ -165,7 +176,7 @@ def _save_arrays(path: Path, results: Sequence[dict]) -> None:
 
 def _write_figures(out: Path, results, agg, cfg: StudyConfig) -> dict[str, str]:
     M, c = figure_case(cfg.pairs, cfg.noise)
-    files = {"fig3": f"fig3_error_M{M:g}_c{c:g}.png", "fig4": "fig4_mse_ratio.png"}
+    files = {"fig3": f"fig3_error_M{M}_c{c!r}.png", "fig4": "fig4_mse_ratio.png"}
     save_figure(figure_error(results, M, c, cfg.coverage_k), out / files["fig3"])
     save_figure(figure_ratio(agg, cfg.pairs, cfg.noise), out / files["fig4"])
     return files
@@ -239,10 +250,7 @@ def main(args: argparse.Namespace) -> int:
     """Run ``koopfast study vdp`` with parsed ``args``; 0 on success. Bad input raises
     :class:`StudyUsageError` before any work."""
     cfg = config_from_args(args)
-    try:
-        out = rp.ensure_writable_dir(args.out)
-    except OSError as e:
-        raise StudyUsageError(f"--out: {e}") from None
+    out = output_folder(args.out)
     client = connect_scheduler(args.scheduler, args.connect_timeout) if args.scheduler else None
     argv = getattr(args, "command_line", "koopfast study vdp")
     try:

@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 import os
 
-from .. import StudyUsageError
 from ..figures import require_matplotlib
-from ..options import parse_list
+from ..options import check_range, integer, number, parse_list
 from .config import (
     FULL_NOISE,
     FULL_PAIRS,
     FULL_TRIALS,
+    LIMITS,
     QUICK_NOISE,
     QUICK_PAIRS,
     QUICK_TRIALS,
@@ -28,11 +28,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--pairs", help="training pairs M, comma-separated (default 2000,10000,20000,200000)"
     )
     parser.add_argument("--noise", help="noise levels c, comma-separated (default 0.1,0.2,0.4)")
-    parser.add_argument("--trials", type=int, help="trials per (M, c) (default 5)")
-    parser.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    parser.add_argument("--trials", type=integer, help="trials per (M, c) (default 5)")
+    parser.add_argument("--seed", type=integer, default=0, help="root seed (default 0)")
     parser.add_argument(
         "--workers",
-        type=int,
+        type=integer,
         default=min(2, os.cpu_count() or 1),
         help="local worker processes, 1 = in-process (default min(2, cpu count))",
     )
@@ -43,13 +43,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--connect-timeout",
-        type=float,
+        type=number,
         default=10.0,
         help="seconds to wait for the Dask scheduler (default 10)",
     )
     parser.add_argument(
         "--chunk-pairs",
-        type=int,
+        type=integer,
         metavar="N",
         help="fit K from chunks of N pairs accumulated separately and merged",
     )
@@ -58,33 +58,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="small grid for smoke runs (M 500,2000; c 0.1,0.4; 2 trials)",
     )
-    parser.add_argument("--test-steps", type=int, default=50, help="test steps (default 50)")
+    parser.add_argument("--test-steps", type=integer, default=50, help="test steps (default 50)")
     parser.add_argument(
-        "--samples", type=int, default=32, help="second-order ensemble draws (default 32)"
+        "--samples", type=integer, default=32, help="second-order ensemble draws (default 32)"
     )
     parser.add_argument(
         "--blocks",
-        type=int,
+        type=integer,
         default=20,
         help="jackknife blocks of the deconvolved estimator's band (default 20)",
     )
     parser.add_argument(
-        "--band-k", type=float, default=2.0, help="band half-width in std (default 2)"
+        "--band-k", type=number, default=2.0, help="band half-width in std (default 2)"
     )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def config_from_args(args: argparse.Namespace) -> StudyConfig:
-    """Resolve defaults (explicit option > --quick > full grid) and validate."""
+    """Resolve defaults (explicit option > --quick > full grid) and validate every option
+    (bounds: :data:`LIMITS`); raises :class:`StudyUsageError` before any work."""
     pairs = (
         parse_list(args.pairs, int, "--pairs")
-        if args.pairs
+        if args.pairs is not None
         else (QUICK_PAIRS if args.quick else FULL_PAIRS)
     )
     noise = (
         parse_list(args.noise, float, "--noise")
-        if args.noise
+        if args.noise is not None
         else (QUICK_NOISE if args.quick else FULL_NOISE)
     )
     trials = (
@@ -103,8 +104,8 @@ def config_from_args(args: argparse.Namespace) -> StudyConfig:
         figures=not args.no_figures,
     )
     cfg.validate()
-    if args.workers < 1:
-        raise StudyUsageError(f"--workers must be >= 1, got {args.workers}")
+    check_range(args.workers, "--workers", *LIMITS["workers"])
+    check_range(args.connect_timeout, "--connect-timeout", *LIMITS["connect_timeout"])
     if cfg.figures:
         require_matplotlib()
     return cfg

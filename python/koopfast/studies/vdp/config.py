@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from .. import StudyUsageError
-from .trials import TrialSpec
+from ..options import check_distinct, check_length, check_range, show
+from .trials import TrialSpec, noise_key
 
 __all__ = [
     "FULL_NOISE",
@@ -15,6 +17,7 @@ __all__ = [
     "QUICK_NOISE",
     "QUICK_PAIRS",
     "QUICK_TRIALS",
+    "LIMITS",
     "StudyConfig",
     "trial_specs",
 ]
@@ -27,6 +30,27 @@ FULL_TRIALS = 5
 QUICK_PAIRS = (500, 2000)
 QUICK_NOISE = (0.1, 0.4)
 QUICK_TRIALS = 2
+
+#: bounds of the settings (inclusive): they keep one run within memory and time a study can
+#: sensibly use (a trial holds about 10 float64 arrays of M rows, the results keep about 17
+#: numbers per test step and trial)
+LIMITS: dict[str, Any] = {
+    "values": 100,  # values in --pairs, in --noise
+    "pairs": (2, 2_000_000),  # M, 10x the paper's largest
+    "noise": (1e-6, 10.0),  # c, of |x(0)|
+    "trials": (1, 1000),
+    "seed": (0, 2**64 - 1),
+    "test_steps": (1, 100_000),
+    "samples": (0, 1000),
+    "degree": (1, 10),
+    "blocks": (2, 1000),
+    "chunk_pairs": (1, 2_000_000),
+    "band_k": (1e-3, 100.0),
+    "grid_trials": 10_000,  # len(pairs) x len(noise) x trials
+    "grid_test_steps": 2_000_000,  # grid trials x test steps
+    "workers": (1, 256),
+    "connect_timeout": (0.1, 3600.0),
+}
 
 
 @dataclass
@@ -47,44 +71,62 @@ class StudyConfig:
     extra: dict = field(default_factory=dict)
 
     def validate(self) -> None:
-        """Raise :class:`StudyUsageError` on an invalid grid or setting."""
-        if not self.pairs:
-            raise StudyUsageError("--pairs: give at least one value")
+        """Raise :class:`StudyUsageError` on an invalid grid or setting, naming the option and
+        its bounds (:data:`LIMITS`), before any work or allocation."""
+        L = LIMITS
+        check_length(self.pairs, "--pairs", L["values"])
         for M in self.pairs:
-            if M < 2:
-                raise StudyUsageError(f"--pairs: M must be an integer >= 2, got {M}")
-        if not self.noise:
-            raise StudyUsageError("--noise: give at least one value")
+            check_range(M, "--pairs: M", L["pairs"][0], L["pairs"][1], kind="an integer")
+            if M != int(M):
+                raise StudyUsageError(f"--pairs: M must be an integer, got {M!r}")
+        check_distinct(self.pairs, "--pairs")
+        check_length(self.noise, "--noise", L["values"])
         for c in self.noise:
             if not (math.isfinite(c) and c > 0):
-                raise StudyUsageError(f"--noise: c must be a finite number > 0, got {c:g}")
-        if len(set(self.pairs)) != len(self.pairs) or len(set(self.noise)) != len(self.noise):
-            raise StudyUsageError("--pairs/--noise: values must be distinct")
-        if self.trials < 1:
-            raise StudyUsageError(f"--trials must be >= 1, got {self.trials}")
-        if self.seed < 0:
-            raise StudyUsageError(f"--seed must be >= 0, got {self.seed}")
-        if self.n_test < 1:
-            raise StudyUsageError(f"--test-steps must be >= 1, got {self.n_test}")
-        if self.n_samples < 0:
-            raise StudyUsageError(f"--samples must be >= 0, got {self.n_samples}")
-        if self.degree < 1:
-            raise StudyUsageError(f"--degree must be >= 1, got {self.degree}")
-        if self.n_blocks < 2:
-            raise StudyUsageError(f"--blocks must be >= 2, got {self.n_blocks}")
+                raise StudyUsageError(f"--noise: c must be a finite number > 0, got {show(c)}")
+            check_range(c, "--noise: c", L["noise"][0], L["noise"][1], kind="a finite number")
+        check_distinct(self.noise, "--noise")
+        keys: dict[int, float] = {}
+        for c in self.noise:  # the noise levels' streams must differ (trials.noise_key)
+            other = keys.setdefault(noise_key(c), c)
+            if other != c:
+                raise StudyUsageError(
+                    f"--noise: {other!r} and {c!r} differ by less than 1e-9, so they would share "
+                    "their noise draws"
+                )
+        check_range(self.trials, "--trials", *L["trials"])
+        check_range(self.seed, "--seed", *L["seed"])
+        check_range(self.n_test, "--test-steps", *L["test_steps"])
+        check_range(self.n_samples, "--samples", *L["samples"])
+        check_range(self.degree, "degree", *L["degree"])
+        check_range(self.n_blocks, "--blocks", *L["blocks"])
         for M in self.pairs:
             if M < self.n_blocks:
                 raise StudyUsageError(
                     f"--pairs: M must be >= --blocks ({self.n_blocks}), got {M}: every "
                     "jackknife block needs a pair"
                 )
-        if self.chunk_pairs is not None and self.chunk_pairs < max(1, self.n_blocks):
-            raise StudyUsageError(
-                f"--chunk-pairs must be >= --blocks ({self.n_blocks}), got {self.chunk_pairs}: "
-                "each chunk splits its pairs into the jackknife blocks"
-            )
+        if self.chunk_pairs is not None:
+            check_range(self.chunk_pairs, "--chunk-pairs", *L["chunk_pairs"])
+            if self.chunk_pairs < self.n_blocks:
+                raise StudyUsageError(
+                    f"--chunk-pairs must be >= --blocks ({self.n_blocks}), got "
+                    f"{self.chunk_pairs}: each chunk splits its pairs into the jackknife blocks"
+                )
         if not (math.isfinite(self.coverage_k) and self.coverage_k > 0):
-            raise StudyUsageError(f"--band-k must be > 0, got {self.coverage_k}")
+            raise StudyUsageError(f"--band-k must be > 0, got {show(self.coverage_k)}")
+        check_range(self.coverage_k, "--band-k", *L["band_k"])
+        n_trials = len(self.pairs) * len(self.noise) * self.trials
+        if n_trials > L["grid_trials"]:
+            raise StudyUsageError(
+                f"--pairs x --noise x --trials: the grid has {show(n_trials)} trials, at most "
+                f"{show(L['grid_trials'])} are allowed"
+            )
+        if n_trials * self.n_test > L["grid_test_steps"]:
+            raise StudyUsageError(
+                f"--test-steps: the grid stores {show(n_trials * self.n_test)} test steps "
+                f"(trials x test steps), at most {show(L['grid_test_steps'])} are allowed"
+            )
 
 
 def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:

@@ -91,7 +91,7 @@ def figure_error(results: Sequence[dict], M: int, c: float, k: float):
     axes[1].set_xlabel("test step t")
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, fontsize=8.5, loc="outside lower center", ncol=3)
-    fig.suptitle(f"Van der Pol: estimated vs true prediction error, M = {M:g}, c = {c:g}")
+    fig.suptitle(f"Van der Pol: estimated vs true prediction error, M = {M:g}, c = {c!r}")
     return fig
 
 
@@ -106,7 +106,7 @@ def figure_ratio(agg: Sequence[dict], pairs, noise):
         for j, c in enumerate(noise):
             col = _NOISE_COLORS[j % len(_NOISE_COLORS)]
             y = [look[(name, M, c)]["ratio_x2"] for M in Ms]
-            ax.plot(Ms, y, "o-", color=col, lw=1.6, label=f"c = {c:g}")
+            ax.plot(Ms, y, "o-", color=col, lw=1.6, label=f"c = {c!r}")
             ref = REFERENCE[name].get(c)
             if ref:
                 rm = sorted(ref)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -130,15 +131,16 @@ def aggregate(results: Sequence[dict]) -> list[dict]:
 
 
 def pivot(agg: Sequence[dict], key: str, estimators: Sequence[str], pairs, noise) -> list[dict]:
-    """Rows (estimator, c), columns M."""
+    """Rows (estimator, c), columns M (for display: c as its exact ``repr``, columns named by the
+    exact M, so that grid values that print alike stay apart)."""
     look = {(r["estimator"], r["M"], r["c"]): r for r in agg}
     out = []
     for name in estimators:
         for c in noise:
-            row = {"estimator": name, "c": c}
+            row: dict[str, Any] = {"estimator": name, "c": repr(float(c))}
             for M in pairs:
                 r = look.get((name, M, c))
-                row[f"M={M:g}"] = None if r is None else r.get(key)
+                row[f"M={M}"] = None if r is None else r.get(key)
             out.append(row)
     return out
 
@@ -155,12 +157,12 @@ def reference_rows(pairs, noise, agg) -> list[dict]:
             ref = table.get(c)
             if ref is None:
                 continue
-            row = {"estimator": name, "c": c}
+            row: dict[str, Any] = {"estimator": name, "c": repr(float(c))}
             for M in pairs:
                 if M in ref:
                     r = look.get((name, M, c))
-                    row[f"M={M:g} run"] = None if r is None else r[key]
-                    row[f"M={M:g} ref"] = ref[M]
+                    row[f"M={M} run"] = None if r is None else r[key]
+                    row[f"M={M} ref"] = ref[M]
             rows.append(row)
     return rows
 
@@ -203,7 +205,7 @@ def checks(agg: Sequence[dict], results: Sequence[dict], pairs, noise) -> list[d
             if M in TARGET_RATIO:
                 out.append(
                     {
-                        "criterion": f"deconvolved ratio <= {TARGET_RATIO[M]:g}, M={M:g}, c={c:g}",
+                        "criterion": f"deconvolved ratio <= {TARGET_RATIO[M]:g}, M={M:g}, c={c!r}",
                         "value": d,
                         "pass": bool(d <= TARGET_RATIO[M]),
                         "detail": _spread(_per_trial(results, M, c, dec_ratio))
@@ -219,7 +221,7 @@ def checks(agg: Sequence[dict], results: Sequence[dict], pairs, noise) -> list[d
             )
             out.append(
                 {
-                    "criterion": f"deconvolved < second order, M={M:g}, c={c:g}",
+                    "criterion": f"deconvolved < second order, M={M:g}, c={c!r}",
                     "value": d / so,
                     "pass": bool(d < so),
                     "detail": f"{d:.3g} vs {so:.3g}; below in {int(rel.sum())} of {rel.size} "
@@ -231,7 +233,7 @@ def checks(agg: Sequence[dict], results: Sequence[dict], pairs, noise) -> list[d
             covs = _per_trial(results, M, c, lambda r: r["bands"][JACKKNIFE]["x2"]["coverage"])
             out.append(
                 {
-                    "criterion": f"jackknife coverage in [{lo:g}, {hi:g}], M={M:g}, c={c:g}",
+                    "criterion": f"jackknife coverage in [{lo:g}, {hi:g}], M={M:g}, c={c!r}",
                     "value": cov,
                     "pass": bool(lo <= cov <= hi),
                     "detail": _spread(covs)

@@ -27,7 +27,7 @@ def _reference_markdown() -> str:
         row = {"estimator": label}
         for c in FULL_NOISE:
             ref = table[c]
-            row[f"c={c:g}, M=2e3 / 2e4 / 2e5"] = " / ".join(f"{ref[m]:g}" for m in sorted(ref))
+            row[f"c={c!r}, M=2e3 / 2e4 / 2e5"] = " / ".join(f"{ref[m]:g}" for m in sorted(ref))
         rows.append(row)
     return rp.markdown_table(rows)
 
@@ -88,7 +88,7 @@ def _character(agg, pairs, noise) -> str:
             wins = [M for M in pairs if look[(best, M, c)] < look[(other, M, c)]]
             wins_med = [M for M in pairs if med[(best, M, c)] < med[(other, M, c)]]
             lines.append(
-                f"- c = {c:g}: {best.replace('_', ' ')} below {LABELS[other]} at {len(wins)} of "
+                f"- c = {c!r}: {best.replace('_', ' ')} below {LABELS[other]} at {len(wins)} of "
                 f"{len(pairs)} M in the mean ratio, {len(wins_med)} of {len(pairs)} in the median."
             )
         if len(pairs) > 1:
@@ -97,7 +97,7 @@ def _character(agg, pairs, noise) -> str:
                 f"{n.replace('_', ' ')} {look[(n, lo, c)]:.3g} -> {look[(n, hi, c)]:.3g}"
                 for n in ESTIMATORS
             )
-            lines.append(f"- c = {c:g}, M = {lo:g} -> {hi:g} (mean ratio): {trend}.")
+            lines.append(f"- c = {c!r}, M = {lo:g} -> {hi:g} (mean ratio): {trend}.")
     return "\n".join(lines) + "\n"
 
 
@@ -131,12 +131,12 @@ def _default_text(agg, pairs, noise, k: float) -> str:
         "and its jackknife describes what remains, its own randomness. In this run: its mean x2 "
         f"ratio is below the second-order one in {len(wins)} of {len(cells)} cells; at M = "
         f"{top:g} it is {dec_top} against {so_top} for second order (c = "
-        f"{' / '.join(f'{c:g}' for c in noise)}); at M >= {lo_m:g} its +-{k:g} std jackknife band "
+        f"{' / '.join(f'{c!r}' for c in noise)}); at M >= {lo_m:g} its +-{k:g} std jackknife band "
         f"covers {rng(JACKKNIFE)} of the test steps (mean over trials, per cell), the "
         f"second-order ensemble band {rng(BAND)}."
     )
     if len(wins) < len(cells):
-        lost = ", ".join(f"({M:g}, {c:g})" for M, c in cells if (M, c) not in wins)
+        lost = ", ".join(f"({M:g}, {c!r})" for M, c in cells if (M, c) not in wins)
         text += f" It is not below second order in the cells (M, c) = {lost}."
     return text + "\n"
 
@@ -158,7 +158,7 @@ def report_markdown(
     k = cfg.coverage_k
     grid = (
         f"M in {{{', '.join(f'{m:g}' for m in pairs)}}} x c in "
-        f"{{{', '.join(f'{c:g}' for c in noise)}}} x {cfg.trials} trials"
+        f"{{{', '.join(f'{c!r}' for c in noise)}}} x {cfg.trials} trials"
     )
     chunk = f"; chunked fitting, {cfg.chunk_pairs} pairs per chunk" if cfg.chunk_pairs else ""
     chk = checks(agg, results, pairs, noise)
@@ -240,7 +240,7 @@ def report_markdown(
         f"{n_warn} of {len(results)} trials raised `RankChangeWarning` (the linearized G + dG "
         "has another numerical rank than G)"
         + (
-            f", in the cases (M, c) = {', '.join(f'({m:g}, {c:g})' for m, c in warn_cases)}"
+            f", in the cases (M, c) = {', '.join(f'({m:g}, {c!r})' for m, c in warn_cases)}"
             if warn_cases
             else ""
         )
@@ -252,7 +252,7 @@ def report_markdown(
         "`results.json` (written last, `complete: true`), `trials.csv` (one row per trial x "
         "estimator or band), `summary.csv` (aggregates), `arrays.npz` (per trial: test states "
         "`Xt`, inputs `Ut`, `true`, the estimates, `std` (second-order ensemble) and "
-        "`jackknife_std`, keys `M{M}_c{c}_t{trial}/{name}`)"
+        "`jackknife_std`, keys `M{M}_c{c}_t{trial}/{name}` with c exact)"
         + (", the PNG figures" if figures else "")
         + ".\n",
     ]

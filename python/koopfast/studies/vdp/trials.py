@@ -36,6 +36,7 @@ __all__ = [
     "finish_trial",
     "jackknife_std",
     "make_data",
+    "noise_key",
     "run_trial",
 ]
 
@@ -111,7 +112,8 @@ class TrialData:
     ensemble_seed: int
 
 
-def _c_key(c: float) -> int:
+def noise_key(c: float) -> int:
+    """The noise level's part of a trial's seed key: ``round(1e9 c)``."""
     return int(round(float(c) * 1e9))
 
 
@@ -119,7 +121,7 @@ def make_data(spec: TrialSpec) -> TrialData:
     """Simulate the trial's training trajectory and test run and draw its noise (seeded by the
     spec alone)."""
     traj_ss, test_ss = task_seed(spec.seed, spec.n_pairs, spec.trial).spawn(2)
-    noise_ss, ens_ss = task_seed(spec.seed, spec.n_pairs, spec.trial, _c_key(spec.c)).spawn(2)
+    noise_ss, ens_ss = task_seed(spec.seed, spec.n_pairs, spec.trial, noise_key(spec.c)).spawn(2)
     X, U = collect_vanderpol(spec.n_pairs, np.random.default_rng(traj_ss))
     Xt, Ut = collect_vanderpol(spec.n_test, np.random.default_rng(test_ss))
     noise = paper_uniform(spec.c, np.abs(X[0]))
