@@ -159,9 +159,11 @@ def test_deconvolved_estimate_is_k_noisy_minus_an_independent_deconvolved_fit():
     np.testing.assert_allclose(res["arrays"]["jackknife_std"], sd, rtol=1e-6, atol=1e-9 * scale)
 
 
-def test_jackknife_std_of_merged_members_is_the_librarys_band():
-    """``vdp.jackknife_std`` (for fits merged from chunks) equals ``prediction_std`` of the
-    library's own deconvolved sensitivity on the same (unchunked) data."""
+def test_sensitivity_of_a_given_deconvolved_fit_is_the_librarys_own():
+    """``NoiseSensitivity(noisy, noise, deconvolved=dec)`` (what fits merged from chunks use)
+    equals the library's own deconvolved sensitivity on the same (unchunked) data."""
+    import pickle
+
     import koopfast as kf
 
     spec = _spec()
@@ -169,10 +171,16 @@ def test_jackknife_std_of_merged_members_is_the_librarys_band():
     noisy = kf.EDMDc(kf.Polynomial(3)).fit(d.Xn, d.U)
     sens = kf.NoiseSensitivity(noisy, d.noise, n_blocks=spec.n_blocks)
     dec = kf.DeconvolvedEDMDc(kf.Polynomial(3), d.noise, n_blocks=spec.n_blocks).fit(d.Xn, d.U)
+    dec = pickle.loads(pickle.dumps(dec))  # as a chunked fit arrives from a worker
+    given = kf.NoiseSensitivity(noisy, d.noise, deconvolved=dec)
     x, u = d.Xt[:-1], d.Ut[:-1]
     want = sens.prediction_std(x, u)
-    got = vdp.jackknife_std(noisy, x, u, dec.jackknife_koopman_)
+    got = given.prediction_std(x, u)
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+    np.testing.assert_array_equal(given.delta_koopman_, sens.delta_koopman_)
+    other = kf.DeconvolvedEDMDc(kf.Polynomial(3), d.noise).fit(d.Xn[:50], d.U[:50])
+    with pytest.raises(kf.ShapeError, match="snapshot pairs"):
+        kf.NoiseSensitivity(noisy, d.noise, deconvolved=other)
 
 
 def test_band_is_undefined_without_an_ensemble():
@@ -246,7 +254,9 @@ def test_chunked_jackknife_leaves_out_the_union_of_the_chunks_sub_blocks():
             fit = kf.DeconvolvedEDMDc(kf.Polynomial(3), d.noise, n_blocks=1).fit(xs, us)
         members.append(fit.koopman_operator_)
     x, u = d.Xt[:-1], d.Ut[:-1]
-    want = vdp.jackknife_std(noisy, x, u, np.array(members))
+    # method.md's jackknife std of p_j = Psi K^(-j) B, written out here
+    dev = np.stack([noisy.prediction_error(x, u, k - np.mean(members, axis=0)) for k in members])
+    want = np.sqrt((J - 1) / J * np.sum(dev**2, axis=0))
     np.testing.assert_allclose(
         res["arrays"]["jackknife_std"], want, rtol=1e-6, atol=1e-9 * np.abs(want).max()
     )

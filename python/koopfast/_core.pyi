@@ -258,6 +258,9 @@ class FittedModel:
         n_blocks: int = 20,
         gap_tol: float = 1e-8,
     ) -> NoiseSensitivity: ...
+    def deconvolved_sensitivity(
+        self, deconvolution: Deconvolution, gap_tol: float = 1e-8
+    ) -> NoiseSensitivity: ...
     def paper_tensors(self, max_q: int = 24) -> tuple[_C128, _C128, _C128]: ...
 
 @final

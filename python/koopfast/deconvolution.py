@@ -32,9 +32,11 @@ class DeconvolvedEDMDc(EDMDc):
     Fitted attributes
     -----------------
     Those of ``EDMDc`` (``koopman_operator_`` is ``K_deconvolved``, ``gram_`` and ``cross_`` are
-    ``G_dec`` and ``A_dec``), ``n_dropped_eigenvalues_`` (non-positive eigenvalues of ``G_dec``
-    dropped), ``jackknife_koopman_`` (J, Q, Q: the leave-one-block-out operators) and
-    ``block_pairs_`` (J,).
+    ``G_dec`` and ``A_dec``), ``deconvolution_`` (the fit's details), ``n_dropped_eigenvalues_``
+    (non-positive eigenvalues of ``G_dec`` dropped), ``jackknife_koopman_`` (J, Q, Q: the
+    leave-one-block-out operators) and ``block_pairs_`` (J,). A model fitted on the same noisy
+    data gives its estimated error and band with
+    ``NoiseSensitivity(noisy_model, noise, deconvolved=this)``.
     """
 
     def __init__(
@@ -70,9 +72,25 @@ class DeconvolvedEDMDc(EDMDc):
         return self
 
     def _set_details(self, details: _core.Deconvolution) -> None:
-        self.n_dropped_eigenvalues_ = details.n_dropped
-        self.jackknife_koopman_ = details.jackknife
-        self.block_pairs_ = details.group_pairs
+        self.deconvolution_ = details
+
+    @property
+    def n_dropped_eigenvalues_(self) -> int:
+        """Non-positive eigenvalues of ``G_dec`` dropped from its inverse."""
+        self._m()
+        return self.deconvolution_.n_dropped
+
+    @property
+    def jackknife_koopman_(self):
+        """The leave-one-block-out operators ``K_dec^(-j)`` (J, Q, Q)."""
+        self._m()
+        return self.deconvolution_.jackknife
+
+    @property
+    def block_pairs_(self):
+        """Snapshot pairs per jackknife block (J,)."""
+        self._m()
+        return self.deconvolution_.group_pairs
 
 
 class DeconvolvedAccumulator:

@@ -133,6 +133,10 @@ class NoiseSensitivity:
     gap_tol : float, eigenvalues closer than ``gap_tol * max(1, max|lambda|)`` count as repeated.
     on_inputs : bool, default False. If True the noise model covers ``[x, u]`` (nx + nu entries):
         the training inputs were measured with noise too.
+    deconvolved : DeconvolvedEDMDc or None
+        A deconvolved model already fitted on the same training data (e.g. merged from chunks
+        with ``DeconvolvedAccumulator``): its operator and jackknife are used instead of a new
+        deconvolved fit (``estimator`` must then be "deconvolved").
 
     Attributes
     ----------
@@ -161,6 +165,7 @@ class NoiseSensitivity:
         random_state=None,
         gap_tol: float = 1e-8,
         on_inputs: bool = False,
+        deconvolved=None,
     ):
         m = _fitted_with_data(model)
         if estimator not in ESTIMATORS:
@@ -173,14 +178,25 @@ class NoiseSensitivity:
         self.gap_tol = check_fraction(gap_tol, "gap_tol")
         self.random_state, self.on_inputs = random_state, bool(on_inputs)
         noise_core = core_noise(noise, m.nx + (m.nu if on_inputs else 0))
-        self.core_ = m.noise_sensitivity(
-            noise_core,
-            estimator,
-            self.n_samples,
-            _seed(random_state),
-            self.n_blocks,
-            self.gap_tol,
-        )
+        if deconvolved is not None:
+            from .deconvolution import DeconvolvedEDMDc
+
+            if not isinstance(deconvolved, DeconvolvedEDMDc) or estimator != "deconvolved":
+                raise TypeError(
+                    "deconvolved must be a fitted DeconvolvedEDMDc (with estimator='deconvolved'),"
+                    f" got {type(deconvolved).__name__}"
+                )
+            deconvolved._m()
+            self.core_ = m.deconvolved_sensitivity(deconvolved.deconvolution_, self.gap_tol)
+        else:
+            self.core_ = m.noise_sensitivity(
+                noise_core,
+                estimator,
+                self.n_samples,
+                _seed(random_state),
+                self.n_blocks,
+                self.gap_tol,
+            )
         if self.core_.fallback_reason is not None:
             warnings.warn(
                 f"the {estimator} estimator is not available: {self.core_.fallback_reason}; "

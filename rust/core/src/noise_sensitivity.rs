@@ -190,6 +190,31 @@ impl FittedModel {
             reg,
             opts.n_blocks.max(1),
         )?;
+        self.sensitivity_of_deconvolution(dec, opts.gap_tol)
+    }
+
+    /// The deconvolved estimate from a deconvolved fit of this model's training data made
+    /// elsewhere (e.g. merged from chunks): `dK = K - K_dec`, the jackknife band of its members.
+    pub fn sensitivity_of_deconvolution(
+        &self,
+        dec: DeconvolvedFit,
+        gap_tol: f64,
+    ) -> Result<NoiseSensitivity> {
+        let q = self.n_features();
+        if dec.k.nrows() != q {
+            return Err(KoopError::Shape(format!(
+                "the deconvolved fit has Q = {}, the model {q}",
+                dec.k.nrows()
+            )));
+        }
+        if dec.n_pairs != self.fit_result().n_pairs {
+            return Err(KoopError::Shape(format!(
+                "the deconvolved fit holds {} snapshot pairs, the model {}: fit both on the same \
+                 data",
+                dec.n_pairs,
+                self.fit_result().n_pairs
+            )));
+        }
         let members = dec.jackknife_ensemble(self.selection());
         let band = if members.is_empty() {
             Band::None
@@ -208,7 +233,7 @@ impl FittedModel {
             clean_koopman: dec.k.clone(),
             n_dropped: dec.n_dropped,
             deconvolved: Some(dec),
-            gap_tol: opts.gap_tol,
+            gap_tol,
             eigen: OnceLock::new(),
         })
     }

@@ -8,7 +8,7 @@ use numpy::{PyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 
-use crate::convert::{np1, np2, np3};
+use crate::convert::{matrix, np1, np2, np3};
 use crate::dictionary::PyDictionary;
 use crate::errors::{run, to_py, KoopfastError};
 use crate::model::{data, PyFittedModel};
@@ -54,6 +54,60 @@ impl PyDeconvolution {
     #[getter]
     fn n_pairs(&self) -> usize {
         self.inner.n_pairs
+    }
+
+    #[staticmethod]
+    #[allow(clippy::too_many_arguments)]
+    fn _from_parts(
+        koopman_operator: &Bound<'_, PyAny>,
+        gram: &Bound<'_, PyAny>,
+        cross: &Bound<'_, PyAny>,
+        jackknife: Vec<Bound<'_, PyAny>>,
+        group_pairs: Vec<usize>,
+        rcond: Option<f64>,
+        alpha: Option<f64>,
+    ) -> PyResult<Self> {
+        let reg = regularization(rcond, alpha).map_err(to_py)?;
+        let jk = jackknife
+            .iter()
+            .map(|m| matrix(m, "jackknife"))
+            .collect::<PyResult<Vec<_>>>()?;
+        let inner = DeconvolvedFit::from_parts(
+            matrix(koopman_operator, "koopman_operator")?,
+            matrix(gram, "gram")?,
+            matrix(cross, "cross")?,
+            jk,
+            group_pairs,
+            reg,
+        )
+        .map_err(to_py)?;
+        Ok(PyDeconvolution { inner })
+    }
+
+    fn __reduce__<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+        let d = &self.inner;
+        let (rcond, alpha) = match d.inverse.regularization {
+            koopfast::linalg::Regularization::Pinv { rcond } => (Some(rcond), None),
+            koopfast::linalg::Regularization::Tikhonov { alpha } => (None, Some(alpha)),
+        };
+        let jk: Vec<_> = d.jackknife.iter().map(|m| np2(py, m.as_ref())).collect();
+        let args = (
+            np2(py, d.k.as_ref()),
+            np2(py, d.g.as_ref()),
+            np2(py, d.a.as_ref()),
+            jk,
+            d.group_pairs.clone(),
+            rcond,
+            alpha,
+        )
+            .into_pyobject(py)?;
+        Ok((
+            py.get_type::<PyDeconvolution>().getattr("_from_parts")?,
+            args,
+        ))
     }
 }
 

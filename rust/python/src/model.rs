@@ -495,6 +495,26 @@ impl PyFittedModel {
         Ok(crate::sensitivity::PyNoiseSensitivity::new(m, s))
     }
 
+    /// The deconvolved estimate from a deconvolved fit of this model's training data made
+    /// elsewhere (e.g. merged from chunks).
+    #[pyo3(signature = (deconvolution, gap_tol = 1e-8))]
+    fn deconvolved_sensitivity(
+        &self,
+        py: Python<'_>,
+        deconvolution: PyRef<'_, crate::deconvolution::PyDeconvolution>,
+        gap_tol: f64,
+    ) -> PyResult<crate::sensitivity::PyNoiseSensitivity> {
+        if !(gap_tol.is_finite() && gap_tol >= 0.0) {
+            return Err(KoopfastError::new_err(format!(
+                "gap_tol must be a finite number >= 0, got {gap_tol}"
+            )));
+        }
+        let m = Arc::clone(&self.inner);
+        let dec = deconvolution.inner.clone();
+        let s = run(py, || m.sensitivity_of_deconvolution(dec, gap_tol))?;
+        Ok(crate::sensitivity::PyNoiseSensitivity::new(m, s))
+    }
+
     /// The paper's per-element tensors (c_lambda (Q, Q, Q), c_xi (Q, Q, Q, Q), c_w (Q, Q, Q, Q)),
     /// indexed [q, a, b(, r)]; refused for Q > max_q.
     #[pyo3(signature = (max_q = 24))]

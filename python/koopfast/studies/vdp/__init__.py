@@ -90,7 +90,6 @@ from .trials import (
     chunk_bounds,
     dask_submit,
     finish_trial,
-    jackknife_std,
     make_data,
     run_trial,
 )
@@ -118,7 +117,6 @@ __all__ = [
     "chunk_bounds",
     "config_from_args",
     "finish_trial",
-    "jackknife_std",
     "main",
     "make_data",
     "run_study",

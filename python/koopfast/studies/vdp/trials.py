@@ -34,7 +34,6 @@ __all__ = [
     "chunk_bounds",
     "dask_submit",
     "finish_trial",
-    "jackknife_std",
     "make_data",
     "noise_key",
     "run_trial",
@@ -204,30 +203,6 @@ def _fit_models(spec, data, clean_accs, noisy_accs) -> tuple[EDMDc, EDMDc]:
     return clean, noisy
 
 
-def jackknife_std(model: EDMDc, x, u, members: np.ndarray) -> np.ndarray:
-    """The block-jackknife standard deviation of the one-step state prediction,
-    ``sqrt((J - 1) / J sum_j (p_j - mean_j p_j)^2)`` with ``p_j = Psi(z) K^(-j) B``.
-
-    Parameters
-    ----------
-    model : EDMDc, any fitted model of the dictionary (only ``Psi`` and ``B`` are used)
-    x : (n, nx), u : (n, nu) the points
-    members : (J, Q, Q) the leave-one-block-out operators ``K^(-j)``
-
-    Returns
-    -------
-    (n, nx)
-
-    ``NoiseSensitivity(...).prediction_std`` computes the same from the jackknife of its own
-    (unchunked) fit; this form takes the members of a fit merged from chunks
-    (``DeconvolvedAccumulator``), which the library cannot yet turn into a sensitivity.
-    """
-    J = len(members)
-    mean = members.mean(axis=0)
-    dev = np.stack([model.prediction_error(x, u, k - mean) for k in members])
-    return np.sqrt((J - 1) / J * np.sum(dev**2, axis=0))
-
-
 def _deconvolved(spec, data, noisy, xt, ut, accs) -> tuple[np.ndarray, np.ndarray, int]:
     """The deconvolved estimate at the test points, its jackknife std and the number of
     non-positive eigenvalues of ``G_dec`` dropped."""
@@ -237,9 +212,8 @@ def _deconvolved(spec, data, noisy, xt, ut, accs) -> tuple[np.ndarray, np.ndarra
             raise RuntimeError(f"NoiseSensitivity used {s.estimator_}: {s.fallback_reason_}")
         return s.prediction_error(xt, ut), s.prediction_std(xt, ut), s.n_dropped_
     dec = _merge(spec, "deconvolved", accs, data)
-    est = noisy.prediction_error(xt, ut, noisy.koopman_operator_ - dec.koopman_operator_)
-    std = jackknife_std(noisy, xt, ut, dec.jackknife_koopman_)
-    return est, std, dec.n_dropped_eigenvalues_
+    s = NoiseSensitivity(noisy, data.noise, deconvolved=dec)
+    return s.prediction_error(xt, ut), s.prediction_std(xt, ut), s.n_dropped_
 
 
 def _scores(est: np.ndarray, true: np.ndarray) -> dict:

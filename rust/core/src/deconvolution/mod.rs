@@ -63,6 +63,43 @@ pub struct DeconvolvedFit {
 }
 
 impl DeconvolvedFit {
+    /// A fit from its saved parts (unpickling): the inverse of the positive part of `G_dec` and
+    /// the dropped count are recomputed under `reg`.
+    pub fn from_parts(
+        k: Mat<f64>,
+        g: Mat<f64>,
+        a: Mat<f64>,
+        jackknife: Vec<Mat<f64>>,
+        group_pairs: Vec<usize>,
+        reg: Regularization,
+    ) -> Result<Self> {
+        let q = k.nrows();
+        let square = |m: &Mat<f64>| m.nrows() == q && m.ncols() == q;
+        if !(square(&k) && square(&g) && square(&a) && jackknife.iter().all(square)) {
+            return Err(KoopError::Shape(format!(
+                "K, G, A and the jackknife operators must all be ({q}, {q})"
+            )));
+        }
+        if !jackknife.is_empty() && jackknife.len() != group_pairs.len() {
+            return Err(KoopError::Shape(format!(
+                "{} jackknife operators for {} blocks",
+                jackknife.len(),
+                group_pairs.len()
+            )));
+        }
+        let (inverse, n_dropped) = GramInverse::of_positive_part(g.as_ref(), reg)?;
+        Ok(DeconvolvedFit {
+            k,
+            g,
+            a,
+            inverse,
+            n_pairs: group_pairs.iter().sum(),
+            n_dropped,
+            jackknife,
+            group_pairs,
+        })
+    }
+
     /// The jackknife members as ensemble columns of the online estimator:
     /// `D_j = sqrt(J - 1) (K_dec^(-j) - mean_j K_dec^(-j)) B` (Q x nz each, `B` the columns of
     /// `selection`), so that the root mean square over members of `Psi D_j` is the jackknife
