@@ -9,9 +9,35 @@ import numpy as np
 from ._core import KoopfastError, NonFiniteError, ShapeError
 
 
+#: dtype kinds of real numbers: bool, signed and unsigned integers, floats (``O``: Python objects,
+#: converted one by one).
+_REAL_KINDS = "biuf"
+
+
+def as_real_array(a, name: str) -> np.ndarray:
+    """``a`` as a float64 array, or a ``TypeError`` naming ``name`` when it is not an array of real
+    numbers: complex numbers (whose imaginary part numpy would drop), strings, dates, ragged
+    nesting and other objects are refused instead of converted."""
+    if isinstance(a, np.ndarray) and a.dtype == np.float64:
+        return a
+    try:
+        arr = np.asarray(a)
+        kind = arr.dtype.kind
+        if kind in _REAL_KINDS or kind == "O":
+            return arr.astype(np.float64, copy=False)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{name} must be an array of real numbers, got {_describe(a)}: {e}") from None
+    raise TypeError(f"{name} must be an array of real numbers, got {_describe(a)}")
+
+
+def _describe(a) -> str:
+    dtype = getattr(a, "dtype", None)
+    return f"{type(a).__name__} of dtype {dtype}" if dtype is not None else type(a).__name__
+
+
 def as_matrix(a, name: str, *, ncols: int | None = None) -> np.ndarray:
     """A C-contiguous float64 2-D array; a 1-D array becomes one column when ``ncols`` is 1."""
-    arr = np.asarray(a, dtype=np.float64)
+    arr = as_real_array(a, name)
     if arr.ndim == 1 and ncols == 1:
         arr = arr[:, None]
     if arr.ndim != 2:
@@ -25,11 +51,12 @@ def as_matrix(a, name: str, *, ncols: int | None = None) -> np.ndarray:
 
 
 def _is_list(a) -> bool:
-    return (
-        isinstance(a, Sequence)
-        and not isinstance(a, (str, bytes))
-        and (len(a) == 0 or np.ndim(a[0]) == 2)
-    )
+    if not isinstance(a, Sequence) or isinstance(a, (str, bytes)):
+        return False
+    try:
+        return len(a) == 0 or np.ndim(a[0]) == 2
+    except ValueError:  # ragged nesting: not a list of arrays (as_matrix names the argument)
+        return False
 
 
 def trajectories(X, U) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -53,9 +80,8 @@ def trajectories(X, U) -> tuple[list[np.ndarray], list[np.ndarray]]:
         name = f"[{k}]" if len(xs) > 1 else ""
         if x.shape[1] != nx:
             raise ShapeError(f"X{name} has {x.shape[1]} states, X[0] has {nx}")
-        if u is None:
-            u = np.zeros((x.shape[0], 0))
-        u = as_matrix(u, f"U{name}", ncols=1 if np.ndim(u) == 1 else None)
+        u = np.zeros((x.shape[0], 0)) if u is None else as_real_array(u, f"U{name}")
+        u = as_matrix(u, f"U{name}", ncols=1 if u.ndim == 1 else None)
         if u.shape[0] != x.shape[0]:
             raise ShapeError(
                 f"X{name} has {x.shape[0]} snapshots but U{name} has {u.shape[0]}: "
@@ -67,11 +93,20 @@ def trajectories(X, U) -> tuple[list[np.ndarray], list[np.ndarray]]:
     return xs, out_u
 
 
+def real(value) -> float:
+    """``float(value)`` of a real number, infinite for an integer beyond the float range (where
+    ``float`` and ``np.isfinite`` raise ``OverflowError`` / ``TypeError``)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return float("inf") if value > 0 else float("-inf")
+
+
 def check_fraction(value, name: str, *, positive: bool = False) -> float:
     """A finite real number ``>= 0`` (``> 0`` with ``positive``), or an error naming it."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise TypeError(f"{name} must be a real number, got {value!r}")
-    v = float(value)
+    v = real(value)
     if not np.isfinite(v) or v < 0 or (positive and v == 0):
         bound = "> 0" if positive else ">= 0"
         raise KoopfastError(f"{name} must be a finite number {bound}, got {value!r}")

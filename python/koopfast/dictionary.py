@@ -16,6 +16,7 @@ import numpy as np
 
 from . import _core
 from ._params import Params
+from ._validation import as_real_array, real
 
 
 def _count(value, name: str, minimum: int) -> int:
@@ -124,14 +125,19 @@ class RadialBasis(Dictionary):
         self.epsilon = epsilon
 
     def build(self, nz: int) -> _core.Dictionary:
-        c = np.array(self.centers, dtype=np.float64, copy=True, ndmin=2, order="C")
+        c = np.array(as_real_array(self.centers, "centers"), copy=True, ndmin=2, order="C")
         if c.ndim != 2 or c.shape[1] != nz:
             raise _core.ShapeError(f"centers must be (n_centers, {nz}), got shape {c.shape}")
-        if isinstance(self.kind, str) and self.kind not in ("thin_plate", "gaussian"):
+        if not isinstance(self.kind, str):
+            raise TypeError(f"kind must be 'thin_plate' or 'gaussian', got {self.kind!r}")
+        if self.kind not in ("thin_plate", "gaussian"):
             raise _core.KoopfastError(
                 f"unknown RBF kind {self.kind!r}: use 'thin_plate' or 'gaussian'"
             )
-        return _core.Dictionary.radial_basis(c, self.kind, float(self.epsilon))
+        eps = self.epsilon
+        if isinstance(eps, bool) or not isinstance(eps, (int, float, np.integer, np.floating)):
+            raise TypeError(f"epsilon must be a real number, got {eps!r}")
+        return _core.Dictionary.radial_basis(c, self.kind, real(eps))
 
     def _extra_names(self, names: list[str]) -> list[str]:
         n = np.atleast_2d(np.asarray(self.centers)).shape[0]

@@ -8,7 +8,7 @@ import numpy as np
 
 from . import _core
 from ._params import Params
-from ._validation import as_matrix, trajectories
+from ._validation import as_matrix, as_real_array, check_count, real, trajectories
 from .dictionary import CustomDictionary, Dictionary, Polynomial, coordinate_names
 
 
@@ -29,10 +29,10 @@ def _regularization(rcond, alpha) -> dict:
         ):
             raise TypeError(f"{name} must be a real number, got {v!r}")
     if alpha is not None:
-        if not (np.isfinite(alpha) and alpha > 0):
+        if not (np.isfinite(real(alpha)) and alpha > 0):
             raise _core.KoopfastError(f"alpha must be a positive number, got {alpha!r}")
         return {"alpha": float(alpha)}
-    if rcond is None or not (np.isfinite(rcond) and 0 <= rcond < 1):
+    if rcond is None or not (np.isfinite(real(rcond)) and 0 <= rcond < 1):
         raise _core.KoopfastError(f"rcond must be in [0, 1) (or give alpha), got {rcond!r}")
     return {"rcond": float(rcond)}
 
@@ -239,7 +239,7 @@ class EDMDc(Params, _Fitted):
         """The change of the one-step state prediction when ``K`` changes by ``delta_koopman``
         (Q, Q): ``Psi(z) dK B[:, :nx]``, (nx,) or (n, nx)."""
         m = self._m()
-        dk = np.asarray(delta_koopman, dtype=np.float64)
+        dk = as_real_array(delta_koopman, "delta_koopman")
         if self._custom:
             return self._apply(x, u, self.nx_, dk)
         return m.prediction_error(x, u, dk)
@@ -299,7 +299,7 @@ class EDMDc(Params, _Fitted):
         m = self._m()
         new = type(self)(**self.get_params(deep=False))
         new.__dict__.update({k: v for k, v in vars(self).items() if k.endswith("_")})
-        new.model_ = m.with_koopman_operator(np.asarray(koopman_operator, dtype=np.float64))
+        new.model_ = m.with_koopman_operator(as_real_array(koopman_operator, "koopman_operator"))
         return new
 
     def __sklearn_tags__(self):
@@ -311,14 +311,14 @@ class EDMDc(Params, _Fitted):
 def _points(x, u, nx: int, nu: int) -> tuple[np.ndarray, bool]:
     """``Z`` (n, nx + nu) from query points; whether a single point was given (user
     dictionaries only: built-in ones take the points in the core)."""
-    xa = np.asarray(x, dtype=np.float64)
+    xa = as_real_array(x, "x")
     single = xa.ndim == 1
     if u is None:
         z = np.atleast_2d(xa)
         if z.shape[-1] != nx + nu:
             raise _core.ShapeError(f"x must be (n, {nx}) with u (n, {nu}), got shape {xa.shape}")
     else:
-        ua = np.asarray(u, dtype=np.float64)
+        ua = as_real_array(u, "u")
         if single:
             xa, ua = xa[None, :], np.atleast_1d(ua)[None, :]
         elif ua.ndim == 1 and nu == 1:
@@ -348,7 +348,8 @@ class GramAccumulator:
         if isinstance(d, CustomDictionary):
             raise _core.KoopfastError("chunked fitting needs a built-in dictionary")
         self._reg = _regularization(template.rcond, template.alpha)
-        self._acc = _core.GramAccumulator(d.build(int(nx) + int(nu)), int(nx), int(nu))
+        nx, nu = check_count(nx, "nx", 1, 2**31), check_count(nu, "nu", 0, 2**31)
+        self._acc = _core.GramAccumulator(d.build(nx + nu), nx, nu)
 
     def add(self, X, U=None) -> GramAccumulator:
         xs, us = trajectories(X, U)

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from . import _core
+from ._validation import as_real_array
 
 __all__ = [
     "NoiseModel",
@@ -41,15 +42,19 @@ def as_rng(rng) -> np.random.Generator:
     """A numpy Generator from a Generator, a seed, a SeedSequence or None."""
     if isinstance(rng, np.random.Generator):
         return rng
-    if rng is not None and not isinstance(rng, (int, np.integer, np.random.SeedSequence)):
+    if rng is not None and (
+        isinstance(rng, bool) or not isinstance(rng, (int, np.integer, np.random.SeedSequence))
+    ):
         raise TypeError(
             f"rng must be a numpy Generator, an integer seed, a SeedSequence or None, got {rng!r}"
         )
+    if isinstance(rng, (int, np.integer)) and rng < 0:
+        raise _core.KoopfastError(f"rng must be a seed >= 0, got {rng!r}")
     return np.random.default_rng(rng)
 
 
 def _vector(name: str, value: ArrayLike) -> np.ndarray:
-    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    arr = np.atleast_1d(as_real_array(value, name))
     if arr.ndim != 1 or arr.size == 0:
         raise _core.ShapeError(f"{name} must be a scalar or a 1-D array, got shape {arr.shape}")
     return arr
@@ -74,6 +79,16 @@ def _sample_shape(shape_or_n: int | Sequence[int]) -> tuple[int, ...]:
     if any(s < 0 for s in shape):
         raise _core.KoopfastError(f"sample shape must be non-negative, got {shape_or_n!r}")
     return shape
+
+
+def _finite_moments(core: _core.NoiseModel, what: str) -> _core.NoiseModel:
+    """``core``, or an error when its mean or covariance overflows (finite but huge parameters):
+    every estimator would otherwise work with infinite moments."""
+    if not (np.all(np.isfinite(core.mean)) and np.all(np.isfinite(core.covariance))):
+        raise _core.NonFiniteError(
+            f"the noise's mean or covariance overflows: {what} too large for float64"
+        )
+    return core
 
 
 def _freeze(arr: np.ndarray) -> np.ndarray:
@@ -125,7 +140,8 @@ class UniformNoise:
 
     def __post_init__(self) -> None:
         low, high = _pair("low", self.low, "high", self.high)
-        object.__setattr__(self, "core", _core.NoiseModel.uniform(low, high))
+        core = _finite_moments(_core.NoiseModel.uniform(low, high), "low and high are")
+        object.__setattr__(self, "core", core)
         object.__setattr__(self, "low", _freeze(low))
         object.__setattr__(self, "high", _freeze(high))
 
@@ -192,7 +208,8 @@ class GaussianNoise:
 
     def __post_init__(self) -> None:
         mean, std = _pair("mean", self.mean, "std", self.std)
-        object.__setattr__(self, "core", _core.NoiseModel.gaussian(mean, std))
+        core = _finite_moments(_core.NoiseModel.gaussian(mean, std), "mean and std are")
+        object.__setattr__(self, "core", core)
         object.__setattr__(self, "mean", _freeze(mean))
         object.__setattr__(self, "std", _freeze(std))
 
@@ -247,7 +264,7 @@ class SampledNoise:
     core: _core.NoiseModel = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        s = np.asarray(self.samples, dtype=float)
+        s = as_real_array(self.samples, "samples")
         if s.ndim == 1:
             s = s[:, None]
         if s.ndim != 2 or s.shape[0] == 0 or s.shape[1] == 0:
@@ -255,7 +272,7 @@ class SampledNoise:
                 f"samples must have shape (S, nx) with S, nx >= 1, got {s.shape}"
             )
         s = _freeze(s.copy())
-        core = _core.NoiseModel.samples(s)
+        core = _finite_moments(_core.NoiseModel.samples(s), "samples are")
         object.__setattr__(self, "samples", s)
         object.__setattr__(self, "core", core)
         object.__setattr__(self, "mean", core.mean)
@@ -307,13 +324,20 @@ def paper_uniform(c: float, scale: ArrayLike) -> UniformNoise:
         ``low = 0``, ``high = c * scale``; mean ``c scale / 2``, variance
         ``(c scale)^2 / 12`` per state.
     """
-    c_arr = np.asarray(c, dtype=float)
+    c_arr = as_real_array(c, "c")
     if c_arr.ndim != 0 or not np.isfinite(c_arr) or c_arr < 0:
         raise _core.KoopfastError(f"c must be a finite scalar >= 0, got {c!r}")
     s = _vector("scale", scale)
     if not np.all(np.isfinite(s)) or np.any(s < 0):
         raise _core.KoopfastError(f"scale must be finite and >= 0 (use |x(0)|), got {s}")
-    return UniformNoise(np.zeros_like(s), float(c_arr) * s)
+    with np.errstate(over="ignore"):
+        high = float(c_arr) * s
+    try:
+        return UniformNoise(np.zeros_like(s), high)
+    except _core.NonFiniteError:
+        raise _core.NonFiniteError(
+            f"c * scale is too large: the noise bounds or moments overflow (c = {c!r})"
+        ) from None
 
 
 def _noise_for(X: np.ndarray, noise: NoiseModel, rng: np.random.Generator) -> np.ndarray:
@@ -361,10 +385,26 @@ def add_noise(
         raise TypeError(f"noise must be a noise model, got {type(noise).__name__}")
     gen = as_rng(rng)
     if isinstance(X, (list, tuple)):
-        trajs = [np.asarray(x, dtype=float) for x in X]
+        trajs = [_states(x, f"X[{k}]") for k, x in enumerate(X)]
         dXs = [_noise_for(x, noise, gen) for x in trajs]
-        noisy = [x + d for x, d in zip(trajs, dXs, strict=True)]
+        noisy = [_finite_sum(x, d, f"X[{k}]") for k, (x, d) in enumerate(zip(trajs, dXs, strict=True))]
         return (noisy, dXs) if return_noise else noisy
-    arr = np.asarray(X, dtype=float)
+    arr = _states(X, "X")
     dX = _noise_for(arr, noise, gen)
-    return (arr + dX, dX) if return_noise else arr + dX
+    noisy = _finite_sum(arr, dX, "X")
+    return (noisy, dX) if return_noise else noisy
+
+
+def _states(x, name: str) -> np.ndarray:
+    arr = as_real_array(x, name)
+    if not np.all(np.isfinite(arr)):
+        raise _core.NonFiniteError(f"{name} has NaN or infinite values")
+    return arr
+
+
+def _finite_sum(x: np.ndarray, d: np.ndarray, name: str) -> np.ndarray:
+    with np.errstate(over="ignore"):
+        out = x + d
+    if not np.all(np.isfinite(out)):
+        raise _core.NonFiniteError(f"{name} plus the noise overflows")
+    return out

@@ -30,6 +30,12 @@ class DeconvolutionWarning(UserWarning):
     message says why); the second-order mean was used instead."""
 
 
+def _check_word(value, name: str, accepted: tuple[str, ...]) -> None:
+    """A string option; its accepted values are checked by the core."""
+    if not isinstance(value, str):
+        raise TypeError(f"{name} must be one of {', '.join(map(repr, accepted))}, got {value!r}")
+
+
 def _fitted_with_data(model: EDMDc) -> _core.FittedModel:
     if not isinstance(model, EDMDc):
         raise TypeError(f"model must be a fitted koopfast EDMDc, got {type(model).__name__}")
@@ -196,6 +202,12 @@ class NoiseSensitivity:
             self.n_blocks,
             self.gap_tol,
         )
+        for what in ("delta_koopman", "clean_koopman", "ensemble"):
+            if not np.all(np.isfinite(getattr(self.core_, what))):
+                raise _core.NonFiniteError(
+                    f"the {self.core_.estimator} estimate has NaN or infinite values in {what}_ "
+                    "(training data or noise too large for float64?)"
+                )
         if self.core_.fallback_reason is not None:
             warnings.warn(
                 f"the {estimator} estimator is not available: {self.core_.fallback_reason}; "
@@ -289,11 +301,18 @@ class NoiseSensitivity:
     def eigen_tensors(self, max_q: int = 24):
         """The paper's per-element tensors ``c_lambda`` (Q,Q,Q), ``c_xi`` and ``c_w`` (Q,Q,Q,Q),
         indexed [q, a, b(, r)]. Q^4 numbers: for small Q and inspection only."""
-        return self.model._m().paper_tensors(check_count(max_q, "max_q", 1, 256))
+        max_q = check_count(max_q, "max_q", 1, 256)
+        if self.model.n_features_ > max_q:
+            raise _core.KoopfastError(
+                f"the per-element tensors hold Q^4 numbers: refused for Q = "
+                f"{self.model.n_features_} > max_q = {max_q}"
+            )
+        return self.model._m().paper_tensors(max_q)
 
     # -- prediction error ----------------------------------------------------------------------
     @staticmethod
     def _options(method, n_modes, horizon) -> tuple:
+        _check_word(method, "method", ("direct", "modal"))
         if n_modes is not None:
             n_modes = check_count(n_modes, "n_modes", 0, 2**31)
         return method, n_modes, check_count(horizon, "horizon", 1, 2**63 - 1)
@@ -310,6 +329,13 @@ class NoiseSensitivity:
         path falls back to the direct one with a warning (all modes) or refuses (truncated).
         """
         d, note = self.core_.error_matrix(*self._options(method, n_modes, horizon))
+        if not np.all(np.isfinite(d)):
+            # The modal formulas divide by eigenvalue gaps: a gap above gap_tol can still be tiny.
+            raise _core.NumericalError(
+                f"the {method} error matrix has NaN or infinite entries (eigenvalues closer than "
+                f"the precision allows: raise gap_tol = {self.gap_tol!r}, or use "
+                "method='direct'; or a horizon too long for this model)"
+            )
         _note(note)
         return d
 
@@ -333,8 +359,15 @@ class NoiseSensitivity:
         if self.model._custom:
             psi, single = self.model._user_features(x, u)
             s = self.core_.prediction_std_features(psi)
-            return s[0] if single else s
-        return self.core_.prediction_std(x, u)
+            s = s[0] if single else s
+        else:
+            s = self.core_.prediction_std(x, u)
+        # The core's root mean square squares the members' values, which overflows beyond ~1e154.
+        if not np.all(np.isfinite(s)):
+            raise _core.NonFiniteError(
+                "prediction_std overflows at these points (x or u far outside the training data?)"
+            )
+        return s
 
     def corrected_model(self) -> EDMDc:
         """The fitted model with the estimated clean operator ``clean_koopman_``."""
@@ -351,6 +384,7 @@ class NoiseSensitivity:
         """
         if self.model._custom:
             raise _core.KoopfastError("the online estimator needs a built-in (Rust) dictionary")
+        _check_word(outputs, "outputs", ("state", "all"))
         est, note = self.core_.online(outputs, *self._options(method, n_modes, 1)[:2])
         _note(note)
         return est

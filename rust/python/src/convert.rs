@@ -5,15 +5,17 @@ use faer::{c64, Mat, MatRef};
 use numpy::ndarray::{Array1, Array2, Array3, ArrayD, IxDyn};
 use numpy::npyffi::flags::NPY_ARRAY_WRITEABLE;
 use numpy::{
-    AllowTypeChange, IntoPyArray, PyArray, PyArray1, PyArray2, PyArray3, PyArrayDyn,
-    PyArrayLikeDyn, PyReadonlyArray2, PyUntypedArrayMethods,
+    IntoPyArray, PyArray, PyArray1, PyArray2, PyArray3, PyArrayDyn, PyArrayMethods,
+    PyReadonlyArray2, PyUntypedArrayMethods,
 };
 use pyo3::prelude::*;
 
 use crate::errors::ShapeError;
 
-/// A float64 array-like (any dtype, layout or nesting numpy can coerce), as contiguous row-major
-/// values with its shape. Borrowed from the caller's array when it already is contiguous float64.
+/// A float64 array-like (an array or nesting of real numbers: bool, integer or float, in any
+/// layout or byte order), as contiguous row-major values with its shape. Borrowed from the
+/// caller's array when it already is aligned float64; complex numbers (whose imaginary part a
+/// cast would drop), strings, dates and ragged nesting are a `TypeError` naming the argument.
 pub struct Values<'py> {
     array: numpy::PyReadonlyArrayDyn<'py, f64>,
     copy: Option<Vec<f64>>,
@@ -21,16 +23,11 @@ pub struct Values<'py> {
 
 impl<'py> Values<'py> {
     pub fn extract(obj: &Bound<'py, PyAny>, name: &str) -> PyResult<Self> {
-        let like: PyArrayLikeDyn<'py, f64, AllowTypeChange> = obj.extract().map_err(|_| {
-            pyo3::exceptions::PyTypeError::new_err(format!(
-                "{name} must be an array of numbers, got {}",
-                obj.get_type()
-                    .name()
-                    .map(|n| n.to_string())
-                    .unwrap_or_default()
-            ))
-        })?;
-        let array: numpy::PyReadonlyArrayDyn<'py, f64> = (*like).clone();
+        let array = match obj.cast::<PyArrayDyn<f64>>() {
+            // The common case, at no cost beyond the type check (the online step's path).
+            Ok(a) if a.is_aligned() => readonly_borrow(a, name)?,
+            _ => coerce(obj, name)?,
+        };
         // `as_slice` also accepts Fortran order; only C order is row-major.
         let copy = if array.is_c_contiguous() && array.as_slice().is_ok() {
             None
@@ -55,6 +52,53 @@ impl<'py> Values<'py> {
             None => self.array.as_slice().unwrap_or(&[]),
         }
     }
+}
+
+fn type_name(obj: &Bound<'_, PyAny>) -> String {
+    obj.get_type()
+        .name()
+        .map(|n| n.to_string())
+        .unwrap_or_default()
+}
+
+fn readonly_borrow<'py>(
+    a: &Bound<'py, PyArrayDyn<f64>>,
+    name: &str,
+) -> PyResult<numpy::PyReadonlyArrayDyn<'py, f64>> {
+    a.try_readonly()
+        .map_err(|e| pyo3::exceptions::PyTypeError::new_err(format!("{name} cannot be read: {e}")))
+}
+
+/// Anything but an aligned float64 array, through numpy: `asarray`, a check that its dtype holds
+/// real numbers (or Python objects, converted one by one), then an aligned C-contiguous float64
+/// copy.
+fn coerce<'py>(
+    obj: &Bound<'py, PyAny>,
+    name: &str,
+) -> PyResult<numpy::PyReadonlyArrayDyn<'py, f64>> {
+    let py = obj.py();
+    let np = py.import("numpy")?;
+    let refuse = |detail: String| {
+        pyo3::exceptions::PyTypeError::new_err(format!(
+            "{name} must be an array of real numbers, got {detail}"
+        ))
+    };
+    let arr = np
+        .call_method1("asarray", (obj,))
+        .map_err(|e| refuse(format!("{} ({e})", type_name(obj))))?;
+    let dtype = arr.getattr("dtype")?;
+    let kind: String = dtype.getattr("kind")?.extract()?;
+    if !matches!(kind.as_str(), "b" | "i" | "u" | "f" | "O") {
+        return Err(refuse(format!("{} of dtype {dtype}", type_name(obj))));
+    }
+    let kwargs = pyo3::types::PyDict::new(py);
+    kwargs.set_item("dtype", np.getattr("float64")?)?;
+    kwargs.set_item("requirements", "CA")?;
+    let f = np
+        .call_method("require", (arr,), Some(&kwargs))
+        .map_err(|e| refuse(format!("{} ({e})", type_name(obj))))?;
+    let f = f.cast_into::<PyArrayDyn<f64>>().map_err(PyErr::from)?;
+    readonly_borrow(&f, name)
 }
 
 /// Query points `z = [x, u]`: `x` (nx,) with `u` (nu,) for one point, or (n, nx) with (n, nu)
