@@ -38,11 +38,10 @@ import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
+import koopfast as kf  # noqa: E402
 from hypothesis import HealthCheck, event, given, note, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.control import currently_in_test_context  # noqa: E402
-
-import koopfast as kf  # noqa: E402
 
 _SCALE = float(os.environ.get("KOOPFAST_PROPERTY_SCALE", "1"))
 #: KOOPFAST_PROPERTY_RANDOM=1: a fresh random search instead of the fixed CI examples.
@@ -204,14 +203,22 @@ LAYOUTS = {
 }
 
 
+def _quiet_cast(f):
+    def cast(v):
+        with np.errstate(over="ignore", invalid="ignore"):
+            return f(v)
+
+    return cast
+
+
 def _as_bool(v):
     return v > np.median(v) if v.size else v.astype(bool)
 
 
 #: dtype -> values of that dtype made from float64 data (rounded, clipped into range).
 DTYPES = {
-    "float32": lambda v: v.astype(np.float32),
-    "float16": lambda v: v.astype(np.float16),
+    "float32": _quiet_cast(lambda v: v.astype(np.float32)),
+    "float16": _quiet_cast(lambda v: v.astype(np.float16)),
     "int64": lambda v: np.round(np.clip(v * 8, -(2.0**62), 2.0**62)).astype(np.int64),
     "int32": lambda v: np.round(np.clip(v * 8, -(2.0**31), 2.0**31 - 1)).astype(np.int32),
     "uint8": lambda v: np.round(np.clip(np.abs(v) * 8, 0, 255)).astype(np.uint8),
@@ -340,7 +347,8 @@ def problems(draw, min_pairs: int = 1, scales=SCALES, dicts=DICTS, max_lengths=(
     qu = rng.uniform(-1.2, 1.2, (n_q, nu)) * col[nx:]
     if draw(st.booleans()) and n_q > 1:
         # Far outside the data: large predictions may overflow (then an error is due).
-        qx[-1] *= draw(st.sampled_from([1e3, 1e50, 1e200]))
+        with np.errstate(over="ignore"):
+            qx[-1] *= draw(st.sampled_from([1e3, 1e50, 1e200]))
     centers = rng.uniform(-1, 1, (draw(st.integers(1, 4)), nz)) * col
     d = make_dictionary(draw(st.sampled_from(dicts)), nz, centers)
     as_list = n_traj > 1 or draw(st.booleans())
@@ -377,7 +385,7 @@ def single(p: Problem, i: int):
 
 
 # -- fit and evaluation ---------------------------------------------------------------------------
-@budget(120)
+@budget(1500)
 @given(p=problems(min_pairs=0), alpha=st.sampled_from([None, None, 1e-6, 1.0]))
 def test_fit_and_evaluate(p, alpha):
     note(repr(p))
@@ -410,7 +418,7 @@ def test_fit_and_evaluate(p, alpha):
             assert_same(sim[t + 1], nxt, f"rollout step {t}")
 
 
-@budget(60)
+@budget(500)
 @given(
     p=problems(min_pairs=1),
     layout=st.sampled_from(sorted(LAYOUTS)),
@@ -429,17 +437,21 @@ def test_fit_is_invariant_to_layout(p, layout, u_layout):
     assert_same(got, ref, f"fits on {layout} / {u_layout} and C-contiguous data")
 
 
-@budget(60)
-@given(p=problems(min_pairs=1, scales=[1.0, 1e-3, 1e3, 1e100]), dtype=st.sampled_from(sorted(DTYPES)))
+@budget(500)
+@given(
+    p=problems(min_pairs=1, scales=[1.0, 1e-3, 1e3, 1e100]), dtype=st.sampled_from(sorted(DTYPES))
+)
 def test_fit_is_invariant_to_dtype(p, dtype):
     note(repr(p))
     cast = DTYPES[dtype]
     xs = [cast(x) for x in p.xs]
     us = [cast(u) for u in p.us]
     ref = outcome(
-        lambda: fit_state(kf.EDMDc(p.dictionary).fit(*p.fit_args(
-            [x.astype(np.float64) for x in xs], [u.astype(np.float64) for u in us]
-        ))),
+        lambda: fit_state(
+            kf.EDMDc(p.dictionary).fit(
+                *p.fit_args([x.astype(np.float64) for x in xs], [u.astype(np.float64) for u in us])
+            )
+        ),
         FIT_NAMES,
     )
     got = outcome(lambda: fit_state(kf.EDMDc(p.dictionary).fit(*p.fit_args(xs, us))), FIT_NAMES)
@@ -464,7 +476,7 @@ def _query_calls(m, sens, est, single: bool):
     return calls
 
 
-@budget(40)
+@budget(400)
 @given(
     p=problems(min_pairs=20, scales=[1.0, 1e-3, 1e3]),
     layout=st.sampled_from(sorted(LAYOUTS)),
@@ -499,7 +511,7 @@ def test_queries_are_invariant_to_layout_and_dtype(p, layout, dtype, batch):
         assert_same(got, ref, f"{name} on {layout} {dtype} and on float64 C-contiguous points")
 
 
-@budget(50)
+@budget(400)
 @given(p=problems(min_pairs=1, scales=[1.0, 1.0, 1e-3, 1e3, "mixed"]), data=st.data())
 def test_fit_on_reordered_trajectories(p, data):
     """The sums of ``G`` and ``A`` run over the trajectories in their order, so another order
@@ -514,7 +526,13 @@ def test_fit_on_reordered_trajectories(p, data):
     if m1 is None:
         return
     p2 = Problem(
-        p.nx, p.nu, [p.xs[k] for k in perm], [p.us[k] for k in perm], p.dictionary, p.qx, p.qu,
+        p.nx,
+        p.nu,
+        [p.xs[k] for k in perm],
+        [p.us[k] for k in perm],
+        p.dictionary,
+        p.qx,
+        p.qu,
         True,
     )
     m2 = fitted(p2)
@@ -535,7 +553,9 @@ def test_fit_on_reordered_trajectories(p, data):
         y1, y2 = m1.predict_lifted(xs, u), m2.predict_lifted(xs, u)
         scale = max(np.abs(y1).max(), np.abs(np.hstack([xs, us])).max())
         assert np.abs(y1 - y2).max() <= 1e3 * eps * cond * scale, (
-            np.abs(y1 - y2).max(), cond, scale,
+            np.abs(y1 - y2).max(),
+            cond,
+            scale,
         )
 
 
@@ -550,8 +570,11 @@ _level = st.one_of(
 @st.composite
 def noises(draw, n: int):
     """A noise model on ``n`` coordinates (or one entry, broadcast)."""
-    kind = draw(st.sampled_from(["uniform", "uniform_degenerate", "gaussian", "gaussian_zero",
-                                 "sampled", "sampled_one"]))
+    kind = draw(
+        st.sampled_from(
+            ["uniform", "uniform_degenerate", "gaussian", "gaussian_zero", "sampled", "sampled_one"]
+        )
+    )
     width = draw(st.sampled_from([1, n]))
     vec = st.lists(_level, min_size=width, max_size=width).map(np.array)
     if kind == "uniform":
@@ -569,7 +592,7 @@ def noises(draw, n: int):
     return kf.SampledNoise(rng.normal(size=(s, n)) * draw(_level))
 
 
-@budget(80)
+@budget(500)
 @given(
     kind=st.sampled_from(["uniform", "gaussian", "sampled"]),
     a=st.lists(st.floats(-1e300, 1e300), min_size=1, max_size=4),
@@ -607,14 +630,34 @@ def test_noise_models(kind, a, b, n):
 
 # -- sensitivities and the online estimator -------------------------------------------------------
 ESTIMATORS = ["first_order", "second_order", "deconvolved"]
-SENS_NAMES = ("noise", "G", "K", "n_samples", "n_blocks", "dictionary", "covariance", "mean",
-              "estimator", "jackknife", "blocks", "pairs", "ensemble", "Gram", "delta")
+SENS_NAMES = (
+    "noise",
+    "G",
+    "K",
+    "n_samples",
+    "n_blocks",
+    "dictionary",
+    "covariance",
+    "mean",
+    "estimator",
+    "jackknife",
+    "blocks",
+    "pairs",
+    "ensemble",
+    "Gram",
+    "delta",
+)
 
 
 @st.composite
 def sensitivity_problems(draw):
-    p = draw(problems(min_pairs=2, scales=[1.0, 1.0, 1.0, 1e-3, 1e3, 1e-150, 1e100, "mixed"],
-                      max_lengths=(160, 60)))
+    p = draw(
+        problems(
+            min_pairs=2,
+            scales=[1.0, 1.0, 1.0, 1e-3, 1e3, 1e-150, 1e100, "mixed"],
+            max_lengths=(160, 60),
+        )
+    )
     on_inputs = p.nu > 0 and draw(st.booleans())
     noise = draw(noises(p.nx + (p.nu if on_inputs else 0)))
     opts = dict(
@@ -628,7 +671,7 @@ def sensitivity_problems(draw):
     return p, noise, opts
 
 
-@budget(120)
+@budget(1500)
 @given(case=sensitivity_problems(), horizon=st.integers(1, 40), n_modes=st.integers(1, 40))
 def test_sensitivity(case, horizon, n_modes):
     p, noise, opts = case
@@ -678,8 +721,13 @@ def test_sensitivity(case, horizon, n_modes):
             continue
         assert err.shape == (len(x), p.nx)
         for i in range(len(x)):
-            e1 = outcome(lambda i=i, method=method, kw=kw: sens.prediction_error(
-                *single(p, i), method=method, **kw), names, allowed)
+            e1 = outcome(
+                lambda i=i, method=method, kw=kw: sens.prediction_error(
+                    *single(p, i), method=method, **kw
+                ),
+                names,
+                allowed,
+            )
             if not isinstance(e1, Failed):
                 assert_same(err[i], e1, f"{method} {kw} prediction_error row {i}")
         # error(z) = Psi(z) D, up to the rounding of the product.
@@ -697,15 +745,17 @@ def test_sensitivity(case, horizon, n_modes):
     corrected = outcome(lambda: sens.corrected_model(), ("K",))
     if not isinstance(corrected, Failed):
         assert_same(corrected.koopman_operator_, sens.clean_koopman_, "the corrected model's K")
+    xb, ub = p.qx, p.qu
     for outputs in ("state", "all"):
         est = outcome(lambda outputs=outputs: sens.online(outputs), ("online", "K", "coefficients"))
         if isinstance(est, Failed):
             continue
         k = p.nx if outputs == "state" else nz
-        xb, ub = p.qx, p.qu
         batch = outcome(lambda est=est: est.step_batch(xb, ub), POINT_NAMES)
-        steps = [outcome(lambda est=est, i=i: est.step(xb[i], ub[i]), POINT_NAMES)
-                 for i in range(len(xb))]
+        steps = [
+            outcome(lambda est=est, i=i: est.step(xb[i], ub[i]), POINT_NAMES)
+            for i in range(len(xb))
+        ]
         if isinstance(batch, Failed):
             assert any(isinstance(s, Failed) for s in steps), "step_batch fails alone"
         else:
@@ -726,7 +776,7 @@ def test_sensitivity(case, horizon, n_modes):
             assert np.all(np.abs(s[0] - ref) <= tol)
 
 
-@budget(25)
+@budget(200)
 @given(
     p=problems(min_pairs=10, scales=[1.0, 1e-3, 1e3], dicts=["poly2", "trig", "gauss", "concat"]),
     n=st.sampled_from([0, 1, 63, 64, 65, 255, 256, 257, 700]),
@@ -757,8 +807,14 @@ def test_large_batches(p, n, split, seed):
     split = min(split, n)
     rows = sorted({0, n // 2, n - 1} & set(range(n)))
     calls = {
-        "predict": (lambda a, b: m.predict(a, b), lambda i: m.predict(x[i], u[i] if p.nu else None)),
-        "transform": (lambda a, b: m.transform(a, b), lambda i: m.transform(*single_at(x, u, p, i))),
+        "predict": (
+            lambda a, b: m.predict(a, b),
+            lambda i: m.predict(x[i], u[i] if p.nu else None),
+        ),
+        "transform": (
+            lambda a, b: m.transform(a, b),
+            lambda i: m.transform(*single_at(x, u, p, i)),
+        ),
         "prediction_error": (
             lambda a, b: sens.prediction_error(a, b, horizon=2),
             lambda i: sens.prediction_error(*single_at(x, u, p, i), horizon=2),
@@ -767,17 +823,23 @@ def test_large_batches(p, n, split, seed):
             lambda a, b: sens.prediction_std(a, b),
             lambda i: sens.prediction_std(*single_at(x, u, p, i)),
         ),
-        "step_batch": (lambda a, b: est.step_batch(a, b if p.nu else u[: len(a)]),
-                       lambda i: est.step(x[i], u[i])),
+        "step_batch": (
+            lambda a, b: est.step_batch(a, b if p.nu else u[: len(a)]),
+            lambda i: est.step(x[i], u[i]),
+        ),
     }
     for name, (batch, one) in calls.items():
         whole = outcome(lambda batch=batch: batch(x, uu), POINT_NAMES)
         if isinstance(whole, Failed):
             continue
-        parts = [outcome(lambda batch=batch, sl=sl: batch(x[sl], uu[sl] if p.nu else None),
-                         POINT_NAMES) for sl in (slice(0, split), slice(split, n))]
-        stacked = tuple(np.concatenate(c) for c in zip(*(q if isinstance(q, tuple) else (q,)
-                                                         for q in parts), strict=True))
+        parts = [
+            outcome(lambda batch=batch, sl=sl: batch(x[sl], uu[sl] if p.nu else None), POINT_NAMES)
+            for sl in (slice(0, split), slice(split, n))
+        ]
+        stacked = tuple(
+            np.concatenate(c)
+            for c in zip(*(q if isinstance(q, tuple) else (q,) for q in parts), strict=True)
+        )
         assert_same(whole if isinstance(whole, tuple) else (whole,), stacked, f"{name} halves")
         for i in rows:
             got = tuple(w[i] for w in whole) if isinstance(whole, tuple) else whole[i]
@@ -788,7 +850,7 @@ def single_at(x, u, p, i):
     return x[i], (u[i] if p.nu else None)
 
 
-@budget(30)
+@budget(250)
 @given(
     p=problems(min_pairs=10, scales=[1.0, 1e-3, 1e3], max_lengths=(120, 50)),
     layout=st.sampled_from(sorted(LAYOUTS)),
@@ -796,7 +858,9 @@ def single_at(x, u, p, i):
     kind=st.sampled_from(["uniform", "gaussian", "sampled"]),
     estimator=st.sampled_from(ESTIMATORS),
 )
-def test_noise_and_perturbations_are_invariant_to_layout_and_dtype(p, layout, dtype, kind, estimator):
+def test_noise_and_perturbations_are_invariant_to_layout_and_dtype(
+    p, layout, dtype, kind, estimator
+):
     """Noise parameters and ``delta_koopman``'s perturbations given in another layout or dtype
     give bitwise the results of the float64 C-contiguous values."""
     note(repr(p))
@@ -865,6 +929,8 @@ ARRAYS = [
     np.full((4, 2), np.inf),
     wrong(np.array([[1 + 1j, 0.0]] * 4)),
     wrong([[1 + 1j, 0.0]] * 4),
+    wrong([np.complex128(1 + 1j), 0.5]),  # a numpy complex scalar converts with a warning only
+    [True, 2.0],
     wrong(np.array([["a", "b"]] * 4)),
     wrong(np.array([["1", "2"]] * 4)),
     np.array([[None, 1.0]] * 4, dtype=object),
@@ -873,27 +939,80 @@ ARRAYS = [
     np.full((4, 2), 1e300),
     [[2**70, 1]] * 4,
 ]
-COUNTS = [-1, 0, 1, 2.5, 1.0, True, 2**31 + 1, 2**64, 2**70, -(2**70), "3", None,
-          np.int64(-1), np.uint64(2**64 - 1), float("nan"), 1e9, 1j, [3], np.array(3)]
+COUNTS = [
+    -1,
+    0,
+    1,
+    2.5,
+    1.0,
+    True,
+    2**31 + 1,
+    2**64,
+    2**70,
+    -(2**70),
+    "3",
+    None,
+    np.int64(-1),
+    np.uint64(2**64 - 1),
+    float("nan"),
+    1e9,
+    1j,
+    [3],
+    np.array(3),
+]
 #: Horizons: as COUNTS, without the ones that take minutes (the direct power sum and the modal
 #: path run in O(horizon) time; issue 9 item 2).
 HORIZONS = [h for h in COUNTS if not (isinstance(h, int) and 10**4 < h <= 2**63)] + [10**4]
-REALS = [float("nan"), float("inf"), -float("inf"), -1.0, 0.0, -0.0, "0.1", None, 1j, [0.1],
-         True, 2**70, 1e308, 1e-320, np.float32(0.5), np.array(0.5)]
+REALS = [
+    float("nan"),
+    float("inf"),
+    -float("inf"),
+    -1.0,
+    0.0,
+    -0.0,
+    "0.1",
+    None,
+    1j,
+    [0.1],
+    True,
+    2**70,
+    1e308,
+    1e-320,
+    np.float32(0.5),
+    np.array(0.5),
+]
 WORDS = ["bogus", "", None, 3, b"direct", "DIRECT", ["direct"], "modal "]
-SEEDS = [-1, 2**63, 2**70, 1.5, "seed", object(), None, True, np.random.SeedSequence(5),
-         np.random.default_rng(0), np.int8(-3)]
-NOISES = [None, 0.1, "uniform", kf.UniformNoise(0, [0.1, 0.1, 0.1, 0.1]),
-          kf.GaussianNoise([0, 0], [0.1, 0.2]), kf.SampledNoise(np.zeros((3, 5))),
-          kf.UniformNoise(0.0, 1e150)]
+SEEDS = [
+    -1,
+    2**63,
+    2**70,
+    1.5,
+    "seed",
+    object(),
+    None,
+    True,
+    np.random.SeedSequence(5),
+    np.random.default_rng(0),
+    np.int8(-3),
+]
+NOISES = [
+    None,
+    0.1,
+    "uniform",
+    kf.UniformNoise(0, [0.1, 0.1, 0.1, 0.1]),
+    kf.GaussianNoise([0, 0], [0.1, 0.2]),
+    kf.SampledNoise(np.zeros((3, 5))),
+    kf.UniformNoise(0.0, 1e150),
+]
 
 
 def _fixture_problem():
     rng = np.random.default_rng(5)
     X, U = _trajectory(rng, np.diag([0.9, 0.5]), np.ones((2, 1)), 120, 2, 1)
     m = kf.EDMDc(kf.Polynomial(2)).fit(X, U)
-    sens = kf.NoiseSensitivity(m, kf.UniformNoise(0.0, 0.01), "second_order", n_samples=3,
-                               random_state=0)
+    sens = kf.NoiseSensitivity(
+        m, kf.UniformNoise(0.0, 0.01), "second_order", n_samples=3, random_state=0
+    )
     return X, U, m, sens, sens.online()
 
 
@@ -914,8 +1033,9 @@ def _entries():
     x, u = X[:4], U[:4]
     fit = lambda **kw: kf.EDMDc(kf.Polynomial(2), **kw).fit(X, U)  # noqa: E731
     ns = lambda **kw: kf.NoiseSensitivity(  # noqa: E731
-        m, kw.pop("noise", kf.UniformNoise(0.0, 0.01)), **{"estimator": "second_order",
-                                                            "n_samples": 2, **kw}
+        m,
+        kw.pop("noise", kf.UniformNoise(0.0, 0.01)),
+        **{"estimator": "second_order", "n_samples": 2, **kw},
     )
     return [
         ("EDMDc.fit", "X", ARRAYS, lambda v: kf.EDMDc(kf.Polynomial(2)).fit(v, U[:4])),
@@ -925,16 +1045,36 @@ def _entries():
         ("EDMDc", "alpha", REALS, lambda v: fit(alpha=v)),
         ("EDMDc", "dictionary", [None, "poly", 3, kf.EDMDc()], lambda v: kf.EDMDc(v).fit(X, U)),
         ("Polynomial", "degree", COUNTS, lambda v: kf.EDMDc(kf.Polynomial(v)).fit(x, u)),
-        ("Trigonometric", "angles", [[0], [5], [-1], [0, 0], [1.0], "0", None, 3, [2**64], [True]],
-         lambda v: kf.EDMDc(kf.Trigonometric(angles=v)).fit(X, U)),
-        ("Trigonometric", "multipliers", [[0], [5], [-1], [0, 0], [1.5], "0", None, [2**64]],
-         lambda v: kf.EDMDc(kf.Trigonometric(angles=[0], multipliers=v)).fit(X, U)),
-        ("RadialBasis", "centers", ARRAYS,
-         lambda v: kf.EDMDc(kf.RadialBasis(v, kind="gaussian")).fit(X, U)),
-        ("RadialBasis", "kind", WORDS,
-         lambda v: kf.EDMDc(kf.RadialBasis(np.zeros((2, 3)), kind=v)).fit(X, U)),
-        ("RadialBasis", "epsilon", REALS,
-         lambda v: kf.EDMDc(kf.RadialBasis(np.zeros((2, 3)), "gaussian", v)).fit(X, U)),
+        (
+            "Trigonometric",
+            "angles",
+            [[0], [5], [-1], [0, 0], [1.0], "0", None, 3, [2**64], [True]],
+            lambda v: kf.EDMDc(kf.Trigonometric(angles=v)).fit(X, U),
+        ),
+        (
+            "Trigonometric",
+            "multipliers",
+            [[0], [5], [-1], [0, 0], [1.5], "0", None, [2**64]],
+            lambda v: kf.EDMDc(kf.Trigonometric(angles=[0], multipliers=v)).fit(X, U),
+        ),
+        (
+            "RadialBasis",
+            "centers",
+            ARRAYS,
+            lambda v: kf.EDMDc(kf.RadialBasis(v, kind="gaussian")).fit(X, U),
+        ),
+        (
+            "RadialBasis",
+            "kind",
+            WORDS,
+            lambda v: kf.EDMDc(kf.RadialBasis(np.zeros((2, 3)), kind=v)).fit(X, U),
+        ),
+        (
+            "RadialBasis",
+            "epsilon",
+            REALS,
+            lambda v: kf.EDMDc(kf.RadialBasis(np.zeros((2, 3)), "gaussian", v)).fit(X, U),
+        ),
         ("predict", "x", ARRAYS, lambda v: m.predict(v, u)),
         ("predict", "u", ARRAYS, lambda v: m.predict(x, v)),
         ("predict_lifted", "x", ARRAYS, lambda v: m.predict_lifted(v, u)),
@@ -950,8 +1090,12 @@ def _entries():
         ("NoiseSensitivity", "n_blocks", COUNTS, lambda v: ns(estimator="deconvolved", n_blocks=v)),
         ("NoiseSensitivity", "random_state", SEEDS, lambda v: ns(random_state=v)),
         ("NoiseSensitivity", "gap_tol", REALS, lambda v: ns(gap_tol=v)),
-        ("NoiseSensitivity", "model", [None, kf.EDMDc(), "m", m.model_], lambda v: kf.NoiseSensitivity(
-            v, kf.UniformNoise(0.0, 0.01))),
+        (
+            "NoiseSensitivity",
+            "model",
+            [None, kf.EDMDc(), "m", m.model_],
+            lambda v: kf.NoiseSensitivity(v, kf.UniformNoise(0.0, 0.01)),
+        ),
         ("UniformNoise", "low", REALS + ARRAYS, lambda v: kf.UniformNoise(v, 1.0)),
         ("UniformNoise", "high", REALS + ARRAYS, lambda v: kf.UniformNoise(0.0, v)),
         ("GaussianNoise", "mean", REALS + ARRAYS, lambda v: kf.GaussianNoise(v, 1.0)),
@@ -968,8 +1112,12 @@ def _entries():
         ("prediction_error", "x", ARRAYS, lambda v: sens.prediction_error(v, u)),
         ("prediction_error", "u", ARRAYS, lambda v: sens.prediction_error(x, v)),
         ("prediction_error", "horizon", HORIZONS, lambda v: sens.prediction_error(x, u, horizon=v)),
-        ("prediction_error", "n_modes", COUNTS,
-         lambda v: sens.prediction_error(x, u, method="modal", n_modes=v)),
+        (
+            "prediction_error",
+            "n_modes",
+            COUNTS,
+            lambda v: sens.prediction_error(x, u, method="modal", n_modes=v),
+        ),
         ("prediction_std", "x", ARRAYS, lambda v: sens.prediction_std(v, u)),
         ("online", "outputs", WORDS, lambda v: sens.online(v)),
         ("online", "method", WORDS, lambda v: sens.online("state", v)),
@@ -984,8 +1132,12 @@ def _entries():
         ("step_batch", "u", ARRAYS, lambda v: est.step_batch(x, v)),
         ("GramAccumulator", "nx", COUNTS, lambda v: kf.GramAccumulator(kf.EDMDc(), v, 1)),
         ("GramAccumulator", "nu", COUNTS, lambda v: kf.GramAccumulator(kf.EDMDc(), 2, v)),
-        ("GramAccumulator.add", "X", ARRAYS,
-         lambda v: kf.GramAccumulator(kf.EDMDc(kf.Polynomial(2)), 2, 1).add(v, U[:4])),
+        (
+            "GramAccumulator.add",
+            "X",
+            ARRAYS,
+            lambda v: kf.GramAccumulator(kf.EDMDc(kf.Polynomial(2)), 2, 1).add(v, U[:4]),
+        ),
     ]
 
 
@@ -1010,20 +1162,302 @@ ALIASES = {
 ENTRIES = _entries()
 
 
-@budget(600)
-@given(data=st.data())
-def test_hostile_arguments(data):
-    """One bad argument at a time, everything else valid: the call succeeds with finite results,
-    or raises a ``KoopfastError`` subclass or a ``TypeError`` whose message names the argument."""
-    entry, arg, pool, call = data.draw(st.sampled_from(ENTRIES), label="entry")
-    value = data.draw(st.sampled_from(pool), label=f"{entry}({arg}=...)")
+def _hostile(entry, arg, pool, call) -> list[str]:
+    """The values of ``pool`` for which ``call`` breaks the contract, with what went wrong."""
     names = ALIASES.get(arg, (arg,))
-    with warnings.catch_warnings(record=True) as seen:
-        warnings.simplefilter("always", np.exceptions.ComplexWarning)
-        with np.errstate(over="ignore", invalid="ignore"):
-            out = outcome(lambda: call(value), names, (kf.KoopfastError, TypeError))
-    assert not [w for w in seen if issubclass(w.category, np.exceptions.ComplexWarning)], (
-        "an imaginary part was dropped"
+    bad = []
+    for value in pool:
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always", np.exceptions.ComplexWarning)
+            try:
+                with np.errstate(over="ignore", invalid="ignore"):
+                    out = outcome(lambda v=value: call(v), names, (kf.KoopfastError, TypeError))
+            except AssertionError as e:
+                bad.append(f"{arg}={value!r}: {str(e).splitlines()[0]}")
+                continue
+        if any(issubclass(w.category, np.exceptions.ComplexWarning) for w in seen):
+            bad.append(f"{arg}={value!r}: an imaginary part was dropped")
+        elif any(value is w for w in WRONG_TYPE) and not isinstance(out, Failed):
+            bad.append(f"{arg}={value!r}: a wrong type was accepted")
+    return bad
+
+
+@pytest.mark.parametrize("entry", ENTRIES, ids=[f"{e[0]}-{e[1]}" for e in ENTRIES])
+def test_hostile_arguments(entry):
+    """One bad argument at a time (every value of its pool), everything else valid: the call
+    succeeds with finite results, or raises a ``KoopfastError`` subclass or a ``TypeError`` whose
+    message names the argument; a value of the wrong type is never accepted, and no imaginary
+    part is dropped."""
+    bad = _hostile(*entry)
+    assert not bad, f"{entry[0]}:\n" + "\n".join(bad)
+
+
+# -- regressions: the bugs this suite found, minimized --------------------------------------------
+def _hex(values) -> np.ndarray:
+    return np.array([[float.fromhex(v)] for v in values])
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: kf.UniformNoise(0.0, 1.35e154),  # variance (high - low)^2 / 12 overflows
+        lambda: kf.GaussianNoise(0.0, 1e155),
+        lambda: kf.SampledNoise([[1e308], [1e308]]),  # the sample mean overflows
+        lambda: kf.SampledNoise([[1e200], [-1e200]]),
+    ],
+)
+def test_regression_noise_moments_overflow(make):
+    with pytest.raises(kf.NonFiniteError, match="overflows"):
+        make()
+
+
+def _complex_calls():
+    X, U, m, sens, est = fixture_problem()
+    c2, c1 = np.array([[1 + 1j, 0.5]] * 4), np.array([1 + 1j, 0.5])
+    return {
+        "fit X": lambda: kf.EDMDc(kf.Polynomial(2)).fit(c2, U[:4]),
+        "fit U": lambda: kf.EDMDc(kf.Polynomial(2)).fit(X[:4], c2[:, :1]),
+        "UniformNoise high": lambda: kf.UniformNoise(0.0, c1),
+        "SampledNoise": lambda: kf.SampledNoise(c2),
+        "RadialBasis centers": lambda: kf.EDMDc(kf.RadialBasis(np.hstack([c2, c2[:, :1]]))).fit(
+            X, U
+        ),
+        "with_koopman_operator": lambda: m.with_koopman_operator(m.koopman_operator_ * (1 + 1j)),
+        "predict": lambda: m.predict(c2, U[:4]),
+        "transform": lambda: m.transform(np.hstack([c2, U[:4]])),
+        "prediction_error": lambda: sens.prediction_error(c2, U[:4]),
+        "step": lambda: est.step(c1, U[0]),
+        "step_batch": lambda: est.step_batch(c2, U[:4]),
+    }
+
+
+@pytest.mark.parametrize("name", sorted(_complex_calls()))
+def test_regression_complex_inputs_are_refused(name):
+    """numpy casts complex to float with only a ComplexWarning, dropping the imaginary part: both
+    the Python boundary and the binding refuse complex arrays instead."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", np.exceptions.ComplexWarning)
+        with pytest.raises(TypeError, match="must be an array of real numbers"):
+            _complex_calls()[name]()
+
+
+@pytest.mark.parametrize(
+    "value",
+    [
+        np.array([["1", "2"]] * 4),  # parsed as numbers by numpy
+        np.array(["2020-01-01"] * 8, dtype="datetime64[D]").reshape(4, 2),  # day counts
+        np.ones((4, 2), dtype="timedelta64[s]"),
+        [[1.0, 2.0], [3.0]],  # ragged: numpy's ValueError named nothing
+        {"a": 1},
+        object(),
+    ],
+    ids=["numeric-strings", "dates", "timedeltas", "ragged", "dict", "object"],
+)
+@pytest.mark.parametrize("where", ["fit X", "fit U", "UniformNoise", "predict", "step"])
+def test_regression_wrong_types_are_named_type_errors(where, value):
+    X, U, m, sens, est = fixture_problem()
+    call, name = {
+        "fit X": (lambda: kf.EDMDc(kf.Polynomial(2)).fit(value, U[:4]), "X"),
+        "fit U": (lambda: kf.EDMDc(kf.Polynomial(2)).fit(X[:4], value), "U"),
+        "UniformNoise": (lambda: kf.UniformNoise(value, 1.0), "low"),
+        "predict": (lambda: m.predict(value, U[:4]), "x"),
+        "step": (lambda: est.step(value, U[0]), "x"),
+    }[where]
+    with pytest.raises(TypeError, match=rf"^{name} must be an array of real numbers"):
+        call()
+
+
+def test_regression_unaligned_arrays_are_copied():
+    """An unaligned float64 array was read by the binding through a misaligned pointer (undefined
+    behaviour in Rust); it is now copied to an aligned array first."""
+    X, U, m, sens, est = fixture_problem()
+    x = _unaligned(X[:5])
+    assert not x.flags.aligned
+    assert_same(m.predict(x, U[:5]), m.predict(X[:5], U[:5]), "predict")
+    assert_same(est.step(x[0], U[0]), est.step(X[0], U[0]), "step")
+
+
+@pytest.mark.parametrize("rcond,alpha", [(2**70, None), (10**400, None), (1e-12, 10**400)])
+def test_regression_huge_integer_regularization(rcond, alpha):
+    """``np.isfinite(2**70)`` is a numpy TypeError naming nothing."""
+    X, U, *_ = fixture_problem()
+    with pytest.raises(kf.KoopfastError, match="alpha" if alpha else "rcond"):
+        kf.EDMDc(kf.Polynomial(2), rcond=rcond, alpha=alpha).fit(X, U)
+
+
+def test_regression_integer_alpha_beyond_int64_is_fine():
+    X, U, *_ = fixture_problem()
+    m = kf.EDMDc(kf.Polynomial(2), alpha=2**70).fit(X, U)
+    assert np.all(np.isfinite(m.koopman_operator_))
+
+
+@pytest.mark.parametrize(
+    "kw,name",
+    [
+        ({"kind": None}, "kind"),
+        ({"kind": 3}, "kind"),
+        ({"epsilon": None}, "epsilon"),
+        ({"epsilon": 1j}, "epsilon"),
+        ({"epsilon": [0.1]}, "epsilon"),
+    ],
+)
+def test_regression_radial_basis_option_types(kw, name):
+    X, U, *_ = fixture_problem()
+    with pytest.raises(TypeError, match=rf"^{name} must be"):
+        kf.EDMDc(kf.RadialBasis(np.zeros((2, 3)), **{"kind": "gaussian", **kw})).fit(X, U)
+
+
+@pytest.mark.parametrize("value", [None, 3, b"direct", ["direct"]])
+def test_regression_string_options_types(value):
+    *_, sens, _ = fixture_problem()
+    with pytest.raises(TypeError, match="^method must be"):
+        sens.error_matrix(value)
+    with pytest.raises(TypeError, match="^method must be"):
+        sens.prediction_error(np.zeros(2), np.zeros(1), method=value)
+    with pytest.raises(TypeError, match="^outputs must be"):
+        sens.online(value)
+
+
+def test_regression_eigen_tensors_names_max_q():
+    *_, sens, _ = fixture_problem()
+    with pytest.raises(kf.KoopfastError, match="max_q = 1"):
+        sens.eigen_tensors(max_q=1)
+
+
+@pytest.mark.parametrize(
+    "nx,nu,exc,name",
+    [
+        (2**64, 1, kf.KoopfastError, "nx"),
+        (-1, 1, kf.KoopfastError, "nx"),
+        (2, -1, kf.KoopfastError, "nu"),
+        (2, np.int64(-1), kf.KoopfastError, "nu"),
+        (1e9, 1, TypeError, "nx"),  # was silently int(1e9)
+        (float("nan"), 1, TypeError, "nx"),
+        (None, 1, TypeError, "nx"),
+    ],
+)
+def test_regression_gram_accumulator_counts(nx, nu, exc, name):
+    with pytest.raises(exc, match=rf"^{name} must be"):
+        kf.GramAccumulator(kf.EDMDc(), nx, nu)
+
+
+def test_regression_paper_uniform_overflow_names_c_and_scale():
+    with pytest.raises(kf.NonFiniteError, match=r"c \* scale"):
+        kf.paper_uniform(1e308, [1.0, 2.0])
+
+
+def test_regression_add_noise():
+    X = np.zeros((4, 2))
+    X[1, 1] = np.nan
+    with pytest.raises(kf.NonFiniteError, match="^X has NaN"):
+        kf.add_noise(X, kf.UniformNoise(0, 1), rng=0)
+    with pytest.raises(kf.NonFiniteError, match=r"^X\[0\] plus the noise overflows"):
+        kf.add_noise([np.full((3, 1), 1.75e308)], kf.UniformNoise(1e307, 1e307), rng=0)
+    with pytest.raises(kf.KoopfastError, match="^rng must be a seed >= 0"):
+        kf.add_noise(np.zeros((4, 2)), kf.UniformNoise(0, 1), rng=-1)
+
+
+def test_regression_ragged_inputs_list():
+    X, U, *_ = fixture_problem()
+    with pytest.raises(TypeError, match="^U must be an array of real numbers"):
+        kf.EDMDc(kf.Polynomial(2)).fit(X[:2], [[1.0, 2.0], [3.0]])
+
+
+def _far_point_problem():
+    X = np.array([[-0.46042657], [-0.1942096], [-0.09155573]])
+    m = kf.EDMDc(kf.Polynomial(1)).fit(X)
+    sens = kf.NoiseSensitivity(
+        m, kf.UniformNoise(0.0, 1e-12), "first_order", n_samples=1, random_state=0
     )
-    if any(value is w for w in WRONG_TYPE):
-        assert isinstance(out, Failed), f"{entry} accepted {arg}={value!r}"
+    return m, sens, np.array([[0.99], [2.56e199]])
+
+
+def test_regression_prediction_std_overflow_is_an_error():
+    """The band's std at a far (finite) point was returned as inf without an error."""
+    m, sens, x = _far_point_problem()
+    assert np.all(np.isfinite(sens.prediction_error(x)))
+    with pytest.raises(kf.NonFiniteError, match="prediction_std overflows"):
+        sens.prediction_std(x)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="core: ensemble_rms (rust/core/src/online.rs) squares the members' values, which "
+    "overflows beyond ~1.3e154 although the root mean square is representable",
+)
+def test_regression_prediction_std_at_a_far_point_is_finite():
+    m, sens, x = _far_point_problem()
+    member = sens.ensemble_[0, :, 0]
+    expected = np.abs(m.transform(x[1]) @ member)  # one member: the std is |Psi D_1|
+    np.testing.assert_allclose(sens.prediction_std(x[1]), [expected], rtol=1e-12)
+    _, _, std = sens.online().step(x[1], np.zeros(0))
+    np.testing.assert_allclose(std, [expected], rtol=1e-12)
+
+
+def _subnormal_gap_problem():
+    X = _hex(["-0x1.81d4fa0f17c0ap-500", "-0x1.457d99b049e39p-501", "-0x1.32e3f1ce8808fp-502"])
+    m = kf.EDMDc(kf.Trigonometric(angles=[0], multipliers=[0])).fit(X)
+    sens = kf.NoiseSensitivity(
+        m, kf.UniformNoise(0.0, 0.0), "first_order", n_samples=0, gap_tol=0.0
+    )
+    return m, sens
+
+
+def test_regression_modal_error_matrix_nan_is_an_error():
+    """Two distinct subnormal eigenvalues (gap 5e-324 > gap_tol = 0): the modal error matrix was
+    NaN (``0 / (lambda_q - lambda_j)`` overflowing) without an error."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kf.RankWarning)
+        m, sens = _subnormal_gap_problem()
+    assert not np.any(sens.delta_koopman_)
+    assert not np.any(sens.error_matrix("direct"))
+    with pytest.raises(kf.NumericalError, match="gap_tol"):
+        sens.error_matrix("modal")
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="core: the modal formulas divide by eigenvalue gaps above gap_tol without checking "
+    "that 1 / gap is finite (NoiseSensitivity::error_matrix / EigenSensitivity)",
+)
+def test_regression_modal_error_matrix_of_a_zero_shift_is_zero():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kf.RankWarning)
+        m, sens = _subnormal_gap_problem()
+    np.testing.assert_array_equal(sens.error_matrix("modal"), 0.0)
+
+
+_HUGE_X = ["-0x1.0d722eac58934p+331", "-0x1.c69cfda5f6094p+329", "-0x1.aca26108dcc3fp+328"]
+
+
+@pytest.mark.parametrize("estimator", ESTIMATORS)
+def test_regression_ensemble_nan_is_an_error(estimator):
+    """Data of magnitude 4.6e99 and a rank-deficient G: the ensemble members were NaN (for zero
+    noise too) without an error."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = kf.EDMDc(kf.Trigonometric(angles=[0], multipliers=[0])).fit(_hex(_HUGE_X))
+        with pytest.raises(kf.NonFiniteError, match="ensemble_"):
+            kf.NoiseSensitivity(m, kf.UniformNoise(0.0, 0.0), estimator, n_samples=1)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="core: noise_ensemble (rust/core/src/sensitivity.rs) forms inf * 0 at features of "
+    "magnitude ~1e99 with a null-space projector; zero noise should give zero members",
+)
+def test_regression_ensemble_of_zero_noise_is_zero():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = kf.EDMDc(kf.Trigonometric(angles=[0], multipliers=[0])).fit(_hex(_HUGE_X))
+        s = kf.NoiseSensitivity(m, kf.UniformNoise(0.0, 0.0), "first_order", n_samples=1)
+    np.testing.assert_array_equal(s.ensemble_, 0.0)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="core: the uniform mean is (low + high) / 2 (rust/core/src/noise.rs), which overflows "
+    "for bounds near the float maximum; low / 2 + high / 2 does not",
+)
+def test_regression_uniform_mean_near_the_float_maximum():
+    np.testing.assert_array_equal(kf.UniformNoise(1e308, 1e308).mean, [1e308])

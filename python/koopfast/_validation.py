@@ -8,7 +8,6 @@ import numpy as np
 
 from ._core import KoopfastError, NonFiniteError, ShapeError
 
-
 #: dtype kinds of real numbers: bool, signed and unsigned integers, floats (``O``: Python objects,
 #: converted one by one).
 _REAL_KINDS = "biuf"
@@ -26,7 +25,9 @@ def as_real_array(a, name: str) -> np.ndarray:
         if kind in _REAL_KINDS or kind == "O":
             return arr.astype(np.float64, copy=False)
     except (TypeError, ValueError) as e:
-        raise TypeError(f"{name} must be an array of real numbers, got {_describe(a)}: {e}") from None
+        raise TypeError(
+            f"{name} must be an array of real numbers, got {_describe(a)}: {e}"
+        ) from None
     raise TypeError(f"{name} must be an array of real numbers, got {_describe(a)}")
 
 

@@ -387,7 +387,9 @@ def add_noise(
     if isinstance(X, (list, tuple)):
         trajs = [_states(x, f"X[{k}]") for k, x in enumerate(X)]
         dXs = [_noise_for(x, noise, gen) for x in trajs]
-        noisy = [_finite_sum(x, d, f"X[{k}]") for k, (x, d) in enumerate(zip(trajs, dXs, strict=True))]
+        noisy = [
+            _finite_sum(x, d, f"X[{k}]") for k, (x, d) in enumerate(zip(trajs, dXs, strict=True))
+        ]
         return (noisy, dXs) if return_noise else noisy
     arr = _states(X, "X")
     dX = _noise_for(arr, noise, gen)

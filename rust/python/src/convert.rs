@@ -17,8 +17,9 @@ use crate::errors::ShapeError;
 /// caller's array when it already is aligned float64; complex numbers (whose imaginary part a
 /// cast would drop), strings, dates and ragged nesting are a `TypeError` naming the argument.
 pub struct Values<'py> {
-    array: numpy::PyReadonlyArrayDyn<'py, f64>,
+    array: Option<numpy::PyReadonlyArrayDyn<'py, f64>>,
     copy: Option<Vec<f64>>,
+    shape: Vec<usize>,
 }
 
 impl<'py> Values<'py> {
@@ -26,7 +27,17 @@ impl<'py> Values<'py> {
         let array = match obj.cast::<PyArrayDyn<f64>>() {
             // The common case, at no cost beyond the type check (the online step's path).
             Ok(a) if a.is_aligned() => readonly_borrow(a, name)?,
-            _ => coerce(obj, name)?,
+            _ => {
+                // A flat list of Python floats and ints (a state given by hand) skips numpy.
+                if let Some(v) = flat_numbers(obj) {
+                    return Ok(Values {
+                        array: None,
+                        shape: vec![v.len()],
+                        copy: Some(v),
+                    });
+                }
+                coerce(obj, name)?
+            }
         };
         // `as_slice` also accepts Fortran order; only C order is row-major.
         let copy = if array.is_c_contiguous() && array.as_slice().is_ok() {
@@ -34,24 +45,53 @@ impl<'py> Values<'py> {
         } else {
             Some(array.as_array().iter().copied().collect())
         };
-        Ok(Values { array, copy })
+        Ok(Values {
+            shape: array.shape().to_vec(),
+            array: Some(array),
+            copy,
+        })
     }
 
     pub fn shape(&self) -> &[usize] {
-        self.array.shape()
+        &self.shape
     }
 
     pub fn ndim(&self) -> usize {
-        self.array.ndim()
+        self.shape.len()
     }
 
     pub fn slice(&self) -> &[f64] {
-        match &self.copy {
-            Some(c) => c,
+        match (&self.copy, &self.array) {
+            (Some(c), _) => c,
             // Contiguous: checked at extraction.
-            None => self.array.as_slice().unwrap_or(&[]),
+            (None, Some(a)) => a.as_slice().unwrap_or(&[]),
+            (None, None) => &[],
         }
     }
+}
+
+/// The values of a list or tuple whose items are all exactly Python floats or ints (no bool, no
+/// numpy scalar, no nesting), or None (then numpy converts it). An int beyond the float range is
+/// left to numpy too.
+fn flat_numbers(obj: &Bound<'_, PyAny>) -> Option<Vec<f64>> {
+    use pyo3::types::{PyFloat, PyInt, PyList, PyTuple};
+    let items = if let Ok(l) = obj.cast::<PyList>() {
+        l.iter().collect::<Vec<_>>()
+    } else if let Ok(t) = obj.cast::<PyTuple>() {
+        t.iter().collect::<Vec<_>>()
+    } else {
+        return None;
+    };
+    items
+        .iter()
+        .map(|item| {
+            if item.is_exact_instance_of::<PyFloat>() || item.is_exact_instance_of::<PyInt>() {
+                item.extract::<f64>().ok()
+            } else {
+                None
+            }
+        })
+        .collect()
 }
 
 fn type_name(obj: &Bound<'_, PyAny>) -> String {
