@@ -34,14 +34,12 @@ import re
 import warnings
 from dataclasses import dataclass
 
+import koopfast as kf
 import numpy as np
 import pytest
-
-hypothesis = pytest.importorskip("hypothesis")
-import koopfast as kf  # noqa: E402
-from hypothesis import HealthCheck, event, given, note, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-from hypothesis.control import currently_in_test_context  # noqa: E402
+from hypothesis import HealthCheck, event, given, note, settings
+from hypothesis import strategies as st
+from hypothesis.control import currently_in_test_context
 
 _SCALE = float(os.environ.get("KOOPFAST_PROPERTY_SCALE", "1"))
 #: KOOPFAST_PROPERTY_RANDOM=1: a fresh random search instead of the fixed CI examples.
@@ -261,12 +259,13 @@ class Problem:
     qx: np.ndarray  # query states (n, nx)
     qu: np.ndarray  # query inputs (n, nu)
     as_list: bool  # fit on the list (else on the one array)
+    omit_u: bool = False  # an autonomous list fitted with U=None
 
     def fit_args(self, xs=None, us=None):
         xs = self.xs if xs is None else xs
         us = self.us if us is None else us
         if self.as_list:
-            return xs, (None if self.nu == 0 and self.as_list == "no_u" else us)
+            return xs, (None if self.omit_u else us)
         return xs[0], us[0]
 
     @property
@@ -281,7 +280,7 @@ class Problem:
         return (
             f"Problem(nx={self.nx}, nu={self.nu}, lengths={lens}, dictionary={self.dictionary!r}, "
             f"max|x|={max((np.abs(x).max() for x in self.xs if x.size), default=0):.3g}, "
-            f"queries={len(self.qx)}, as_list={self.as_list})"
+            f"queries={len(self.qx)}, as_list={self.as_list}, omit_u={self.omit_u})"
         )
 
 
@@ -306,11 +305,16 @@ def problems(draw, min_pairs: int = 1, scales=SCALES, dicts=DICTS, max_lengths=(
     n_traj = draw(st.integers(1, 4))
     single_max, multi_max = max_lengths
     if n_traj == 1:
-        lengths = [draw(st.integers(1, single_max))]
+        # Now and then a lone snapshot (no pair): integers(1, ...) alone favours its bound 1.
+        lone = draw(st.integers(0, 9)) == 7
+        lengths = [1 if lone else draw(st.integers(2, single_max))]
     else:
         lengths = draw(
             st.lists(
-                st.one_of(st.just(1), st.integers(2, multi_max)), min_size=n_traj, max_size=n_traj
+                # Now and then a single snapshot (no pair of its own).
+                st.one_of(st.integers(2, multi_max), st.integers(2, multi_max), st.just(1)),
+                min_size=n_traj,
+                max_size=n_traj,
             )
         )
     if sum(max(n - 1, 0) for n in lengths) < min_pairs:
@@ -352,9 +356,8 @@ def problems(draw, min_pairs: int = 1, scales=SCALES, dicts=DICTS, max_lengths=(
     centers = rng.uniform(-1, 1, (draw(st.integers(1, 4)), nz)) * col
     d = make_dictionary(draw(st.sampled_from(dicts)), nz, centers)
     as_list = n_traj > 1 or draw(st.booleans())
-    if as_list and nu == 0 and draw(st.booleans()):
-        as_list = "no_u"
-    return Problem(nx, nu, xs, us, d, qx, qu, as_list)
+    omit_u = as_list and nu == 0 and draw(st.booleans())
+    return Problem(nx, nu, xs, us, d, qx, qu, as_list, omit_u)
 
 
 FIT_NAMES = ("X", "U", "G", "K", "z", "x", "dictionary", "snapshot", "pairs", "features")
@@ -375,7 +378,7 @@ def fitted(p: Problem, **kw):
     return m
 
 
-def queries(p: Problem, m):
+def queries(p: Problem):
     """The query points as (x, u) batch arguments (u None for an autonomous model)."""
     return p.qx, (p.qu if p.nu else None)
 
@@ -393,7 +396,7 @@ def test_fit_and_evaluate(p, alpha):
     if m is None:
         return
     spec = outcome(lambda: (m.eigenvalues_, m.eigenvectors_, m.left_eigenvectors_), ("K",))
-    x, u = queries(p, m)
+    x, u = queries(p)
     for name in ("predict", "predict_lifted", "transform"):
         f = getattr(m, name)
         batch = outcome(lambda f=f: f(x, u), POINT_NAMES)
@@ -545,6 +548,7 @@ def test_fit_on_reordered_trajectories(p, data):
     sv = m1.singular_values_
     cond = sv[0] / sv[-1] if sv[-1] > 0 else np.inf
     note(f"cond(G) = {cond:.3g}")
+    event("predictions compared" if cond < 1e8 else "ill-conditioned G: sums compared only")
     if cond < 1e8:
         assert m1.rank_ == m2.rank_
         xs = np.vstack(p.xs)
@@ -692,7 +696,7 @@ def test_sensitivity(case, horizon, n_modes):
     assert_finite((sens.delta_koopman_, sens.clean_koopman_, sens.ensemble_))
     assert sens.delta_koopman_.shape == (q, q)
     assert sens.ensemble_.shape[1:] == (q, nz)
-    x, u = queries(p, m)
+    x, u = queries(p)
     names = POINT_NAMES + ("horizon", "n_modes", "K", "power", "error", "modal", "eigenvalues")
     n_modes = min(n_modes, q)
     for method, kw in (
