@@ -1,5 +1,6 @@
 """Type stubs of the compiled Rust core (koopfast._core). Arrays are float64 unless noted; array
-arguments accept any array-like numpy can convert; returned arrays are fresh and read-only."""
+arguments accept any array-like of real numbers (bool, integer, float; any layout or byte order;
+complex numbers, strings and dates are a TypeError); returned arrays are fresh and read-only."""
 
 from typing import TypeAlias, final
 
