@@ -194,7 +194,7 @@ pub fn check_support(fm: &dyn FeatureMap, noise: &NoiseModel, nx: usize, nu: usi
 }
 
 /// Fits the deconvolved EDMDc on noisy `data` in one streaming pass, with a block jackknife over
-/// `n_blocks` groups (`n_blocks = 1`: no jackknife).
+/// `n_blocks` groups (`n_blocks = 1`: no jackknife; at most one group per pair).
 pub fn deconvolved_fit(
     fm: &dyn FeatureMap,
     data: &Data,
@@ -203,6 +203,8 @@ pub fn deconvolved_fit(
     n_blocks: usize,
 ) -> Result<DeconvolvedFit> {
     reg.validate()?;
+    // A block needs at least one pair: with fewer pairs than blocks, one block per pair.
+    let n_blocks = n_blocks.min(data.n_pairs()).max(1);
     let mut acc = DeconvolvedAccumulator::new(fm, noise, data.nx, data.nu, n_blocks)?;
     acc.accumulate(data)?;
     acc.fit(reg)
@@ -369,7 +371,7 @@ impl DeconvolvedAccumulator {
         });
         if bad {
             return Err(KoopError::NonFinite(
-                "the deconvolved estimators are NaN or infinite on the data (values too large?)"
+                "the deconvolved estimators of the features are NaN or infinite on the data: the data or the noise moments are too large for float64"
                     .into(),
             ));
         }
