@@ -1376,20 +1376,9 @@ def _far_point_problem():
     return m, sens, np.array([[0.99], [2.56e199]])
 
 
-def test_regression_prediction_std_overflow_is_an_error():
-    """The band's std at a far (finite) point was returned as inf without an error."""
-    m, sens, x = _far_point_problem()
-    assert np.all(np.isfinite(sens.prediction_error(x)))
-    with pytest.raises(kf.NonFiniteError, match="prediction_std overflows"):
-        sens.prediction_std(x)
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="core: ensemble_rms (rust/core/src/online.rs) squares the members' values, which "
-    "overflows beyond ~1.3e154 although the root mean square is representable",
-)
 def test_regression_prediction_std_at_a_far_point_is_finite():
+    """The band's std at a far (finite) point overflowed (the members' squares exceed the float
+    range although their root mean square does not)."""
     m, sens, x = _far_point_problem()
     member = sens.ensemble_[0, :, 0]
     expected = np.abs(m.transform(x[1]) @ member)  # one member: the std is |Psi D_1|
@@ -1459,10 +1448,6 @@ def test_regression_ensemble_of_zero_noise_is_zero():
     np.testing.assert_array_equal(s.ensemble_, 0.0)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core: the uniform mean is (low + high) / 2 (rust/core/src/noise.rs), which overflows "
-    "for bounds near the float maximum; low / 2 + high / 2 does not",
-)
 def test_regression_uniform_mean_near_the_float_maximum():
+    """The uniform mean was (low + high) / 2, which overflows near the float maximum."""
     np.testing.assert_array_equal(kf.UniformNoise(1e308, 1e308).mean, [1e308])

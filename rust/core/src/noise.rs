@@ -67,9 +67,11 @@ impl NoiseModel {
     /// Per-state mean `mu` (nx).
     pub fn mean(&self) -> Vec<f64> {
         match self {
-            NoiseModel::Uniform { low, high } => {
-                low.iter().zip(high).map(|(l, h)| 0.5 * (l + h)).collect()
-            }
+            NoiseModel::Uniform { low, high } => low
+                .iter()
+                .zip(high)
+                .map(|(l, h)| 0.5 * l + 0.5 * h)
+                .collect(),
             NoiseModel::Gaussian { mean, .. } => mean.clone(),
             NoiseModel::Samples { rows, nx } => {
                 let n = rows.len() / nx;

@@ -188,16 +188,23 @@ impl OnlineEstimator {
 /// `v[s * nz + i]` (zero without members). The spread of every ensemble and jackknife band.
 pub fn ensemble_rms(v: &[f64], nz: usize, n_samples: usize, std: &mut [f64]) {
     for (i, s) in std.iter_mut().enumerate() {
+        if n_samples == 0 {
+            *s = 0.0;
+            continue;
+        }
         let mut acc = 0.0;
         for k in 0..n_samples {
             let x = v[k * nz + i];
             acc += x * x;
         }
-        *s = if n_samples > 0 {
-            (acc / n_samples as f64).sqrt()
-        } else {
-            0.0
-        };
+        if !acc.is_finite() {
+            // Squares beyond the float range: rescale by the largest member (the rare path).
+            let m = (0..n_samples).fold(0.0f64, |m, k| m.max(v[k * nz + i].abs()));
+            let sum: f64 = (0..n_samples).map(|k| (v[k * nz + i] / m).powi(2)).sum();
+            *s = m * (sum / n_samples as f64).sqrt();
+            continue;
+        }
+        *s = (acc / n_samples as f64).sqrt();
     }
 }
 
