@@ -241,6 +241,15 @@ pub fn delta_koopman(
 
 /// The expected `dK` under `noise` (per-snapshot mean `mu`, covariance `S`), to first or second
 /// order, evaluated on the (noisy) training data.
+///
+/// For a dictionary closed under differentiation (polynomials, trigonometric, and concatenations
+/// of them; [`Dictionary::derivative_operators`]) `E[dPsi_m] = D_E Psi_m` and `J_m C_k = D_k Psi_m`
+/// with constant `Q x Q` matrices, so every sum over snapshots is a product with the fit's `G` or
+/// `A` (`M E[dG] = D_E (M G) + (M G) D_E^T + sum_k D_k (M G) D_k^T`, ...): order 2 needs no pass
+/// over the data. Other dictionaries, and order 1, take one streaming pass. `fit` must be the fit
+/// of `data`.
+///
+/// [`Dictionary::derivative_operators`]: crate::dictionary::Dictionary::derivative_operators
 pub fn noise_mean_delta_koopman(
     fm: &dyn FeatureMap,
     data: &Data,
@@ -248,16 +257,68 @@ pub fn noise_mean_delta_koopman(
     noise: &NoiseModel,
     order: Order,
 ) -> Result<DeltaKoopman> {
+    noise_mean_impl(fm, data, fit, noise, order, false)
+}
+
+/// As [`noise_mean_delta_koopman`], with the second-order terms of an expansion evaluated at the
+/// NOISY data: `S` replaced by `S - mu mu^T` (in `E[dPsi]` and `sum J S J^T`) and the lag-one term
+/// `- sum_m J_m mu mu^T J_m+1^T` added to `E[dA]`, which removes the copies of `J mu mu^T J^T`
+/// that the first-order terms pick up at noisy data (method.md's caution). Second order only.
+pub fn noise_mean_delta_koopman_noisy(
+    fm: &dyn FeatureMap,
+    data: &Data,
+    fit: &EdmdFit,
+    noise: &NoiseModel,
+) -> Result<DeltaKoopman> {
+    noise_mean_impl(fm, data, fit, noise, Order::Second, true)
+}
+
+fn noise_mean_impl(
+    fm: &dyn FeatureMap,
+    data: &Data,
+    fit: &EdmdFit,
+    noise: &NoiseModel,
+    order: Order,
+    at_noisy: bool,
+) -> Result<DeltaKoopman> {
     let nx = noisy_coordinates(noise, data)?;
     if order == Order::Second && !fm.has_hessian() {
         return Err(KoopError::InvalidArgument(
             "order=2 needs second derivatives of the dictionary, which this user dictionary does not give".into(),
         ));
     }
+    check_features(fm, data)?;
     let (mu, s) = (noise.mean(), noise.covariance());
     let nz = data.nz();
     let q = fm.n_features();
     let second = order == Order::Second;
+    // Order 1 keeps the streaming pass: it then equals `delta_koopman` of the constant shift
+    // `mu` to the last bit (the same arithmetic), which rounding-level differences in `dG`,
+    // amplified by cond(G)^2 in `dK`, would break.
+    let closed = if second {
+        fm.dictionary()
+            .and_then(crate::dictionary::Dictionary::derivative_operators)
+    } else {
+        None
+    };
+    if let Some(ops) = closed {
+        if fit.n_pairs != data.n_pairs() || fit.g.nrows() != q {
+            return Err(KoopError::InvalidArgument(format!(
+                "the fit ({} pairs, Q = {}) is not the fit of these data ({} pairs, Q = {q})",
+                fit.n_pairs,
+                fit.g.nrows(),
+                data.n_pairs()
+            )));
+        }
+        let d = closed_noise_mean_gram(&ops, fit, &mu, second.then_some(&s), at_noisy)?;
+        return delta_koopman_from_gram(fit, d);
+    }
+    if at_noisy {
+        return Err(KoopError::Unsupported(
+            "the noisy-data second-order form needs a dictionary closed under differentiation"
+                .into(),
+        ));
+    }
     let root = if second { Some(psd_sqrt(&s)?) } else { None };
     let d = delta_gram_pass(fm, data, second, root.as_ref(), |_, _, jac, hess, out| {
         for qq in 0..q {
@@ -279,6 +340,51 @@ pub fn noise_mean_delta_koopman(
         }
     })?;
     delta_koopman_from_gram(fit, d)
+}
+
+/// The noise-mean `dG`, `dA` from derivative operators and the fit's `G`, `A` (see
+/// [`noise_mean_delta_koopman`]); `s = None` for first order.
+fn closed_noise_mean_gram(
+    ops: &crate::dictionary::DerivativeOperators,
+    fit: &EdmdFit,
+    mu: &[f64],
+    s: Option<&Mat<f64>>,
+    at_noisy: bool,
+) -> Result<DeltaGram> {
+    let q = fit.g.nrows();
+    let n = mu.len();
+    let (g, a) = (fit.g.as_ref(), fit.a.as_ref());
+    // Second-moment matrix of the expansion: S (clean data) or S - mu mu^T (noisy data).
+    let s_eff: Vec<f64> = match s {
+        Some(s) => (0..n * n)
+            .map(|k| {
+                let (i, j) = (k / n, k % n);
+                s[(i, j)] - if at_noisy { mu[i] * mu[j] } else { 0.0 }
+            })
+            .collect(),
+        None => Vec::new(),
+    };
+    let de = ops.combine(q, mu, &s_eff);
+    let deg = &de * g;
+    let mut dg = &deg + deg.transpose();
+    let dea = &de * a;
+    let mut da = &dea + a * de.transpose();
+    if let Some(s) = s {
+        // sum_m J_m S J_m^T = sum_k D_k (M G) D_k^T, D_k = sum_i C_ik D_i, C C^T = S.
+        let c = psd_sqrt(s)?;
+        for k in 0..n {
+            let ck: Vec<f64> = (0..n).map(|i| c[(i, k)]).collect();
+            let dk = ops.combine(q, &ck, &[]);
+            dg += &dk * g * dk.transpose();
+        }
+        if at_noisy {
+            let dm = ops.combine(q, mu, &[]);
+            dg -= &dm * g * dm.transpose();
+            da -= &dm * a * dm.transpose();
+        }
+    }
+    let dpp = &deg * de.transpose();
+    Ok(DeltaGram { dg, da, dpp })
 }
 
 /// First-order responses `D_s = dK_s B` (Q x nz each) to `n_samples` zero-mean noise draws

@@ -1276,3 +1276,83 @@ fn indefinite_gram_is_handled() {
         }
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// 8. The second-order noise mean: closed form vs streaming pass, and method.md's caution
+// ---------------------------------------------------------------------------------------------
+
+/// Features, Jacobian and Hessian of `dict` on every snapshot, as a user dictionary would hand
+/// them over: not closed under differentiation, so the streaming pass runs.
+fn precomputed(dict: &AnyDictionary, nx: usize, nu: usize, trajs: &[Traj]) -> Precomputed {
+    let (q, nz) = (dict.n_features(), nx + nu);
+    let (mut ps, mut js, mut hs) = (Vec::new(), Vec::new(), Vec::new());
+    for t in trajs {
+        let (mut p, mut j, mut h) = (
+            vec![0.0; t.len * q],
+            vec![0.0; t.len * q * nz],
+            vec![0.0; t.len * q * nz * nz],
+        );
+        for r in 0..t.len {
+            let mut z = t.x[r * nx..(r + 1) * nx].to_vec();
+            z.extend_from_slice(&t.u[r * nu..(r + 1) * nu]);
+            dict.eval(
+                &z,
+                &mut p[r * q..(r + 1) * q],
+                Some(&mut j[r * q * nz..(r + 1) * q * nz]),
+                Some(&mut h[r * q * nz * nz..(r + 1) * q * nz * nz]),
+            );
+        }
+        ps.push(p);
+        js.push(j);
+        hs.push(h);
+    }
+    Precomputed::new(q, nz, dict.selection(), ps, js, Some(hs)).unwrap()
+}
+
+/// Order 2 from the derivative operators and the fit's G, A equals the streaming pass over
+/// per-snapshot Jacobians and Hessians (dG, dA to rounding; dK within cond(G)^2 rounding).
+#[test]
+fn second_order_closed_form_equals_pass() {
+    use koopfast::sensitivity::{noise_mean_delta_koopman, Order};
+    let mut rng = Lcg(21);
+    let trajs = vec![vdp_traj(900, &mut rng), vdp_traj(400, &mut rng)];
+    let dicts: Vec<AnyDictionary> = vec![
+        Polynomial::new(3, 3).unwrap().into(),
+        Concat::new(vec![
+            Polynomial::new(3, 2).unwrap().into(),
+            Trigonometric::new(3, vec![1], vec![2, 1]).unwrap().into(),
+        ])
+        .unwrap()
+        .into(),
+    ];
+    let noises = [
+        NoiseModel::Uniform {
+            low: vec![0.0, -0.05],
+            high: vec![0.1, 0.2],
+        },
+        NoiseModel::Gaussian {
+            mean: vec![0.01, 0.0, -0.02],
+            std: vec![0.03, 0.05, 0.1],
+        },
+    ];
+    for d in &dicts {
+        let data = data_of(2, 1, &trajs);
+        let f = fit(d, &data, PINV).unwrap();
+        let pre = precomputed(d, 2, 1, &trajs);
+        for noise in &noises {
+            let closed = noise_mean_delta_koopman(d, &data, &f, noise, Order::Second).unwrap();
+            let pass = noise_mean_delta_koopman(&pre, &data, &f, noise, Order::Second).unwrap();
+            let (eg, ea, ek) = (
+                rel(closed.dg.as_ref(), pass.dg.as_ref()),
+                rel(closed.da.as_ref(), pass.da.as_ref()),
+                rel(closed.dk.as_ref(), pass.dk.as_ref()),
+            );
+            let sv = &f.inverse.singular_values;
+            let cond = sv[0] / sv[f.inverse.rank - 1];
+            eprintln!("closed vs pass: dG {eg:.1e} dA {ea:.1e} dK {ek:.1e} (cond G {cond:.1e})");
+            assert!(eg < 1e-13 && ea < 1e-13, "dG {eg:e} dA {ea:e}");
+            assert!(ek < 1e-13 * cond * cond + 1e-12, "dK {ek:e}");
+            assert_eq!(closed.perturbed_rank, pass.perturbed_rank);
+        }
+    }
+}

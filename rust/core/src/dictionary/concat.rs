@@ -50,6 +50,17 @@ impl Extras for Concat {
         self.n_extras
     }
 
+    fn derivative_extras(&self, offset: usize, ops: &mut super::DerivativeOperators) -> bool {
+        let mut off = offset;
+        for p in &self.parts {
+            if !p.derivative_extras(off, ops) {
+                return false;
+            }
+            off += p.n_extras();
+        }
+        true
+    }
+
     fn separable_extras(&self, offset: usize) -> Result<Vec<Term>> {
         let mut out = Vec::with_capacity(self.n_extras);
         let mut off = offset;
@@ -92,5 +103,8 @@ impl Dictionary for Concat {
     }
     fn separable(&self) -> Result<Vec<Term>> {
         separable_full(self, self.nz)
+    }
+    fn derivative_operators(&self) -> Option<super::DerivativeOperators> {
+        super::derivative_full(self, self.nz)
     }
 }

@@ -58,6 +58,61 @@ pub trait Dictionary: Send + Sync {
                 .into(),
         ))
     }
+
+    /// For a dictionary closed under differentiation (every first and second derivative of a
+    /// feature is a linear combination of features, as for polynomials and the trigonometric
+    /// dictionary), the sparse matrices `D_i`, `D_ij` with `dPsi/dz_i = D_i Psi` and
+    /// `d2Psi/dz_i dz_j = D_ij Psi`; `None` otherwise.
+    fn derivative_operators(&self) -> Option<DerivativeOperators> {
+        None
+    }
+}
+
+/// Derivatives as linear maps of the features themselves: `first[i]` lists the entries
+/// `(q, s, c)` of `D_i` (`dPsi_q/dz_i = sum c Psi_s`), `second[i * nz + j]` those of `D_ij`.
+/// Entries may repeat a `(q, s)` pair; they add.
+#[derive(Clone, Debug)]
+pub struct DerivativeOperators {
+    pub nz: usize,
+    pub first: Vec<Vec<(usize, usize, f64)>>,
+    pub second: Vec<Vec<(usize, usize, f64)>>,
+}
+
+impl DerivativeOperators {
+    fn new(nz: usize) -> Self {
+        DerivativeOperators {
+            nz,
+            first: vec![Vec::new(); nz],
+            second: vec![Vec::new(); nz * nz],
+        }
+    }
+
+    /// `sum_i v[i] D_i + 1/2 sum_ij s[i, j] D_ij` as a dense `q x q` matrix (`v`, `s` over the
+    /// leading `v.len()` coordinates; `s` row-major, may be empty for first order only).
+    pub fn combine(&self, q: usize, v: &[f64], s: &[f64]) -> faer::Mat<f64> {
+        let n = v.len();
+        let mut d = faer::Mat::<f64>::zeros(q, q);
+        for (i, &vi) in v.iter().enumerate() {
+            if vi != 0.0 {
+                for &(r, c, w) in &self.first[i] {
+                    d[(r, c)] += vi * w;
+                }
+            }
+        }
+        if !s.is_empty() {
+            for i in 0..n {
+                for j in 0..n {
+                    let sij = 0.5 * s[i * n + j];
+                    if sij != 0.0 {
+                        for &(r, c, w) in &self.second[i * self.nz + j] {
+                            d[(r, c)] += sij * w;
+                        }
+                    }
+                }
+            }
+        }
+        d
+    }
 }
 
 /// Per-type evaluation of the extra features (everything after the common `[1, z]`).
@@ -77,6 +132,11 @@ trait Extras {
         jac: Option<&mut [f64]>,
         hess: Option<&mut [f64]>,
     );
+    /// Adds the extras' derivative operators ([`Dictionary::derivative_operators`]) with the
+    /// extras starting at feature `offset`; false if some derivative leaves the dictionary.
+    fn derivative_extras(&self, _offset: usize, _ops: &mut DerivativeOperators) -> bool {
+        false
+    }
     /// The extras as products of atoms ([`Dictionary::separable`]); `offset` is the index of the
     /// first extra in the outermost dictionary (for error messages).
     fn separable_extras(&self, offset: usize) -> Result<Vec<Term>>;
@@ -88,6 +148,15 @@ fn separable_full<D: Extras>(d: &D, nz: usize) -> Result<Vec<Term>> {
     t.extend((0..nz).map(Term::coordinate));
     t.extend(d.separable_extras(1 + nz)?);
     Ok(t)
+}
+
+/// The derivative operators of `[1, z]` and the extras, if the dictionary is closed.
+fn derivative_full<D: Extras>(d: &D, nz: usize) -> Option<DerivativeOperators> {
+    let mut ops = DerivativeOperators::new(nz);
+    for i in 0..nz {
+        ops.first[i].push((1 + i, 0, 1.0));
+    }
+    d.derivative_extras(1 + nz, &mut ops).then_some(ops)
 }
 
 fn check_nz(nz: usize) -> Result<()> {
@@ -181,6 +250,9 @@ impl Extras for AnyDictionary {
     fn separable_extras(&self, offset: usize) -> Result<Vec<Term>> {
         delegate!(self, d => d.separable_extras(offset))
     }
+    fn derivative_extras(&self, offset: usize, ops: &mut DerivativeOperators) -> bool {
+        delegate!(self, d => d.derivative_extras(offset, ops))
+    }
 }
 
 impl Dictionary for AnyDictionary {
@@ -202,6 +274,9 @@ impl Dictionary for AnyDictionary {
     }
     fn separable(&self) -> Result<Vec<Term>> {
         delegate!(self, d => d.separable())
+    }
+    fn derivative_operators(&self) -> Option<DerivativeOperators> {
+        delegate!(self, d => d.derivative_operators())
     }
 }
 
@@ -500,5 +575,56 @@ mod tests {
         for (f, term) in terms.iter().enumerate() {
             assert!(close(term.value(&z), psi[f], 1e-14), "feature {f}");
         }
+    }
+
+    /// `D_i Psi` and `D_ij Psi` equal the Jacobian and Hessian from `eval` for the closed
+    /// dictionaries; RBFs are not closed.
+    #[test]
+    fn derivative_operators_match_eval() {
+        let mut rng = Lcg(9);
+        let poly = Polynomial::new(3, 3).unwrap();
+        let trig = Trigonometric::new(3, vec![2, 0], vec![1, 2]).unwrap();
+        let dicts: Vec<AnyDictionary> = vec![
+            poly.clone().into(),
+            trig.clone().into(),
+            Trigonometric::new(3, vec![1], vec![1, 0]).unwrap().into(),
+            Concat::new(vec![poly.into(), trig.into()]).unwrap().into(),
+        ];
+        for d in &dicts {
+            let (q, nz) = (d.n_features(), d.dim_z());
+            let ops = d
+                .derivative_operators()
+                .expect("closed under differentiation");
+            for _ in 0..5 {
+                let z = rng.vec(nz, -1.5, 1.5);
+                let (psi, jac, hess) = eval_all(d, &z);
+                for i in 0..nz {
+                    let mut v = vec![0.0; q];
+                    for &(r, c, w) in &ops.first[i] {
+                        v[r] += w * psi[c];
+                    }
+                    for r in 0..q {
+                        assert!(
+                            close(v[r], jac[r * nz + i], 1e-14),
+                            "{d:?} d/dz{i} feature {r}"
+                        );
+                    }
+                    for j in 0..nz {
+                        let mut v = vec![0.0; q];
+                        for &(r, c, w) in &ops.second[i * nz + j] {
+                            v[r] += w * psi[c];
+                        }
+                        for r in 0..q {
+                            let h = hess[(r * nz + i) * nz + j];
+                            assert!(close(v[r], h, 1e-14), "{d:?} d2/dz{i}dz{j} feature {r}");
+                        }
+                    }
+                }
+            }
+        }
+        let rbf = RadialBasis::new(3, rng.vec(6, -1.0, 1.0), 2, RbfKind::Gaussian, 1.0).unwrap();
+        assert!(rbf.derivative_operators().is_none());
+        let cat = Concat::new(vec![Polynomial::new(3, 2).unwrap().into(), rbf.into()]).unwrap();
+        assert!(cat.derivative_operators().is_none());
     }
 }

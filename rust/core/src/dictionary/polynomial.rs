@@ -202,6 +202,28 @@ impl Extras for Polynomial {
         self.recipe.len()
     }
 
+    /// `d psi_q / dz_i = e_qi psi[q - e_i]` and likewise for second derivatives: the Jacobian
+    /// and Hessian tables are the operators.
+    fn derivative_extras(&self, offset: usize, ops: &mut super::DerivativeOperators) -> bool {
+        let (nz, base) = (self.nz, 1 + self.nz);
+        let at = |src: u32| {
+            let s = src as usize;
+            if s < base {
+                s
+            } else {
+                s - base + offset
+            }
+        };
+        for e in &self.jac_entries {
+            ops.first[e.col as usize].push((offset + e.row as usize, at(e.src), e.coef));
+        }
+        for e in &self.hess_entries {
+            let (i, j) = (e.ij as usize / nz, e.ij as usize % nz);
+            ops.second[i * nz + j].push((offset + e.row as usize, at(e.src), e.coef));
+        }
+        true
+    }
+
     /// Each monomial is the product of `z_c^(e_c)` over its coordinates.
     fn separable_extras(&self, _offset: usize) -> Result<Vec<Term>> {
         Ok(self.exponents[1 + self.nz..]
@@ -327,6 +349,9 @@ impl Dictionary for Polynomial {
     }
     fn separable(&self) -> Result<Vec<Term>> {
         separable_full(self, self.nz)
+    }
+    fn derivative_operators(&self) -> Option<super::DerivativeOperators> {
+        super::derivative_full(self, self.nz)
     }
 }
 

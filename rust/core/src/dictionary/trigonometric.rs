@@ -68,6 +68,37 @@ impl Extras for Trigonometric {
         2 * self.angles.len() * (1 + self.multipliers.len())
     }
 
+    /// `sin' = cos`, `cos' = -sin`, and a product `f(z_a) z_i` differentiates into the
+    /// dictionary's own features (also when `i == a`).
+    fn derivative_extras(&self, offset: usize, ops: &mut super::DerivativeOperators) -> bool {
+        let nz = self.nz;
+        let prod0 = offset + 2 * self.angles.len();
+        let nm = self.multipliers.len();
+        for (ia, &a) in self.angles.iter().enumerate() {
+            let (s, c) = (offset + 2 * ia, offset + 2 * ia + 1);
+            // f -> (f', sign of f', f'') as feature indices: sin' = cos, cos' = -sin, f'' = -f.
+            let fs = [(s, c, 1.0), (c, s, -1.0)];
+            for &(f, d1, sg) in &fs {
+                ops.first[a].push((f, d1, sg));
+                ops.second[a * nz + a].push((f, f, -1.0));
+            }
+            for (im, &i) in self.multipliers.iter().enumerate() {
+                let row = |t: usize| prod0 + 2 * (ia * nm + im) + t;
+                for (t, &(f, d1, sg)) in fs.iter().enumerate() {
+                    let (g, g1) = (row(t), row(1 - t));
+                    // d/dz_a (f z_i) = f' z_i; d/dz_i = f.
+                    ops.first[a].push((g, g1, sg));
+                    ops.first[i].push((g, f, 1.0));
+                    // d2/dz_a2 = -g; d2/dz_a dz_i = f'.
+                    ops.second[a * nz + a].push((g, g, -1.0));
+                    ops.second[a * nz + i].push((g, d1, sg));
+                    ops.second[i * nz + a].push((g, d1, sg));
+                }
+            }
+        }
+        true
+    }
+
     /// `sin(z_a)`, `cos(z_a)` are atoms of `z_a`; `sin(z_a) z_i` is the product of two atoms, or
     /// the single atom `z_a sin(z_a)` when `i == a`.
     fn separable_extras(&self, _offset: usize) -> Result<Vec<Term>> {
@@ -174,6 +205,9 @@ impl Dictionary for Trigonometric {
     }
     fn separable(&self) -> Result<Vec<Term>> {
         separable_full(self, self.nz)
+    }
+    fn derivative_operators(&self) -> Option<super::DerivativeOperators> {
+        super::derivative_full(self, self.nz)
     }
 }
 
