@@ -257,20 +257,7 @@ pub fn noise_mean_delta_koopman(
     noise: &NoiseModel,
     order: Order,
 ) -> Result<DeltaKoopman> {
-    noise_mean_impl(fm, data, fit, noise, order, false)
-}
-
-/// As [`noise_mean_delta_koopman`], with the second-order terms of an expansion evaluated at the
-/// NOISY data: `S` replaced by `S - mu mu^T` (in `E[dPsi]` and `sum J S J^T`) and the lag-one term
-/// `- sum_m J_m mu mu^T J_m+1^T` added to `E[dA]`, which removes the copies of `J mu mu^T J^T`
-/// that the first-order terms pick up at noisy data (method.md's caution). Second order only.
-pub fn noise_mean_delta_koopman_noisy(
-    fm: &dyn FeatureMap,
-    data: &Data,
-    fit: &EdmdFit,
-    noise: &NoiseModel,
-) -> Result<DeltaKoopman> {
-    noise_mean_impl(fm, data, fit, noise, Order::Second, true)
+    noise_mean_impl(fm, data, fit, noise, order)
 }
 
 fn noise_mean_impl(
@@ -279,7 +266,6 @@ fn noise_mean_impl(
     fit: &EdmdFit,
     noise: &NoiseModel,
     order: Order,
-    at_noisy: bool,
 ) -> Result<DeltaKoopman> {
     let nx = noisy_coordinates(noise, data)?;
     if order == Order::Second && !fm.has_hessian() {
@@ -310,14 +296,8 @@ fn noise_mean_impl(
                 data.n_pairs()
             )));
         }
-        let d = closed_noise_mean_gram(&ops, fit, &mu, second.then_some(&s), at_noisy)?;
+        let d = closed_noise_mean_gram(&ops, fit, &mu, second.then_some(&s))?;
         return delta_koopman_from_gram(fit, d);
-    }
-    if at_noisy {
-        return Err(KoopError::Unsupported(
-            "the noisy-data second-order form needs a dictionary closed under differentiation"
-                .into(),
-        ));
     }
     let root = if second { Some(psd_sqrt(&s)?) } else { None };
     let d = delta_gram_pass(fm, data, second, root.as_ref(), |_, _, jac, hess, out| {
@@ -349,26 +329,19 @@ fn closed_noise_mean_gram(
     fit: &EdmdFit,
     mu: &[f64],
     s: Option<&Mat<f64>>,
-    at_noisy: bool,
 ) -> Result<DeltaGram> {
     let q = fit.g.nrows();
     let n = mu.len();
     let (g, a) = (fit.g.as_ref(), fit.a.as_ref());
-    // Second-moment matrix of the expansion: S (clean data) or S - mu mu^T (noisy data).
-    let s_eff: Vec<f64> = match s {
-        Some(s) => (0..n * n)
-            .map(|k| {
-                let (i, j) = (k / n, k % n);
-                s[(i, j)] - if at_noisy { mu[i] * mu[j] } else { 0.0 }
-            })
-            .collect(),
+    let s_flat: Vec<f64> = match s {
+        Some(s) => (0..n * n).map(|k| s[(k / n, k % n)]).collect(),
         None => Vec::new(),
     };
-    let de = ops.combine(q, mu, &s_eff);
+    let de = ops.combine(q, mu, &s_flat);
     let deg = &de * g;
     let mut dg = &deg + deg.transpose();
     let dea = &de * a;
-    let mut da = &dea + a * de.transpose();
+    let da = &dea + a * de.transpose();
     if let Some(s) = s {
         // sum_m J_m S J_m^T = sum_k D_k (M G) D_k^T, D_k = sum_i C_ik D_i, C C^T = S.
         let c = psd_sqrt(s)?;
@@ -376,11 +349,6 @@ fn closed_noise_mean_gram(
             let ck: Vec<f64> = (0..n).map(|i| c[(i, k)]).collect();
             let dk = ops.combine(q, &ck, &[]);
             dg += &dk * g * dk.transpose();
-        }
-        if at_noisy {
-            let dm = ops.combine(q, mu, &[]);
-            dg -= &dm * g * dm.transpose();
-            da -= &dm * a * dm.transpose();
         }
     }
     let dpp = &deg * de.transpose();

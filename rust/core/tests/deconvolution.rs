@@ -1356,3 +1356,232 @@ fn second_order_closed_form_equals_pass() {
         }
     }
 }
+
+/// Unicycle `z = [x, y, theta, v, omega]` with chattering commands (v in [0, 0.6], omega in
+/// [-1.5, 1.5], each held 3-9 holds of 0.1 s), exact integration, from the origin.
+fn unicycle_traj(holds: usize, rng: &mut Lcg) -> Traj {
+    let (mut x, mut y, mut th) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut v, mut w, mut left) = (0.0, 0.0, 0usize);
+    let (mut xs, mut us) = (Vec::new(), Vec::new());
+    for _ in 0..=holds {
+        if left == 0 {
+            v = rng.range(0.0, 0.6);
+            w = rng.range(-1.5, 1.5);
+            left = 3 + (rng.next() * 7.0) as usize;
+        }
+        left -= 1;
+        xs.extend_from_slice(&[x, y, th]);
+        us.extend_from_slice(&[v, w]);
+        let h = 0.1;
+        if w.abs() > 1e-12 {
+            x += v / w * ((th + w * h).sin() - th.sin());
+            y -= v / w * ((th + w * h).cos() - th.cos());
+        } else {
+            x += v * h * th.cos();
+            y += v * h * th.sin();
+        }
+        th += w * h;
+    }
+    Traj {
+        x: xs,
+        u: us,
+        len: holds + 1,
+    }
+}
+
+/// The second-order noise mean with its second-order terms taken at the NOISY data (written here
+/// for the study, from the derivative operators): with `w = x + e`, `E[f(w)] - f(x) ~ grad f(w) mu
+/// + 1/2 hess f(w) : (S - mu mu^T)`, so `S` becomes `S - mu mu^T` in `E[dPsi]` and in
+/// `sum J S J^T`, and `E[dA]` gains the lag-one term `- sum_m J_m mu mu^T J_m+1^T`.
+fn noisy_data_form(
+    dict: &AnyDictionary,
+    f: &koopfast::edmd::EdmdFit,
+    noise: &NoiseModel,
+) -> koopfast::sensitivity::DeltaKoopman {
+    let ops = dict.derivative_operators().unwrap();
+    let (mu, s) = (noise.mean(), noise.covariance());
+    let (q, n) = (f.g.nrows(), mu.len());
+    let s2: Vec<f64> = (0..n * n)
+        .map(|k| s[(k / n, k % n)] - mu[k / n] * mu[k % n])
+        .collect();
+    let de = ops.combine(q, &mu, &s2);
+    let dm = ops.combine(q, &mu, &[]);
+    let (g, a) = (&f.g, &f.a);
+    let c = koopfast::noise::psd_sqrt(&s).unwrap();
+    let mut dg = &de * g + g * de.transpose() - &dm * g * dm.transpose();
+    for k in 0..n {
+        let ck: Vec<f64> = (0..n).map(|i| c[(i, k)]).collect();
+        let dk = ops.combine(q, &ck, &[]);
+        dg += &dk * g * dk.transpose();
+    }
+    let da = &de * a + a * de.transpose() - &dm * a * dm.transpose();
+    let dk = f.inverse.derivative(dg.as_ref()) * a + &f.inverse.h * &da;
+    koopfast::sensitivity::DeltaKoopman {
+        dk,
+        dg,
+        da,
+        perturbed_rank: 0,
+    }
+}
+
+struct CautionRow {
+    gaps: [[f64; 3]; 4],
+    /// dK with the exact inverse, `K(w) - pinv(G_w - E dG) (A_w - E dA)`: method.md form, noisy form.
+    exact: [f64; 2],
+    se: [f64; 3],
+}
+
+/// Monte Carlo means of dG = G(X + n) - G(X), dA, dK over `draws` noise draws, against the mean
+/// over the same draws of each estimate evaluated at the noisy data: order 2 as method.md writes
+/// it, order 2 with the noisy-data correction, the deconvolved `K(w) - K_dec(w)` (dK only), and
+/// order 2 at the clean data (reference). Returns relative gaps `|mean est - MC| / |MC|`.
+fn caution_study(
+    dict: &AnyDictionary,
+    trajs: &[Traj],
+    nx: usize,
+    nu: usize,
+    noise: &NoiseModel,
+    draws: usize,
+    seed: u64,
+) -> CautionRow {
+    use koopfast::sensitivity::{noise_mean_delta_koopman, Order};
+    let data = data_of(nx, nu, trajs);
+    let f0 = fit(dict, &data, PINV).unwrap();
+    let q = f0.k.nrows();
+    let z = || Mat::<f64>::zeros(q, q);
+    let mut mc = [z(), z(), z()];
+    let mut sq = [0.0; 3];
+    let mut est = [[z(), z(), z()], [z(), z(), z()], [z(), z(), z()]];
+    let mut exact = [z(), z()];
+    for s in 0..draws {
+        let noisy = add_noise(trajs, nx, nu, noise, seed * 1000 + s as u64);
+        let dn = data_of(nx, nu, &noisy);
+        let fw = fit(dict, &dn, PINV).unwrap();
+        let d = [&fw.g - &f0.g, &fw.a - &f0.a, &fw.k - &f0.k];
+        for i in 0..3 {
+            mc[i] += &d[i];
+            sq[i] += d[i].squared_norm_l2();
+        }
+        let o2 = noise_mean_delta_koopman(dict, &dn, &fw, noise, Order::Second).unwrap();
+        let o2n = noisy_data_form(dict, &fw, noise);
+        let dec = deconvolved_fit(dict, &dn, noise, PINV, 1).unwrap();
+        for (k, (e, o)) in est.iter_mut().zip([&o2, &o2n]).enumerate() {
+            e[0] += &o.dg;
+            e[1] += &o.da;
+            e[2] += &o.dk;
+            let g = &fw.g - &o.dg;
+            let kc =
+                koopfast::edmd::EdmdFit::from_gram(g, &fw.a - &o.da, fw.n_pairs, PINV).unwrap();
+            exact[k] += &fw.k - &kc.k;
+        }
+        est[2][0] += &dec.g;
+        est[2][1] += &dec.a;
+        est[2][2] += &fw.k - &dec.k;
+    }
+    let inv = 1.0 / draws as f64;
+    let clean = noise_mean_delta_koopman(dict, &data, &f0, noise, Order::Second).unwrap();
+    let mut gaps = [[0.0; 3]; 4];
+    let mut se = [0.0; 3];
+    for i in 0..3 {
+        let m = &mc[i] * faer::Scale(inv);
+        let n = m.norm_l2();
+        se[i] = ((sq[i] * inv - n * n).max(0.0) * inv).sqrt() / n;
+        for (k, e) in est.iter().enumerate() {
+            let e = &e[i] * faer::Scale(inv);
+            gaps[k][i] = if k == 2 && i < 2 {
+                // Deconvolved G, A estimate the clean ones: compare G_noisy - G_dec with MC.
+                f64::NAN
+            } else {
+                (&e - &m).norm_l2() / n
+            };
+        }
+        let c = [&clean.dg, &clean.da, &clean.dk][i];
+        gaps[3][i] = (c - &m).norm_l2() / n;
+    }
+    let m = &mc[2] * faer::Scale(inv);
+    let ex = [0, 1].map(|k| (&exact[k] * faer::Scale(inv) - &m).norm_l2() / m.norm_l2());
+    CautionRow {
+        gaps,
+        exact: ex,
+        se,
+    }
+}
+
+/// method.md's caution and issue 10: evaluated at the noisy data, the second-order `E[dG]` holds
+/// `J mu mu^T J^T` twice (and `E[dA]` its lag-one term). Run with `--ignored --nocapture` for the
+/// table; several seeds, nothing tuned.
+#[test]
+#[ignore]
+fn second_order_caution_study() {
+    let vdp: AnyDictionary = Polynomial::new(3, 3).unwrap().into();
+    eprintln!("setting, c, seed: rel gap to MC mean for dG / dA / dK: order 2 (method.md) | order 2 noisy-data form | deconvolved (dK) | order 2 at clean data; MC SE");
+    for c in [0.1, 0.2, 0.4] {
+        for seed in [1u64, 2, 3] {
+            let mut rng = Lcg(100 + seed);
+            let t = vdp_traj(20_001, &mut rng);
+            let noise = NoiseModel::Uniform {
+                low: vec![0.0; 2],
+                high: vec![c * t.x[0].abs(), c * t.x[1].abs()],
+            };
+            let r = caution_study(&vdp, &[t], 2, 1, &noise, 200, seed);
+            let g = r.gaps;
+            eprintln!(
+                "vdp c={c} seed={seed}: {:.3}/{:.3}/{:.3} | {:.3}/{:.3}/{:.3} | {:.3} | {:.3}/{:.3}/{:.3}; exact inverse {:.3} | {:.3}; SE {:.3}/{:.3}/{:.3}",
+                g[0][0], g[0][1], g[0][2], g[1][0], g[1][1], g[1][2], g[2][2], g[3][0], g[3][1], g[3][2],
+                r.exact[0], r.exact[1], r.se[0], r.se[1], r.se[2]
+            );
+        }
+    }
+    let robot: AnyDictionary = Trigonometric::new(5, vec![2], vec![3, 4]).unwrap().into();
+    for c in [0.25, 0.5, 1.0] {
+        for seed in [1u64, 2, 3] {
+            let mut rng = Lcg(200 + seed);
+            let trajs: Vec<Traj> = (0..10).map(|_| unicycle_traj(300, &mut rng)).collect();
+            let scale = 2.0;
+            // Noise on x and y only (theta exact: a degenerate law).
+            let noise = NoiseModel::Uniform {
+                low: vec![0.0; 3],
+                high: vec![c * scale, c * scale, 0.0],
+            };
+            let r = caution_study(&robot, &trajs, 3, 2, &noise, 400, seed);
+            let g = r.gaps;
+            eprintln!(
+                "robot c={c} seed={seed}: {:.3}/{:.3}/{:.3} | {:.3}/{:.3}/{:.3} | {:.3} | {:.3}/{:.3}/{:.3}; exact inverse {:.3} | {:.3}; SE {:.3}/{:.3}/{:.3}",
+                g[0][0], g[0][1], g[0][2], g[1][0], g[1][1], g[1][2], g[2][2], g[3][0], g[3][1], g[3][2],
+                r.exact[0], r.exact[1], r.se[0], r.se[1], r.se[2]
+            );
+        }
+    }
+}
+
+/// The quick form of the study above (asserted): at noisy data, method.md's second-order `E[dG]`
+/// and `E[dA]` are off the Monte Carlo mean by several percent (the extra `J mu mu^T J^T`), the
+/// noisy-data form is not, and the deconvolved `dK` beats the second-order `dK`.
+#[test]
+fn second_order_double_count_monte_carlo() {
+    let vdp: AnyDictionary = Polynomial::new(3, 3).unwrap().into();
+    for seed in [1u64, 2] {
+        let mut rng = Lcg(300 + seed);
+        let t = vdp_traj(5_001, &mut rng);
+        let c = 0.2;
+        let noise = NoiseModel::Uniform {
+            low: vec![0.0; 2],
+            high: vec![c * t.x[0].abs(), c * t.x[1].abs()],
+        };
+        let r = caution_study(&vdp, &[t], 2, 1, &noise, 100, seed);
+        let g = r.gaps;
+        eprintln!(
+            "seed {seed}: dG gap method.md {:.3} noisy-data form {:.3} (SE {:.3}); dK second order {:.3}, deconvolved {:.3} (SE {:.3})",
+            g[0][0], g[1][0], r.se[0], g[0][2], g[2][2], r.se[2]
+        );
+        assert!(
+            g[0][0] > 0.02 && g[0][1] > 0.02,
+            "no overcount visible: {g:?}"
+        );
+        assert!(
+            g[1][0] < 0.25 * g[0][0] && g[1][1] < 0.25 * g[0][1],
+            "{g:?}"
+        );
+        assert!(g[2][2] < g[0][2], "deconvolved dK not better: {g:?}");
+    }
+}
