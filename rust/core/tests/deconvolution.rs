@@ -852,9 +852,13 @@ fn zero_noise_equals_plain_fit() {
             max_abs_rel(dec.a.as_ref(), plain.a.as_ref()),
             rel(dec.k.as_ref(), plain.k.as_ref()),
         );
+        // K inherits the rounding of G and A amplified by cond(G).
+        let sv = &plain.inverse.singular_values;
+        let cond = sv[0] / sv[plain.inverse.rank - 1];
+        let ktol = 1e-10f64.max(10.0 * cond * eg.max(ea).max(f64::EPSILON));
         assert!(
-            eg < 1e-13 && ea < 1e-13 && ek < 1e-8,
-            "{d:?}: {eg:e} {ea:e} {ek:e}"
+            eg < 1e-13 && ea < 1e-13 && ek < ktol,
+            "{d:?}: {eg:e} {ea:e} {ek:e} (cond {cond:e})"
         );
     }
 }

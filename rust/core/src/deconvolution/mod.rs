@@ -244,27 +244,30 @@ impl DeconvolvedAccumulator {
         }
         struct Task {
             ws: plan::Workspace,
-            z: Vec<f64>,
             parts: Vec<(usize, GroupSums)>,
         }
         let total = map_tasks(
             data,
-            || {
-                let ws = plan.workspace();
-                Task {
-                    z: vec![0.0; ws.ld * nz],
-                    ws,
-                    parts: Vec::new(),
-                }
+            || Task {
+                ws: plan.workspace(),
+                parts: Vec::new(),
             },
             |t, b| {
-                data.gather_z(b, &mut t.z);
                 let (rows, p, ld) = (b.pairs + 1, b.pairs, t.ws.ld);
+                // v = z - noise mean, column by column, straight from the trajectory.
+                let tr = &data.trajectories[b.trajectory];
+                let (nx, nu) = (data.nx, data.nu);
                 for c in 0..nz {
                     let shift = plan.shifts[c];
                     let v = &mut t.ws.v[c * ld..c * ld + rows];
-                    for (r, x) in v.iter_mut().enumerate() {
-                        *x = t.z[r * nz + c] - shift;
+                    let (src, w, i) = if c < nx {
+                        (tr.x, nx, c)
+                    } else {
+                        (tr.u, nu, c - nx)
+                    };
+                    let src = &src[b.start * w..(b.start + rows) * w];
+                    for (x, row) in v.iter_mut().zip(src.chunks_exact(w)) {
+                        *x = row[i] - shift;
                     }
                 }
                 // Segments of the block's pairs with one jackknife group each.

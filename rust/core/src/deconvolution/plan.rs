@@ -398,6 +398,37 @@ impl Plan {
         segs: &[(usize, usize)],
         sums: &mut [&mut [f64]],
     ) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above; std caches the check).
+                return unsafe { self.eval_block_avx2(ws, rows, segs, sums) };
+            }
+        }
+        self.eval_block_impl(ws, rows, segs, sums)
+    }
+
+    /// The same code on AVX2 lanes (no FMA: results are bitwise those of the portable path).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn eval_block_avx2(
+        &self,
+        ws: &mut Workspace,
+        rows: usize,
+        segs: &[(usize, usize)],
+        sums: &mut [&mut [f64]],
+    ) {
+        self.eval_block_impl(ws, rows, segs, sums)
+    }
+
+    #[inline(always)]
+    fn eval_block_impl(
+        &self,
+        ws: &mut Workspace,
+        rows: usize,
+        segs: &[(usize, usize)],
+        sums: &mut [&mut [f64]],
+    ) {
         let ld = ws.ld;
         for c in 0..self.nz {
             let kmax = self.kmax[c] as usize;
@@ -473,6 +504,26 @@ impl Plan {
                 }
                 Kind::Mul(a, b) => {
                     let (x, y) = (src(*a), src(*b));
+                    if let Some(g) = op.gram {
+                        // Product and Gram sums in one pass; a Gram-only leaf is a dot product.
+                        let keep = op.out != Out::Scratch;
+                        let mut r = 0;
+                        for (seg, sum) in segs.iter().zip(sums.iter_mut()) {
+                            let (r0, r1) = *seg;
+                            sum[g] += if keep {
+                                mul_sum(&x[r0..r1], &y[r0..r1], &mut out[r0..r1])
+                            } else {
+                                dot(&x[r0..r1], &y[r0..r1])
+                            };
+                            r = r1;
+                        }
+                        if keep {
+                            for i in r..rows {
+                                out[i] = x[i] * y[i];
+                            }
+                        }
+                        continue;
+                    }
                     for r in 0..rows {
                         out[r] = x[r] * y[r];
                     }
@@ -512,30 +563,94 @@ impl Plan {
     }
 }
 
-/// `out = sum_j c_j v^j` down the rows (Horner).
+/// `out = sum_j c_j v^j` down the rows (Horner, eight rows at a time in registers).
+#[inline(always)]
 fn horner(c: &[f64], v: &[f64], out: &mut [f64]) {
-    let n = c.len();
-    out.fill(c[n - 1]);
-    for j in (0..n - 1).rev() {
-        let cj = c[j];
-        for (o, &x) in out.iter_mut().zip(v) {
-            *o = *o * x + cj;
+    let last = c.len() - 1;
+    let n = out.len().min(v.len());
+    let (oc, orest) = out[..n].as_chunks_mut::<8>();
+    let (vc, vrest) = v[..n].as_chunks::<8>();
+    for (o, x) in oc.iter_mut().zip(vc) {
+        let mut a = [c[last]; 8];
+        for &cj in c[..last].iter().rev() {
+            for l in 0..8 {
+                a[l] = a[l] * x[l] + cj;
+            }
+        }
+        *o = a;
+    }
+    for (o, &x) in orest.iter_mut().zip(vrest) {
+        let mut a = c[last];
+        for &cj in c[..last].iter().rev() {
+            a = a * x + cj;
+        }
+        *o = a;
+    }
+}
+
+/// `out = x * y` elementwise, returning `sum(out)` (eight lanes in a fixed order).
+#[inline(always)]
+fn mul_sum(x: &[f64], y: &[f64], out: &mut [f64]) -> f64 {
+    let n = out.len().min(x.len()).min(y.len());
+    let mut acc = [0.0f64; 8];
+    let (oc, orest) = out[..n].as_chunks_mut::<8>();
+    let (xc, xrest) = x[..n].as_chunks::<8>();
+    let (yc, yrest) = y[..n].as_chunks::<8>();
+    for ((o, a), b) in oc.iter_mut().zip(xc).zip(yc) {
+        for l in 0..8 {
+            o[l] = a[l] * b[l];
+            acc[l] += o[l];
         }
     }
+    let mut tail = 0.0;
+    for ((o, a), b) in orest.iter_mut().zip(xrest).zip(yrest) {
+        *o = a * b;
+        tail += *o;
+    }
+    lanes(&acc) + tail
+}
+
+/// `sum(x * y)` (eight lanes in a fixed order).
+#[inline(always)]
+fn dot(x: &[f64], y: &[f64]) -> f64 {
+    let n = x.len().min(y.len());
+    let mut acc = [0.0f64; 8];
+    let (xc, xrest) = x[..n].as_chunks::<8>();
+    let (yc, yrest) = y[..n].as_chunks::<8>();
+    for (a, b) in xc.iter().zip(yc) {
+        for l in 0..8 {
+            acc[l] += a[l] * b[l];
+        }
+    }
+    let tail: f64 = xrest.iter().zip(yrest).map(|(a, b)| a * b).sum();
+    lanes(&acc) + tail
+}
+
+#[inline(always)]
+fn lanes(acc: &[f64; 8]) -> f64 {
+    // The order of a vector reduction: halves, then quarters, then the pair.
+    let v = [
+        acc[0] + acc[4],
+        acc[1] + acc[5],
+        acc[2] + acc[6],
+        acc[3] + acc[7],
+    ];
+    (v[0] + v[2]) + (v[1] + v[3])
 }
 
 /// Sum in a fixed order with eight independent partial sums (vectorizable, and the same for any
 /// thread count).
+#[inline(always)]
 pub(crate) fn column_sum(x: &[f64]) -> f64 {
     let mut acc = [0.0f64; 8];
-    let mut chunks = x.chunks_exact(8);
-    for ch in &mut chunks {
+    let (xc, rest) = x.as_chunks::<8>();
+    for ch in xc {
         for l in 0..8 {
             acc[l] += ch[l];
         }
     }
-    let tail: f64 = chunks.remainder().iter().sum();
-    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+    let tail: f64 = rest.iter().sum();
+    lanes(&acc) + tail
 }
 
 /// Per-task buffers of a plan's evaluation (column-major, leading dimension `ld`).
