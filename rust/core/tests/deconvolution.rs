@@ -2,6 +2,10 @@
 //! against independent computations: numerical integration, Monte Carlo over noise draws, exact
 //! expectations over sampled noise, a naive per-snapshot transcription of method.md written here
 //! (complex exponentials, uncentered moments, its own products of features), explicit refits.
+//!
+//! Meant for `cargo test --release` (about 15 s): the Monte Carlo, quadrature and M = 2e5
+//! convergence tests are slow in a debug build. `second_order_caution_study` (ignored) prints the
+//! full Monte Carlo table of the second-order double count: `-- --ignored --nocapture`.
 
 // Transcriptions of formulas index several arrays in lockstep.
 #![allow(clippy::needless_range_loop)]
