@@ -11,6 +11,7 @@ import warnings
 import koopfast as kf
 import numpy as np
 import pytest
+import reference_deconvolution as rd
 from koopfast.systems import VanderPol, collect_vanderpol
 
 
@@ -157,3 +158,66 @@ def test_deconvolved_model_converges_to_the_clean_one_as_M_grows():
             errs[key].append(np.mean(e[key]))
     assert errs["deconvolved"][-1] < 0.2 * errs["deconvolved"][0]
     assert errs["deconvolved"][-1] < 0.1 * errs["noisy"][-1]
+
+
+# -- against the plain-numpy transcription of method.md ------------------------------------------
+_CENTERS = np.array([[0.1, -0.2, 0.3], [-0.4, 0.5, 0.0]])
+
+
+@pytest.mark.parametrize(
+    "dictionary,features,noise,on_inputs",
+    [
+        (
+            kf.Polynomial(3),
+            lambda: rd.polynomial_features(3, 3),
+            kf.UniformNoise([0.0, -0.05], [0.1, 0.08]),
+            False,
+        ),
+        (
+            kf.Polynomial(2),
+            lambda: rd.polynomial_features(3, 2),
+            kf.GaussianNoise([0.01, -0.02, 0.03], [0.05, 0.04, 0.02]),
+            True,
+        ),
+        (
+            kf.Trigonometric(angles=[0, 1], multipliers=[2, 0]),
+            lambda: rd.trigonometric_features(3, [0, 1], [2, 0]),
+            kf.GaussianNoise([0.02, 0.0], [0.1, 0.05]),
+            False,
+        ),
+        (
+            kf.Concat(kf.Polynomial(2), kf.RadialBasis(_CENTERS, kind="gaussian", epsilon=0.8)),
+            lambda: rd.concat_features(
+                3, rd.polynomial_features(3, 2), rd.gaussian_rbf_features(_CENTERS, 0.8)
+            ),
+            kf.GaussianNoise([0.01, 0.0], [0.06, 0.04]),
+            False,
+        ),
+    ],
+    ids=["poly3-uniform", "poly2-gauss-inputs", "trig-gauss", "concat-rbf"],
+)
+def test_moments_equal_the_numpy_transcription(dictionary, features, noise, on_inputs):
+    """G_dec, A_dec and K_dec of the library equal method.md written in numpy, on several
+    trajectories of different lengths."""
+    out = [collect_vanderpol(n, rng=s) for n, s in [(120, 1), (75, 2), (40, 3)]]
+    xs, us = [x for x, _ in out], [u for _, u in out]
+    rng = np.random.default_rng(0)
+    n = 3 if on_inputs else 2
+    dz = [noise.expand(n).sample(len(x), rng) for x in xs]
+    xs = [x + d[:, :2] for x, d in zip(xs, dz, strict=True)]
+    if on_inputs:
+        us = [u + d[:, 2:] for u, d in zip(us, dz, strict=True)]
+    m = kf.DeconvolvedEDMDc(dictionary, noise, n_blocks=1, on_inputs=on_inputs).fit(xs, us)
+    e = noise.expand(n)
+    spec = (
+        {"kind": "uniform", "low": e.low, "high": e.high}
+        if isinstance(e, kf.UniformNoise)
+        else {"kind": "gaussian", "mean": e.mean, "std": e.std}
+    )
+    G, A, M = rd.deconvolved_gram(features(), spec, xs, us)
+    K, _ = rd.deconvolved_koopman(G, A)
+    assert m.n_pairs_ == M
+    scale = np.abs(G).max()
+    np.testing.assert_allclose(m.gram_, G, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(m.cross_, A, rtol=0, atol=1e-12 * np.abs(A).max())
+    np.testing.assert_allclose(m.koopman_operator_, K, rtol=0, atol=1e-8 * np.abs(K).max())
