@@ -1,5 +1,5 @@
 """Side-by-side benchmark: koopfast (Rust core, called from Python) against a vectorized numpy
-implementation of the same computations (``benches/reference_numpy.py``), on the same data in
+implementation of the same computations (``tests/reference/vectorized.py``), on the same data in
 one run, with a numerical agreement check for every pair.
 
 Run from the repository root::
@@ -9,12 +9,16 @@ Run from the repository root::
 
 Cases (targets from the project brief):
 
-1. EDMDc fit, Van der Pol, Q = 20, M = 200,000 (Rust >= 3x faster).
+1. EDMDc fit, Van der Pol, Q = 20, M = 200,000 (Rust >= 3x faster); and the deconvolved fit
+   (``DeconvolvedEDMDc``, 20 jackknife blocks) against a vectorized numpy transcription (>= 10x)
+   and against the plain fit in the same run (at most 3x its time).
 2. Memory the fit adds beyond its inputs: peak RSS growth in a fresh subprocess (Rust < 16 MB).
 3. Offline sensitivity: second-order noise-mean ``dK`` + a 32-member ensemble ``dK_s B``,
    Q = 20, M = 200,000 (Rust >= 10x faster).
 4. One online step ``est.step(x, u)`` from Python vs a numpy step, Q = 20 (Van der Pol) and
-   Q = 56 (unicycle robot, 3 states + 2 inputs, synthetic data), 32 ensemble members (>= 5x).
+   Q = 56 (unicycle robot, 3 states + 2 inputs, synthetic data), 32 ensemble members (>= 5x);
+   the default (deconvolved) estimator's step with its 20 jackknife members (< 1.5 us at Q = 20)
+   and ``model.predict(x, u)`` for one state beside it (within 2x of the step).
 5. The modal per-step path (Rust, ``online(method="modal")``) vs the paper's per-element formula
    with its pretrained Q^4 tensors in numpy, Q = 56 (>= 50x).
 """
@@ -34,11 +38,12 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+# The numpy baseline is the test suite's reference package (one numpy reference for both).
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 import koopfast  # noqa: E402
-import reference_numpy as rn  # noqa: E402
-from koopfast import _core  # noqa: E402
+import reference.vectorized as rn  # noqa: E402
+from koopfast.deconvolution import DeconvolvedEDMDc  # noqa: E402
 from koopfast.dictionary import Polynomial  # noqa: E402
 from koopfast.edmd import EDMDc  # noqa: E402
 from koopfast.noise import UniformNoise, paper_uniform  # noqa: E402
@@ -287,6 +292,26 @@ def main() -> None:
         f"{fmt_time(t_np_feat)}), ratio {t_np / t_rust:.1f}x, max rel diff K {diff:.2e}"
     )
 
+    # 1b. deconvolved fit: against numpy, and against the plain fit in the same run ----------------
+    def rust_dec():
+        return DeconvolvedEDMDc(Polynomial(3), noise).fit(X, U)
+
+    t_dec = median_time(rust_dec, reps)
+    t_plain = median_time(lambda: EDMDc(Polynomial(3)).fit(X, U), reps)
+    t_np_dec = median_time(
+        lambda: rn.deconvolved_fit(tab20, [X], [U], noise.low, noise.high), max(3, reps // 2)
+    )
+    k_np_dec = rn.deconvolved_fit(tab20, [X], [U], noise.low, noise.high)[0]
+    d_dec = rel(rust_dec().koopman_operator_, k_np_dec)
+    rows.append(
+        (f"1b. deconvolved fit (J = 20), Q=20, M={m}", t_dec, t_np_dec, 10.0, f"K: {d_dec:.1e}")
+    )
+    print(
+        f"[1b] deconvolved fit: rust {fmt_time(t_dec)} ({t_dec / t_plain:.2f}x the plain fit "
+        f"{fmt_time(t_plain)} in this run; target <= 3x), numpy {fmt_time(t_np_dec)}, ratio "
+        f"{t_np_dec / t_dec:.1f}x, max rel diff K {d_dec:.2e}"
+    )
+
     # 2. memory ---------------------------------------------------------------------------------
     mem = memory_case(m)
     mr, mn = mem["rust"]["growth_kb"] / 1024, mem["numpy"]["growth_kb"] / 1024
@@ -321,27 +346,24 @@ def main() -> None:
     same_draws = rn.koopfast_uniform_draws(seed, noise.low, noise.high, N_SAMPLES, [X.shape[0]])
     dk_np, ens_np = np_sens(same_draws)
     d_dk, d_ens = rel(sens.delta_koopman_, dk_np), rel(sens.ensemble_, ens_np)
-    # Sub-steps, for where the time goes.
-    args_core = (
-        model._features(),
-        model.X_train_,
-        model.U_train_,
-        model.gram_,
-        model.cross_,
-        "uniform",
-        np.ascontiguousarray(noise.low),
-        np.ascontiguousarray(noise.high),
-    )
+    # Sub-steps, for where the time goes: the mean alone (no draws), the ensemble as the rest.
     t_r_mean = median_time(
-        lambda: _core.noise_mean_delta_koopman(*args_core, 2, rcond=1e-12), sreps
+        lambda: NoiseSensitivity(model, noise, estimator="second_order", n_samples=0), sreps
     )
-    t_r_ens = median_time(
-        lambda: _core.noise_ensemble(*args_core, N_SAMPLES, seed, rcond=1e-12), sreps
-    )
+    t_r_ens = max(t_rust - t_r_mean, 1e-9)
     t_n_mean = median_time(
         lambda: rn.noise_mean_delta_koopman(tab20, ref, nx, mu, S, order=2), sreps
     )
     t_n_ens = median_time(lambda: rn.noise_ensemble(tab20, ref, nx, same_draws), sreps)
+    rows.append(
+        (
+            f"3b. second-order mean dK alone, Q=20, M={m}",
+            t_r_mean,
+            t_n_mean,
+            5.0,
+            f"dK: {d_dk:.1e}",
+        )
+    )
     rows.append(
         (
             f"3. sensitivity, order 2 + {N_SAMPLES} samples, Q=20, M={m}",
@@ -357,7 +379,7 @@ def main() -> None:
         f"{d_ens:.2e} (same draws)"
     )
     print(
-        f"    parts: rust mean-dK {fmt_time(t_r_mean)}, ensemble {fmt_time(t_r_ens)}; "
+        f"    parts: rust mean-dK {fmt_time(t_r_mean)}, ensemble (the rest) {fmt_time(t_r_ens)}; "
         f"numpy mean-dK {fmt_time(t_n_mean)} ({t_n_mean / t_r_mean:.1f}x), ensemble (draws given) "
         f"{fmt_time(t_n_ens)} ({t_n_ens / t_r_ens:.1f}x)"
     )
@@ -389,15 +411,13 @@ def main() -> None:
             k[0] = (k[0] + 1) % len(pts)
             return rn.online_step(tab, coef, *pts[k[0]], N_SAMPLES)
 
-        core = est._core
-
-        def core_step(core=core, pts=pts, k=k):
+        def predict(mdl=mdl, pts=pts, k=k):
             k[0] = (k[0] + 1) % len(pts)
-            return core.step(*pts[k[0]])
+            return mdl.predict(*pts[k[0]])
 
         t_rust = median_time(rust_step, reps, steps)
         t_np = median_time(np_step, reps, steps)
-        t_core = median_time(core_step, reps, steps)
+        t_pred = median_time(predict, reps, steps)
         worst = max(
             rel(
                 np.concatenate(est.step(x, u)),
@@ -415,10 +435,58 @@ def main() -> None:
             )
         )
         print(
-            f"[4] step {name}: rust est.step {fmt_time(t_rust)} "
-            f"(raw _core.step {fmt_time(t_core)}), "
-            f"numpy {fmt_time(t_np)}, ratio {t_np / t_rust:.1f}x; max rel diff {worst:.2e}"
+            f"[4] step {name}: rust est.step {fmt_time(t_rust)}, "
+            f"numpy {fmt_time(t_np)}, ratio {t_np / t_rust:.1f}x; max rel diff {worst:.2e}; "
+            f"model.predict(x, u) {fmt_time(t_pred)} ({t_pred / t_rust:.2f}x the step)"
         )
+
+    # 4b. the default estimator's step (deconvolved, 20 jackknife members) ------------------------
+    sens_dec = NoiseSensitivity(model, noise)
+    est_dec = sens_dec.online()
+    pts = [(np.array(X[r]), np.array(U[r])) for r in range(1, 41, 3)]
+    k = [0]
+
+    def dec_step():
+        k[0] = (k[0] + 1) % len(pts)
+        return est_dec.step(*pts[k[0]])
+
+    def dec_predict():
+        k[0] = (k[0] + 1) % len(pts)
+        return model.predict(*pts[k[0]])
+
+    t_step_dec = median_time(dec_step, reps, steps)
+    t_pred_dec = median_time(dec_predict, reps, steps)
+    worst = max(
+        rel(
+            np.concatenate(est_dec.step(x, u)[1:]),
+            np.concatenate([sens_dec.prediction_error(x, u), sens_dec.prediction_std(x, u)]),
+        )
+        for x, u in pts
+    )
+    print(
+        f"[4b] default estimator ({sens_dec.estimator_}, {est_dec.n_samples} jackknife members), "
+        f"Q=20: est.step {fmt_time(t_step_dec)} (target < 1.5 us), model.predict(x, u) "
+        f"{fmt_time(t_pred_dec)} ({t_pred_dec / t_step_dec:.2f}x the step; target <= 2x); "
+        f"step vs offline err/std max rel diff {worst:.1e}"
+    )
+    rows.append(
+        (
+            f"4b. est.step, deconvolved + {est_dec.n_samples} jackknife, Q=20",
+            t_step_dec,
+            None,
+            None,
+            f"err/std: {worst:.1e}",
+        )
+    )
+    rows.append(
+        (
+            "4b. model.predict(x, u), one state, Q=20",
+            t_pred_dec,
+            None,
+            None,
+            f"{t_pred_dec / t_step_dec:.2f}x the step",
+        )
+    )
 
     # 5. modal per-step path vs the paper's per-element formula ---------------------------------
     q56 = model56.n_features_
@@ -489,6 +557,9 @@ def main() -> None:
     print("| case | Rust | numpy | ratio | target | met | max rel diff |")
     print("|---|---|---|---|---|---|---|")
     for name, tr, tn, target, agree in rows:
+        if tn is None:
+            print(f"| {name} | {fmt_time(tr)} | - | - | - | - | {agree} |")
+            continue
         ratio = tn / tr
         print(
             f"| {name} | {fmt_time(tr)} | {fmt_time(tn)} | {ratio:.1f}x | >= {target:g}x | "

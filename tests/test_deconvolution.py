@@ -11,7 +11,7 @@ import warnings
 import koopfast as kf
 import numpy as np
 import pytest
-import reference_deconvolution as rd
+import reference.deconvolution as rd
 from koopfast.systems import VanderPol, collect_vanderpol
 
 

@@ -1,4 +1,8 @@
-"""Plain-numpy reference implementations of method.md, written from its formulas (never calling
+"""The numpy references of the test suite (and the benchmarks' baseline): this module holds the
+plain transcriptions; ``reference.vectorized`` the vectorized implementations the benchmarks time
+against; ``reference.deconvolution`` the deconvolved estimator of method.md.
+
+Plain-numpy reference implementations of method.md, written from its formulas (never calling
 koopfast), that the test suite compares the library against.
 
 Conventions as in method.md: snapshots are rows, ``z = [x, u]``, ``Psi(z)`` a row of ``Q``

@@ -291,3 +291,75 @@ def paper_step(
     t3 = np.einsum("qab,ab->q", c_xi @ psi.astype(complex), dK)
     e = (lam * phi) @ t1 + (t2 * phi) @ V + (lam * t3) @ V
     return e.real
+
+
+# -- deconvolved fit (method.md, last section), polynomial dictionary, uniform noise ------------
+def uniform_raw_moments(low: float, high: float, n: int) -> np.ndarray:
+    """``E[e^k]``, ``k = 0 .. n``, for ``e ~ U[low, high]``:
+    ``sum_j low^j high^(k-j) / (k + 1)``."""
+    mu = np.empty(n + 1)
+    for k in range(n + 1):
+        mu[k] = sum(low**j * high ** (k - j) for j in range(k + 1)) / (k + 1)
+    return mu
+
+
+def _power_estimators(w: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    """``t_a(w)`` (n + 1, T) with ``E[t_a(x + e)] = x^a``: ``t_a = w^a - sum_{j<a} C(a, j)
+    mu_{a-j} t_j``."""
+    from math import comb
+
+    n = mu.size - 1
+    t = np.empty((n + 1, w.size))
+    t[0] = 1.0
+    wp = np.ones_like(w)
+    for a in range(1, n + 1):
+        wp = wp * w
+        t[a] = wp - sum(comb(a, j) * mu[a - j] * t[j] for j in range(a))
+    return t
+
+
+def deconvolved_fit(
+    tab: PolynomialTables,
+    xs: list[np.ndarray],
+    us: list[np.ndarray],
+    low,
+    high,
+    rcond: float = 1e-12,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``K_dec``, ``G_dec``, ``A_dec`` for the polynomial dictionary with uniform noise on the
+    states (inputs exact): per coordinate the power estimators up to twice the degree, the mean
+    of the estimator of every product monomial (exponents add) for ``G_dec``, and
+    ``Psi~X^T Psi~Y / M`` for ``A_dec``; ``K_dec = pinv(G_dec+) A_dec``."""
+    nx = np.asarray(low).size
+    nz = tab.exponents.shape[1]
+    deg = int(tab.exponents.sum(axis=1).max())
+    # The product monomials of G: all exponent vectors e_i + e_j, deduplicated.
+    pair = tab.exponents[:, None, :] + tab.exponents[None, :, :]
+    prods, where = np.unique(pair.reshape(-1, nz), axis=0, return_inverse=True)
+    q = tab.n_features
+    g_sum = np.zeros(len(prods))
+    a_sum = np.zeros((q, q))
+    m_total = 0
+    for z in _stack(xs, us):
+        t = [
+            _power_estimators(z[:, i], uniform_raw_moments(low[i], high[i], 2 * deg))
+            if i < nx
+            else np.vstack([z[:, i] ** p for p in range(2 * deg + 1)])
+            for i in range(nz)
+        ]
+        # Estimator of a monomial: product over coordinates of the power estimators.
+        est_g = np.ones((len(prods), z.shape[0] - 1))
+        for i in range(nz):
+            est_g *= t[i][prods[:, i], :-1]
+        g_sum += est_g.sum(axis=1)
+        est_f = np.ones((q, z.shape[0]))
+        for i in range(nz):
+            est_f *= t[i][tab.exponents[:, i]]
+        a_sum += est_f[:, :-1] @ est_f[:, 1:].T
+        m_total += z.shape[0] - 1
+    G = (g_sum / m_total)[where].reshape(q, q)
+    A = a_sum / m_total
+    s, V = np.linalg.eigh(0.5 * (G + G.T))
+    keep = (s > rcond * max(s.max(), 0.0)) & (s > 0)
+    K = (V[:, keep] / s[keep]) @ V[:, keep].T @ A
+    return K, G, A
