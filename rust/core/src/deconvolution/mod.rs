@@ -204,7 +204,11 @@ pub fn deconvolved_fit(
 ) -> Result<DeconvolvedFit> {
     reg.validate()?;
     // A block needs at least one pair: with fewer pairs than blocks, one block per pair.
-    let n_blocks = n_blocks.min(data.n_pairs()).max(1);
+    let n_blocks = if n_blocks > 0 {
+        n_blocks.min(data.n_pairs()).max(1)
+    } else {
+        n_blocks
+    };
     let mut acc = DeconvolvedAccumulator::new(fm, noise, data.nx, data.nu, n_blocks)?;
     acc.accumulate(data)?;
     acc.fit(reg)
