@@ -1238,17 +1238,18 @@ fn unsupported_cases_say_why() {
         ),
         Err(KoopError::InvalidArgument(_))
     ));
-    // More groups than pairs.
-    assert!(matches!(
-        deconvolved_fit(
-            &AnyDictionary::from(Polynomial::new(3, 2).unwrap()),
-            &data,
-            &gauss,
-            PINV,
-            60
-        ),
-        Err(KoopError::NotEnoughData(_))
-    ));
+    // More groups than pairs: one group per pair.
+    let few = deconvolved_fit(
+        &AnyDictionary::from(Polynomial::new(3, 2).unwrap()),
+        &data,
+        &gauss,
+        PINV,
+        60,
+    )
+    .unwrap();
+    assert!(data.n_pairs() < 60);
+    assert_eq!(few.jackknife.len(), data.n_pairs());
+    assert!(few.group_pairs.iter().all(|&n| n == 1));
 }
 
 #[test]
