@@ -181,7 +181,7 @@ struct PaperReference {
 impl PaperReference {
     fn new(spec: &Spectrum, dk: MatRef<'_, f64>, sel: &[usize]) -> Self {
         let q = spec.eigenvalues.len();
-        let (cl, cxi, cw) = paper_tensors(spec, 56).unwrap();
+        let (cl, cxi, cw) = paper_tensors(spec, 56, 1e-8).unwrap();
         let nz = sel.len();
         let mut wb = Vec::with_capacity(q * nz);
         for m in 0..q {
@@ -253,7 +253,7 @@ fn bench_modal_vs_paper(c: &mut Criterion) {
     let modal = |dk: MatRef<'_, f64>| {
         let e =
             EigenSensitivity::new(&spec, dk, 1e-8).expect("the Q = 56 spectrum must be separated");
-        e.modal_error_matrix(&spec, &sel, &all)
+        e.modal_error_matrix(&spec, &sel, &all).unwrap()
     };
     let d_modal = modal(s.dk.as_ref());
     let reference = PaperReference::new(&spec, s.dk.as_ref(), &sel);

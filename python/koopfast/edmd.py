@@ -278,8 +278,7 @@ class GramAccumulator:
         return m
 
     def __getstate__(self) -> dict:
-        g, a, n = self._acc.state()
-        return {"template": self.template, "nx": self.nx, "nu": self.nu, "sums": (g, a, n)}
+        return {"template": self.template, "nx": self.nx, "nu": self.nu, "sums": self._acc.state()}
 
     def __setstate__(self, state: dict) -> None:
         self.__init__(state["template"], state["nx"], state["nu"])

@@ -9,6 +9,8 @@ use rayon::prelude::*;
 use crate::data::{Block, Data, BLOCK_PAIRS};
 use crate::error::{KoopError, Result};
 use crate::features::FeatureMap;
+use crate::guard;
+use crate::identity::AccumulatorIdentity;
 use crate::linalg::{GramInverse, Regularization};
 
 /// Unnormalized sums `sum_m psi_m^T psi_m` and `sum_m psi_m^T psi_m+1` over `n_pairs` pairs.
@@ -18,6 +20,10 @@ pub struct GramAccumulator {
     pub g_sum: Mat<f64>,
     pub a_sum: Mat<f64>,
     pub n_pairs: usize,
+    /// What the sums are sums of (dictionary fingerprint, `Q`, `nx`, `nu`): set by the first
+    /// `accumulate`, checked by every later `accumulate` and `merge`, and part of the state that
+    /// is pickled. `None` only before any data (or for a state saved without it).
+    pub identity: Option<AccumulatorIdentity>,
 }
 
 /// Per-task scratch buffers, sized for one block; reused across the blocks of a task.
@@ -29,6 +35,38 @@ pub(crate) struct Scratch {
 }
 
 impl Scratch {
+    /// Bytes of one `Scratch` (what [`Scratch::new`] allocates).
+    pub fn bytes(nz: usize, q: usize, jac: bool, hess: bool) -> usize {
+        let rows = BLOCK_PAIRS + 1;
+        guard::total(&[
+            guard::f64_bytes(&[rows, nz]),
+            guard::f64_bytes(&[rows, q]),
+            if jac {
+                guard::f64_bytes(&[rows, q, nz])
+            } else {
+                0
+            },
+            if hess {
+                guard::f64_bytes(&[rows, q, nz, nz])
+            } else {
+                0
+            },
+        ])
+    }
+
+    /// [`Scratch::new`], allocated fallibly.
+    pub fn try_new(nz: usize, q: usize, jac: bool, hess: bool) -> Result<Self> {
+        let rows = BLOCK_PAIRS + 1;
+        let what = "the per-task feature scratch";
+        let n = |on: bool, len: usize| if on { len } else { 0 };
+        Ok(Scratch {
+            z: guard::try_vec(rows * nz, 0.0, what)?,
+            psi: guard::try_vec(rows * q, 0.0, what)?,
+            jac: guard::try_vec(n(jac, guard::elements(&[rows, q, nz])), 0.0, what)?,
+            hess: guard::try_vec(n(hess, guard::elements(&[rows, q, nz, nz])), 0.0, what)?,
+        })
+    }
+
     pub fn new(nz: usize, q: usize, jac: bool, hess: bool) -> Self {
         let rows = BLOCK_PAIRS + 1;
         Scratch {
@@ -75,32 +113,89 @@ pub fn check_features(fm: &dyn FeatureMap, data: &Data) -> Result<()> {
     Ok(())
 }
 
-/// Runs `f` over every block, one accumulator per task, in parallel, and adds the task results
-/// in task order (so the sums do not depend on the number of threads).
-pub(crate) fn map_tasks<T, I, F, R>(data: &Data, init: I, f: F, reduce: R) -> Option<T>
+/// Below this many bytes for all task accumulators together, every task runs in one parallel
+/// wave; above it, waves of one task per thread bound the memory. Results are the same either way.
+const ONE_WAVE_BYTES: usize = 64 << 20;
+
+/// Tasks per parallel wave of [`try_map_tasks`] for accumulators of `task_bytes` each.
+fn wave_size(n_tasks: usize, task_bytes: usize) -> usize {
+    if task_bytes.saturating_mul(n_tasks) <= ONE_WAVE_BYTES {
+        n_tasks.max(1)
+    } else {
+        rayon::current_num_threads().clamp(1, n_tasks.max(1))
+    }
+}
+
+/// How many task accumulators of `task_bytes` each are alive at once in [`try_map_tasks`] over
+/// `data` (a wave's results plus the running total): multiply by `task_bytes` for the guard.
+pub(crate) fn tasks_in_flight(data: &Data, task_bytes: usize) -> usize {
+    let n = data.tasks().len();
+    let w = wave_size(n, task_bytes);
+    if w >= n {
+        n
+    } else {
+        w + 1
+    }
+}
+
+/// Runs `f` over every block, one accumulator per task (from `init`, which may fail, e.g. on an
+/// allocation), in parallel, and adds the task results in task order, so the sums do not depend
+/// on the number of threads (nor on the wave size: the additions are the same left fold).
+/// `task_bytes` (the size of one accumulator) decides whether all tasks run in one wave or in
+/// waves of one per thread, which bounds memory to [`tasks_in_flight`] accumulators.
+pub(crate) fn try_map_tasks<T, I, F, R>(
+    data: &Data,
+    task_bytes: usize,
+    init: I,
+    f: F,
+    reduce: R,
+) -> Result<Option<T>>
+where
+    T: Send,
+    I: Fn() -> Result<T> + Sync,
+    F: Fn(&mut T, &Block) + Sync,
+    R: Fn(&mut T, T),
+{
+    let tasks = data.tasks();
+    let wave = wave_size(tasks.len(), task_bytes);
+    let mut total: Option<T> = None;
+    for chunk in tasks.chunks(wave) {
+        let parts: Vec<Result<T>> = chunk
+            .par_iter()
+            .map(|blocks| {
+                let mut acc = init()?;
+                for b in blocks {
+                    f(&mut acc, b);
+                }
+                Ok(acc)
+            })
+            .collect();
+        for p in parts {
+            let p = p?;
+            match total.as_mut() {
+                None => total = Some(p),
+                Some(t) => reduce(t, p),
+            }
+        }
+    }
+    Ok(total)
+}
+
+/// [`try_map_tasks`] with an infallible `init`.
+pub(crate) fn map_tasks<T, I, F, R>(
+    data: &Data,
+    task_bytes: usize,
+    init: I,
+    f: F,
+    reduce: R,
+) -> Option<T>
 where
     T: Send,
     I: Fn() -> T + Sync,
     F: Fn(&mut T, &Block) + Sync,
     R: Fn(&mut T, T),
 {
-    let tasks = data.tasks();
-    let parts: Vec<T> = tasks
-        .par_iter()
-        .map(|blocks| {
-            let mut acc = init();
-            for b in blocks {
-                f(&mut acc, b);
-            }
-            acc
-        })
-        .collect();
-    let mut it = parts.into_iter();
-    let mut total = it.next()?;
-    for p in it {
-        reduce(&mut total, p);
-    }
-    Some(total)
+    try_map_tasks(data, task_bytes, || Ok(init()), f, reduce).unwrap_or(None)
 }
 
 /// `dst += sum_i L_i^T R_i` for row-major blocks `L_i` (rows_i x q1) and `R_i` (rows_i x q2), as
@@ -126,20 +221,63 @@ pub(crate) fn add_stacked_at_b(
     matmul(dst.as_mut(), Accum::Add, l.transpose(), r, 1.0, Par::Seq);
 }
 
+/// Matrices of `Q x Q` the fit from normalized sums allocates at its peak (normalized `G`, `A`,
+/// the symmetrized `G`, the eigenvectors of `G` and faer's workspace, the kept eigenvectors
+/// twice, `pinv(G)`, the null-space projector and `K`), plus the accumulator's two sums.
+const FIT_MATRICES: usize = 12;
+
+/// Bytes of one task accumulator of [`GramAccumulator::accumulate`]: `[G | A]` (Q x 2Q) and
+/// the column-major block features and `z`.
+fn accumulate_task_bytes(q: usize, nz: usize) -> usize {
+    let ld = BLOCK_PAIRS + 1;
+    guard::total(&[
+        guard::f64_bytes(&[q, 2 * q]),
+        guard::f64_bytes(&[ld, nz]),
+        guard::f64_bytes(&[ld, q]),
+    ])
+}
+
+/// Refuses a fit whose buffers exceed the memory limit: the accumulation pass (the per-task
+/// `[G | A]` sums of the tasks in flight, next to the accumulator's own) and the `Q x Q` algebra
+/// after it.
+pub fn check_fit_memory(q: usize, data: &Data) -> Result<()> {
+    let task = accumulate_task_bytes(q, data.nz());
+    let n = tasks_in_flight(data, task);
+    let pass = guard::total(&[task.saturating_mul(n), guard::f64_bytes(&[2, q, q])]);
+    let algebra = guard::f64_bytes(&[FIT_MATRICES, q, q]);
+    guard::check(
+        "the fit",
+        pass.max(algebra),
+        &format!(
+            "Q = {q}: {n} task accumulators of Q x 2Q in flight, then about {FIT_MATRICES} Q x Q matrices"
+        ),
+    )
+}
+
 impl GramAccumulator {
-    pub fn new(q: usize) -> Self {
-        GramAccumulator {
-            g_sum: Mat::zeros(q, q),
-            a_sum: Mat::zeros(q, q),
+    /// Zero sums for `Q = q` features, without identity (it is set by the first `accumulate`).
+    /// Refused (`ResourceLimit`) if the two `Q x Q` sums exceed the memory limit.
+    pub fn new(q: usize) -> Result<Self> {
+        guard::check(
+            "the accumulator's G and A sums",
+            guard::f64_bytes(&[2, q, q]),
+            &format!("Q = {q}"),
+        )?;
+        let what = "the accumulator's G and A sums";
+        Ok(GramAccumulator {
+            g_sum: guard::try_zeros(q, q, what)?,
+            a_sum: guard::try_zeros(q, q, what)?,
             n_pairs: 0,
-        }
+            identity: None,
+        })
     }
 
     pub fn n_features(&self) -> usize {
         self.g_sum.nrows()
     }
 
-    /// Adds every snapshot pair of `data`.
+    /// Adds every snapshot pair of `data`. The first call sets the accumulator's identity
+    /// (dictionary fingerprint, `Q`, `nx`, `nu`); later calls must match it.
     pub fn accumulate(&mut self, fm: &dyn FeatureMap, data: &Data) -> Result<()> {
         check_features(fm, data)?;
         let q = fm.n_features();
@@ -149,7 +287,29 @@ impl GramAccumulator {
                 self.n_features()
             )));
         }
+        let id = AccumulatorIdentity {
+            dictionary: fm.fingerprint(),
+            n_features: q,
+            nx: data.nx,
+            nu: data.nu,
+        };
+        match &self.identity {
+            Some(own) => own.ensure_same(&id, "accumulate these data")?,
+            None if self.n_pairs > 0 => {
+                return Err(KoopError::InvalidArgument(
+                    "this accumulator holds sums of unknown origin (a state saved without its identity); it cannot take more data".into(),
+                ))
+            }
+            None => {}
+        }
         let nz = data.nz();
+        let task_bytes = accumulate_task_bytes(q, nz);
+        let in_flight = tasks_in_flight(data, task_bytes);
+        guard::check(
+            "the fit's per-task [G | A] sums",
+            task_bytes.saturating_mul(in_flight),
+            &format!("Q = {q}: {in_flight} task accumulators of Q x 2Q in flight"),
+        )?;
         // Per task: [G | A] sums (Q x 2Q). Features are evaluated column-major, feature by
         // feature down the rows of a block, and PsiY is PsiX shifted by one row.
         let ld = BLOCK_PAIRS + 1;
@@ -159,13 +319,17 @@ impl GramAccumulator {
             z: Vec<f64>,
             psi: Vec<f64>,
         }
-        let part = map_tasks(
+        let what = "a task's [G | A] sums";
+        let part = try_map_tasks(
             data,
-            || Acc {
-                ga: Mat::zeros(q, 2 * q),
-                n: 0,
-                z: vec![0.0; ld * nz],
-                psi: vec![0.0; ld * q],
+            task_bytes,
+            || {
+                Ok(Acc {
+                    ga: guard::try_zeros(q, 2 * q, what)?,
+                    n: 0,
+                    z: guard::try_vec(ld * nz, 0.0, what)?,
+                    psi: guard::try_vec(ld * q, 0.0, what)?,
+                })
             },
             |acc, b| {
                 data.gather_z(b, &mut acc.z);
@@ -182,15 +346,13 @@ impl GramAccumulator {
                 a.ga += &b.ga;
                 a.n += b.n;
             },
-        );
+        )?;
         if let Some(p) = part {
-            let add = GramAccumulator {
-                g_sum: p.ga.as_ref().subcols(0, q).to_owned(),
-                a_sum: p.ga.as_ref().subcols(q, q).to_owned(),
-                n_pairs: p.n,
-            };
-            self.merge(&add)?;
+            self.g_sum += p.ga.as_ref().subcols(0, q);
+            self.a_sum += p.ga.as_ref().subcols(q, q);
+            self.n_pairs += p.n;
         }
+        self.identity = Some(id);
         let bad = self
             .g_sum
             .col_iter()
@@ -205,13 +367,9 @@ impl GramAccumulator {
         Ok(())
     }
 
-    fn merge_unchecked(&mut self, other: &GramAccumulator) {
-        self.g_sum += &other.g_sum;
-        self.a_sum += &other.a_sum;
-        self.n_pairs += other.n_pairs;
-    }
-
-    /// Adds another accumulator's sums (from another chunk of the data set).
+    /// Adds another accumulator's sums (from another chunk of the same data set). Both must
+    /// have the same identity (dictionary, `Q`, `nx`, `nu`); an empty accumulator without
+    /// identity merges with anything.
     pub fn merge(&mut self, other: &GramAccumulator) -> Result<()> {
         if other.n_features() != self.n_features() {
             return Err(KoopError::Shape(format!(
@@ -220,7 +378,25 @@ impl GramAccumulator {
                 other.n_features()
             )));
         }
-        self.merge_unchecked(other);
+        let blank = |a: &GramAccumulator| a.identity.is_none() && a.n_pairs == 0;
+        if blank(other) {
+            return Ok(());
+        }
+        if blank(self) {
+            self.identity = other.identity;
+        }
+        match (&self.identity, &other.identity) {
+            (Some(a), Some(b)) => a.ensure_same(b, "merge these accumulators")?,
+            (None, None) => {}
+            _ => {
+                return Err(KoopError::InvalidArgument(
+                    "cannot merge these accumulators: one holds sums of unknown origin (a state saved without its identity)".into(),
+                ))
+            }
+        }
+        self.g_sum += &other.g_sum;
+        self.a_sum += &other.a_sum;
+        self.n_pairs += other.n_pairs;
         Ok(())
     }
 
@@ -231,6 +407,12 @@ impl GramAccumulator {
                 "no snapshot pair accumulated".into(),
             ));
         }
+        let q = self.n_features();
+        guard::check(
+            "the normalized G and A",
+            guard::f64_bytes(&[2, q, q]),
+            &format!("Q = {q}"),
+        )?;
         let inv = 1.0 / self.n_pairs as f64;
         Ok((
             &self.g_sum * faer::Scale(inv),
@@ -240,6 +422,12 @@ impl GramAccumulator {
 
     /// Fits `K = pinv(G) A`.
     pub fn fit(&self, reg: Regularization) -> Result<EdmdFit> {
+        let q = self.n_features();
+        guard::check(
+            "the fit from the accumulated sums",
+            guard::f64_bytes(&[FIT_MATRICES, q, q]),
+            &format!("Q = {q}: about {FIT_MATRICES} Q x Q matrices"),
+        )?;
         let (g, a) = self.normalized()?;
         EdmdFit::from_gram(g, a, self.n_pairs, reg)
     }
@@ -279,10 +467,21 @@ impl EdmdFit {
                 "G or A has NaN or infinite entries".into(),
             ));
         }
+        guard::check(
+            "the fit from G and A",
+            guard::f64_bytes(&[FIT_MATRICES - 2, q, q]),
+            &format!("Q = {q}"),
+        )?;
         // Symmetrize: block sums are symmetric only up to rounding.
         let g = (&g + g.transpose()) * faer::Scale(0.5);
         let inverse = GramInverse::new(g.as_ref(), reg)?;
         let k = &inverse.h * &a;
+        if k.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
+            return Err(KoopError::Numerical(format!(
+                "K = pinv(G) A has NaN or infinite entries: G is too ill-conditioned for {reg:?} (its smallest kept singular value is {:.3e}); use a larger rcond or alpha",
+                inverse.singular_values.get(inverse.rank.max(1) - 1).copied().unwrap_or(0.0)
+            )));
+        }
         Ok(EdmdFit {
             k,
             g,
@@ -296,7 +495,9 @@ impl EdmdFit {
 /// Fits EDMDc on `data` in one streaming pass.
 pub fn fit(fm: &dyn FeatureMap, data: &Data, reg: Regularization) -> Result<EdmdFit> {
     reg.validate()?;
-    let mut acc = GramAccumulator::new(fm.n_features());
+    check_features(fm, data)?;
+    check_fit_memory(fm.n_features(), data)?;
+    let mut acc = GramAccumulator::new(fm.n_features())?;
     acc.accumulate(fm, data)?;
     acc.fit(reg)
 }

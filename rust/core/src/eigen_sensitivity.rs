@@ -6,6 +6,7 @@
 use faer::{c64, Mat, MatRef};
 
 use crate::error::{KoopError, Result};
+use crate::guard;
 use crate::spectrum::Spectrum;
 
 /// Above this condition number of `Xi` the modal formulas are refused.
@@ -29,6 +30,25 @@ fn real_part(m: &Mat<c64>) -> Mat<f64> {
     Mat::from_fn(m.nrows(), m.ncols(), |i, j| m[(i, j)].re)
 }
 
+fn finite_c(m: &Mat<c64>) -> bool {
+    m.col_iter()
+        .all(|c| c.iter().all(|v| v.re.is_finite() && v.im.is_finite()))
+}
+
+fn finite(m: &Mat<f64>) -> bool {
+    m.col_iter().all(|c| c.iter().all(|v| v.is_finite()))
+}
+
+fn check_indices(what: &str, idx: &[usize], q: usize) -> Result<()> {
+    match idx.iter().position(|&i| i >= q) {
+        Some(p) => Err(KoopError::InvalidArgument(format!(
+            "{what}[{p}] = {} is out of range for Q = {q}",
+            idx[p]
+        ))),
+        None => Ok(()),
+    }
+}
+
 impl EigenSensitivity {
     /// Needs eigenvalues separated by more than `gap_tol * max(1, max |lambda|)`.
     pub fn new(spec: &Spectrum, dk: MatRef<'_, f64>, gap_tol: f64) -> Result<Self> {
@@ -40,6 +60,21 @@ impl EigenSensitivity {
                 dk.ncols()
             )));
         }
+        if !(gap_tol.is_finite() && gap_tol >= 0.0) {
+            return Err(KoopError::InvalidArgument(format!(
+                "gap_tol must be a finite number >= 0, got {gap_tol}"
+            )));
+        }
+        if dk.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
+            return Err(KoopError::NonFinite(
+                "dK has NaN or infinite entries".into(),
+            ));
+        }
+        guard::check(
+            "the eigen-sensitivities (C = W* dK Xi and E)",
+            guard::c64_bytes(&[5, q, q]),
+            &format!("Q = {q}"),
+        )?;
         spec.check_separated(gap_tol)?;
         // Nearly parallel eigenvectors (K close to defective) make W* = inv(Xi) meaningless even
         // when the eigenvalues look separated.
@@ -59,6 +94,11 @@ impl EigenSensitivity {
                 c[(j, k)] / (l[k] - l[j])
             }
         });
+        if !(finite_c(&c) && finite_c(&e)) {
+            return Err(KoopError::Numerical(
+                "the eigen-sensitivities C = W* dK Xi or E = C / (lambda_q - lambda_j) have NaN or infinite entries (dK too large, or eigenvalues too close for gap_tol)".into(),
+            ));
+        }
         Ok(EigenSensitivity { c, dlambda, e })
     }
 
@@ -80,8 +120,15 @@ impl EigenSensitivity {
         spec: &Spectrum,
         selection: &[usize],
         kept: &[usize],
-    ) -> Mat<f64> {
+    ) -> Result<Mat<f64>> {
         let q = spec.eigenvalues.len();
+        check_indices("selection", selection, q)?;
+        check_indices("kept modes", kept, q)?;
+        guard::check(
+            "the modal error matrix (dXi, dW*)",
+            guard::c64_bytes(&[3, q, q.max(selection.len())]),
+            &format!("Q = {q}"),
+        )?;
         let dxi = self.delta_right(spec);
         let dw = self.delta_left(spec);
         let nz = selection.len();
@@ -97,81 +144,293 @@ impl EigenSensitivity {
                 }
             }
         }
-        real_part(&out)
+        let out = real_part(&out);
+        if !finite(&out) {
+            return Err(KoopError::Numerical(
+                "the modal error matrix has NaN or infinite entries".into(),
+            ));
+        }
+        Ok(out)
     }
 
     /// `d(K^n) B` (Q x nz) by the divided-difference formula `Xi (Dn o C) W* B`,
-    /// `Dn_jq = (lambda_j^n - lambda_q^n) / (lambda_j - lambda_q)`, `Dn_qq = n lambda_q^(n-1)`.
-    pub fn horizon_error_matrix(&self, spec: &Spectrum, selection: &[usize], n: usize) -> Mat<f64> {
+    /// `Dn_jq = (lambda_j^n - lambda_q^n) / (lambda_j - lambda_q)`, `Dn_qq = n lambda_q^(n-1)`:
+    /// `O(Q^2)` work per entry-independent of `n` (see [`divided_power`]), any `n` (no
+    /// truncation). Fails with `Numerical` naming the horizon if `d(K^n)` overflows.
+    pub fn horizon_error_matrix(
+        &self,
+        spec: &Spectrum,
+        selection: &[usize],
+        n: usize,
+    ) -> Result<Mat<f64>> {
         let q = spec.eigenvalues.len();
+        check_indices("selection", selection, q)?;
+        guard::check(
+            "the horizon error matrix",
+            guard::c64_bytes(&[3, q, q.max(selection.len())]),
+            &format!("Q = {q}, horizon n = {n}"),
+        )?;
         let l = &spec.eigenvalues;
-        let dn = Mat::from_fn(q, q, |j, k| self.c[(j, k)] * divided_power(l[j], l[k], n));
-        let wb = Mat::from_fn(q, selection.len(), |i, j| spec.w[(i, selection[j])]);
-        real_part(&(&spec.xi * dn * wb))
-    }
-}
-
-/// `(a^n - b^n) / (a - b)`, continuous at `a = b` (the sum `sum_k a^k b^(n-1-k)` when close).
-fn divided_power(a: c64, b: c64, n: usize) -> c64 {
-    if n == 0 {
-        return c64::new(0.0, 0.0);
-    }
-    let scale = a.norm().max(b.norm()).max(1e-300);
-    if (a - b).norm() > 1e-6 * scale {
-        (a.powu(n as u32) - b.powu(n as u32)) / (a - b)
-    } else {
-        let mut s = c64::new(0.0, 0.0);
-        let mut ak = c64::new(1.0, 0.0);
-        for k in 0..n {
-            s += ak * b.powu((n - 1 - k) as u32);
-            ak *= a;
+        let mut dn = Mat::<c64>::zeros(q, q);
+        for k in 0..q {
+            for j in 0..q {
+                let d = divided_power(l[j], l[k], n as u64).ok_or_else(|| {
+                    KoopError::Numerical(format!(
+                        "d(K^n) at horizon n = {n} overflows: (lambda_{j}^n - lambda_{k}^n) / (lambda_{j} - lambda_{k}) exceeds the floating-point range (|lambda_{j}| = {:.6}, |lambda_{k}| = {:.6}); use a shorter horizon",
+                        l[j].norm(),
+                        l[k].norm()
+                    ))
+                })?;
+                dn[(j, k)] = self.c[(j, k)] * d;
+            }
         }
-        s
+        let wb = Mat::from_fn(q, selection.len(), |i, j| spec.w[(i, selection[j])]);
+        let out = real_part(&(&spec.xi * dn * wb));
+        if !finite(&out) {
+            return Err(KoopError::Numerical(format!(
+                "d(K^n) B at horizon n = {n} overflows the floating-point range; use a shorter horizon"
+            )));
+        }
+        Ok(out)
     }
 }
 
-/// `d(K^n) B = sum_k K^k dK K^(n-1-k) B` (Q x nz) by Horner's rule, `O(n Q^2 nz)`: exact for any
-/// `K`, defective or not. The direct path of the horizon-n error.
+/// `log(1 + d)` for complex `d`, accurate for small `|d|`: `Re = log1p(2 Re d + |d|^2) / 2`
+/// (that is `log |1 + d|`), `Im = arg(1 + d)`.
+fn log1p_c(d: c64) -> c64 {
+    let (x, y) = (d.re, d.im);
+    c64::new(0.5 * (2.0 * x + x * x + y * y).ln_1p(), y.atan2(1.0 + x))
+}
+
+/// `exp(w) - 1` for complex `w`, accurate for small `|w|`:
+/// `Re = expm1(x) cos y - 2 sin^2(y / 2)`, `Im = exp(x) sin y`.
+fn expm1_c(w: c64) -> c64 {
+    let (x, y) = (w.re, w.im);
+    let h = (0.5 * y).sin();
+    c64::new(x.exp_m1() * y.cos() - 2.0 * h * h, x.exp() * y.sin())
+}
+
+/// `b^m` as `(ln |b|^m, phase)`, `b != 0`: the phase is exact (a sign by the parity of `m`) for
+/// real `b`, `exp(i m arg b)` otherwise.
+fn power_parts(b: c64, m: u64) -> (f64, c64) {
+    let log_mag = if m == 0 {
+        0.0
+    } else {
+        m as f64 * b.norm().ln()
+    };
+    let phase = if b.im == 0.0 {
+        let neg = b.re < 0.0 && m % 2 == 1;
+        c64::new(if neg { -1.0 } else { 1.0 }, 0.0)
+    } else {
+        let t = m as f64 * b.im.atan2(b.re);
+        c64::new(t.cos(), t.sin())
+    };
+    (log_mag, phase)
+}
+
+/// `(a^n - b^n) / (a - b) = sum_{k<n} a^k b^(n-1-k)` (`n b^(n-1)` at `a = b`), for any `n` in
+/// `O(1)`, accurate for near-equal `a`, `b` and large `n`; `None` if it overflows.
+///
+/// With `|b| >= |a|` (the expression is symmetric) and `d = (a - b) / b`, so `|1 + d| <= 1`:
+/// `b^(n-1) * ((1 + d)^n - 1) / d`, the quotient as `expm1(n log1p(d)) / d` (no cancellation when
+/// `d` is small; it is `n` at `d = 0` and at most `min(n, 2 / |d|)` in modulus, so only `b^(n-1)`
+/// can overflow, which is decided on logarithms).
+pub fn divided_power(a: c64, b: c64, n: u64) -> Option<c64> {
+    let zero = c64::new(0.0, 0.0);
+    if n == 0 {
+        return Some(zero);
+    }
+    if n == 1 {
+        return Some(c64::new(1.0, 0.0));
+    }
+    let (a, b) = if a.norm() > b.norm() { (b, a) } else { (a, b) };
+    if b == zero {
+        return Some(zero);
+    }
+    let nf = n as f64;
+    let f = if a == b {
+        c64::new(nf, 0.0)
+    } else if a == zero {
+        c64::new(1.0, 0.0)
+    } else if a.im == 0.0 && b.im == 0.0 {
+        // Real: exact signs for negative ratios (a complex logarithm would carry n pi).
+        // d from the exact difference: a / b - 1 would lose d's digits when a ~ b.
+        let d = (a.re - b.re) / b.re;
+        let r = a.re / b.re;
+        if r >= 0.0 {
+            c64::new((nf * d.ln_1p()).exp_m1() / d, 0.0)
+        } else {
+            let rn = (nf * (-r).ln()).exp() * if n % 2 == 1 { -1.0 } else { 1.0 };
+            c64::new((rn - 1.0) / d, 0.0)
+        }
+    } else {
+        let d = (a - b) / b;
+        expm1_c(log1p_c(d) * nf) / d
+    };
+    let (log_mag, phase) = power_parts(b, n - 1);
+    let fm = f.norm();
+    if fm == 0.0 {
+        return Some(zero);
+    }
+    if log_mag + fm.ln() > f64::MAX.ln() {
+        return None;
+    }
+    let v = phase * f * log_mag.exp();
+    (v.re.is_finite() && v.im.is_finite()).then_some(v)
+}
+
+/// `d(K^n) B = sum_k K^k dK K^(n-1-k) B` (Q x nz) for any `K`, defective or not, in `O(Q^2)`
+/// memory: by the recurrence `Z_j = K Z_(j-1)`, `S_j = K S_(j-1) + dK Z_j` (`3 n Q^2 nz`
+/// operations) when `n` is small, else by squaring the pair `(K^m, d(K^m))` (`3 Q^3` per bit of
+/// `n`; `[[K, dK], [0, K]]^n` holds `d(K^n)` in its upper-right block). Fails with `Numerical`
+/// naming the horizon if the powers overflow (an eigenvalue of modulus > 1 and a long horizon).
 pub fn power_delta(
     k: MatRef<'_, f64>,
     dk: MatRef<'_, f64>,
     b_cols: MatRef<'_, f64>,
     n: usize,
-) -> Mat<f64> {
+) -> Result<Mat<f64>> {
+    let q = k.nrows();
+    if k.ncols() != q || dk.nrows() != q || dk.ncols() != q || b_cols.nrows() != q {
+        return Err(KoopError::Shape(format!(
+            "K and dK must be square of the same size and B must have Q rows: K is {} x {}, dK {} x {}, B {} x {}",
+            k.nrows(),
+            k.ncols(),
+            dk.nrows(),
+            dk.ncols(),
+            b_cols.nrows(),
+            b_cols.ncols()
+        )));
+    }
+    for (what, m) in [("K", k), ("dK", dk), ("B", b_cols)] {
+        if m.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
+            return Err(KoopError::NonFinite(format!(
+                "{what} has NaN or infinite entries"
+            )));
+        }
+    }
+    let nz = b_cols.ncols();
     if n == 0 {
-        return Mat::zeros(k.nrows(), b_cols.ncols());
+        return Ok(Mat::zeros(q, nz));
     }
-    // z[j] = K^j B.
-    let mut z = vec![b_cols.to_owned()];
-    for j in 1..n {
-        let next = k * &z[j - 1];
-        z.push(next);
+    let bits = (usize::BITS - n.leading_zeros()) as u128;
+    let by_squaring = (n as u128) * (nz as u128) > (q as u128) * bits;
+    guard::check(
+        "the horizon-n power sum d(K^n) B",
+        if by_squaring {
+            guard::total(&[guard::f64_bytes(&[6, q, q]), guard::f64_bytes(&[4, q, nz])])
+        } else {
+            guard::f64_bytes(&[4, q, nz])
+        },
+        &format!("Q = {q}, horizon n = {n}"),
+    )?;
+    let out = if by_squaring {
+        power_delta_by_squaring(k, dk, b_cols, n as u64).ok_or_else(|| {
+            KoopError::Numerical(format!(
+                "d(K^n) B at horizon n = {n} overflows: the powers of K leave the floating-point range (K has an eigenvalue of modulus > 1); use a shorter horizon"
+            ))
+        })?
+    } else {
+        power_delta_recurrence(k, dk, b_cols, n)
+    };
+    if !finite(&out) {
+        return Err(KoopError::Numerical(format!(
+            "d(K^n) B at horizon n = {n} overflows the floating-point range (K has an eigenvalue of modulus > 1); use a shorter horizon"
+        )));
     }
-    let mut acc = dk * &z[0];
-    for kk in (0..n - 1).rev() {
-        acc = k * &acc + dk * &z[n - 1 - kk];
+    Ok(out)
+}
+
+/// `S_n` of `Z_0 = B`, `S_0 = dK B`, `Z_j = K Z_(j-1)`, `S_j = K S_(j-1) + dK Z_j` (n >= 1).
+fn power_delta_recurrence(
+    k: MatRef<'_, f64>,
+    dk: MatRef<'_, f64>,
+    b_cols: MatRef<'_, f64>,
+    n: usize,
+) -> Mat<f64> {
+    let mut z = b_cols.to_owned();
+    let mut acc = dk * &z;
+    for _ in 1..n {
+        z = k * &z;
+        acc = k * &acc + dk * &z;
     }
     acc
 }
 
+/// `d(K^n) B` by binary powering of the pair `(P, dP) = (K^(2^i), d(K^(2^i)))`, with
+/// `(P, dP)^2 = (P P, P dP + dP P)` and the running `(R, dR) = (K^m B, d(K^m) B)` updated by
+/// `(P R, P dR + dP R)` for each set bit; `None` if a power overflows.
+fn power_delta_by_squaring(
+    k: MatRef<'_, f64>,
+    dk: MatRef<'_, f64>,
+    b_cols: MatRef<'_, f64>,
+    n: u64,
+) -> Option<Mat<f64>> {
+    let (mut p, mut dp) = (k.to_owned(), dk.to_owned());
+    let mut r = b_cols.to_owned();
+    let mut dr = Mat::<f64>::zeros(r.nrows(), r.ncols());
+    let mut m = n;
+    loop {
+        if m & 1 == 1 {
+            dr = &p * &dr + &dp * &r;
+            r = &p * &r;
+        }
+        m >>= 1;
+        if m == 0 {
+            break;
+        }
+        dp = &p * &dp + &dp * &p;
+        p = &p * &p;
+        if !(finite(&p) && finite(&dp)) {
+            return None;
+        }
+    }
+    Some(dr)
+}
+
 /// The paper's per-element eigen-sensitivity tensors, for small `Q` only:
 /// `c_lambda[q][a*Q+b] = w_q^a xi_q^b`, `c_xi[q][a*Q+b]` (len Q) and `c_w[q][a*Q+b]` (len Q).
-/// Q^4 complex numbers each for `c_xi` and `c_w`; refused above `max_q`.
+/// Q^4 complex numbers each for `c_xi` and `c_w`; refused above `max_q`, over the memory limit,
+/// and, like [`EigenSensitivity::new`], for eigenvalues closer than `gap_tol * max(1, max
+/// |lambda|)` or a near-defective `Xi` (whose `1 / (lambda_q - lambda_j)` would give entries
+/// near `1e15`).
 pub type PaperTensors = (Vec<c64>, Vec<c64>, Vec<c64>);
 
-pub fn paper_tensors(spec: &Spectrum, max_q: usize) -> Result<PaperTensors> {
+pub fn paper_tensors(spec: &Spectrum, max_q: usize, gap_tol: f64) -> Result<PaperTensors> {
     let q = spec.eigenvalues.len();
     if q > max_q {
         return Err(KoopError::InvalidArgument(format!(
             "the per-element tensors hold Q^4 = {} numbers; refused for Q = {q} > {max_q}",
-            q.pow(4)
+            guard::elements(&[q, q, q, q])
+        )));
+    }
+    if !(gap_tol.is_finite() && gap_tol >= 0.0) {
+        return Err(KoopError::InvalidArgument(format!(
+            "gap_tol must be a finite number >= 0, got {gap_tol}"
+        )));
+    }
+    guard::check(
+        "the per-element tensors c_lambda, c_xi, c_w",
+        guard::total(&[
+            guard::c64_bytes(&[2, q, q, q, q]),
+            guard::c64_bytes(&[q, q, q]),
+        ]),
+        &format!("Q = {q}: 2 Q^4 + Q^3 complex numbers"),
+    )?;
+    spec.check_separated(gap_tol)?;
+    if spec.condition > MAX_EIGENVECTOR_CONDITION {
+        return Err(KoopError::NearRepeatedEigenvalues(format!(
+            "the eigenvector matrix has condition number {:.3e} > {MAX_EIGENVECTOR_CONDITION:.0e}: K is close to defective, the per-element tensors would be meaningless",
+            spec.condition
         )));
     }
     let l = &spec.eigenvalues;
     let (xi, w) = (&spec.xi, &spec.w);
-    let mut cl = vec![c64::new(0.0, 0.0); q * q * q];
-    let mut cxi = vec![c64::new(0.0, 0.0); q * q * q * q];
-    let mut cw = vec![c64::new(0.0, 0.0); q * q * q * q];
+    let zero = c64::new(0.0, 0.0);
+    let what = "the per-element tensors";
+    let mut cl = guard::try_vec(q * q * q, zero, what)?;
+    let mut cxi = guard::try_vec(q * q * q * q, zero, what)?;
+    let mut cw = guard::try_vec(q * q * q * q, zero, what)?;
     for m in 0..q {
         for a in 0..q {
             for b in 0..q {
@@ -192,6 +451,12 @@ pub fn paper_tensors(spec: &Spectrum, max_q: usize) -> Result<PaperTensors> {
                 }
             }
         }
+    }
+    let ok = |v: &[c64]| v.iter().all(|x| x.re.is_finite() && x.im.is_finite());
+    if !(ok(&cl) && ok(&cxi) && ok(&cw)) {
+        return Err(KoopError::Numerical(
+            "the per-element tensors have NaN or infinite entries".into(),
+        ));
     }
     Ok((cl, cxi, cw))
 }

@@ -14,6 +14,12 @@ pub trait FeatureMap: Sync {
     fn has_hessian(&self) -> bool {
         true
     }
+    /// A fingerprint of the dictionary's hyperparameters
+    /// ([`crate::identity::dictionary_fingerprint`]); `None` when the features come from outside
+    /// the core and cannot be identified.
+    fn fingerprint(&self) -> Option<u64> {
+        None
+    }
     /// Feature values only, column-major (feature `f` of row `r` at `psi[f * ld + r]`), of the
     /// `b.pairs + 1` rows of block `b`: the fit's layout.
     fn eval_block_columns(&self, b: &Block, z: &[f64], psi: &mut [f64], ld: usize);
@@ -30,6 +36,9 @@ pub trait FeatureMap: Sync {
 }
 
 impl FeatureMap for AnyDictionary {
+    fn fingerprint(&self) -> Option<u64> {
+        Some(crate::identity::dictionary_fingerprint(self))
+    }
     fn eval_block_columns(&self, b: &Block, z: &[f64], psi: &mut [f64], ld: usize) {
         self.eval_columns(z, b.pairs + 1, psi, ld)
     }

@@ -14,6 +14,8 @@ pub mod edmd;
 pub mod eigen_sensitivity;
 pub mod error;
 pub mod features;
+pub mod guard;
+pub mod identity;
 pub mod linalg;
 pub mod noise;
 pub mod online;

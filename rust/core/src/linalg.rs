@@ -3,6 +3,7 @@
 use faer::{Mat, MatRef, Side};
 
 use crate::error::{KoopError, Result};
+use crate::guard;
 
 /// How `G` is inverted.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -48,6 +49,21 @@ impl GramInverse {
     pub fn new(g: MatRef<'_, f64>, reg: Regularization) -> Result<Self> {
         reg.validate()?;
         let q = g.nrows();
+        if g.ncols() != q {
+            return Err(KoopError::Shape(format!(
+                "G must be square, got {q} x {}",
+                g.ncols()
+            )));
+        }
+        // The eigenvectors and faer's workspace, the kept eigenvectors twice, H and N.
+        guard::check(
+            "the pseudo-inverse of G",
+            guard::f64_bytes(&[7, q, q]),
+            &format!("Q = {q}"),
+        )?;
+        if g.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
+            return Err(KoopError::NonFinite("G has NaN or infinite entries".into()));
+        }
         let evd = g
             .self_adjoint_eigen(Side::Lower)
             .map_err(|e| KoopError::Numerical(format!("eigendecomposition of G failed: {e:?}")))?;
@@ -55,60 +71,52 @@ impl GramInverse {
         let mut sv: Vec<f64> = (0..q).map(|i| s[i].max(0.0)).collect();
         sv.sort_by(|a, b| b.total_cmp(a));
         let smax = sv.first().copied().unwrap_or(0.0);
-        if !smax.is_finite() {
-            return Err(KoopError::Numerical("G has non-finite entries".into()));
+        if !smax.is_finite() || (0..q).any(|i| !s[i].is_finite()) {
+            return Err(KoopError::Numerical(
+                "the eigenvalues of G are not finite".into(),
+            ));
         }
-        match reg {
+        // H = U_k diag(1 / s_k) U_k^T over the kept eigenpairs, N = I - U_k U_k^T: two GEMMs.
+        let (keep, inv): (Vec<usize>, Vec<f64>) = match reg {
             Regularization::Pinv { rcond } => {
                 let tol = rcond * smax;
-                let keep: Vec<usize> = (0..q).filter(|&i| s[i] > tol && s[i] > 0.0).collect();
-                let mut h = Mat::<f64>::zeros(q, q);
-                let mut n = Mat::<f64>::identity(q, q);
-                for &k in &keep {
-                    let inv = 1.0 / s[k];
-                    for j in 0..q {
-                        let ujk = u[(j, k)];
-                        for i in 0..q {
-                            h[(i, j)] += u[(i, k)] * inv * ujk;
-                            n[(i, j)] -= u[(i, k)] * ujk;
-                        }
-                    }
-                }
-                let rank = keep.len();
-                let null_projector = (rank < q).then_some(n);
-                Ok(GramInverse {
-                    h,
-                    null_projector,
-                    singular_values: sv,
-                    rank,
-                    regularization: reg,
-                })
+                (0..q)
+                    .filter(|&i| s[i] > tol && s[i] > 0.0)
+                    .map(|i| (i, 1.0 / s[i]))
+                    .unzip()
             }
             Regularization::Tikhonov { alpha } => {
-                let mut h = Mat::<f64>::zeros(q, q);
-                for k in 0..q {
-                    let inv = 1.0 / (s[k].max(0.0) + alpha);
-                    for j in 0..q {
-                        for i in 0..q {
-                            h[(i, j)] += u[(i, k)] * inv * u[(j, k)];
-                        }
-                    }
-                }
-                Ok(GramInverse {
-                    h,
-                    null_projector: None,
-                    singular_values: sv,
-                    rank: q,
-                    regularization: reg,
-                })
+                (0..q).map(|i| (i, 1.0 / (s[i].max(0.0) + alpha))).unzip()
             }
-        }
+        };
+        let r = keep.len();
+        let uk = Mat::from_fn(q, r, |i, c| u[(i, keep[c])]);
+        let us = Mat::from_fn(q, r, |i, c| uk[(i, c)] * inv[c]);
+        let h = &us * uk.transpose();
+        let null_projector = match reg {
+            Regularization::Pinv { .. } if r < q => {
+                Some(Mat::<f64>::identity(q, q) - &uk * uk.transpose())
+            }
+            _ => None,
+        };
+        let rank = match reg {
+            Regularization::Pinv { .. } => r,
+            Regularization::Tikhonov { .. } => q,
+        };
+        Ok(GramInverse {
+            h,
+            null_projector,
+            singular_values: sv,
+            rank,
+            regularization: reg,
+        })
     }
 
     /// `d(pinv G)` for a symmetric `dG` (Golub-Pereyra, with `G` and `dG` symmetric):
     /// `-H dG H + H H dG N + N dG H H`, `N = I - G G+`.
     pub fn derivative(&self, dg: MatRef<'_, f64>) -> Mat<f64> {
         let h = self.h.as_ref();
+        // Callers check the memory of their Q x Q temporaries (see `delta_koopman_from_gram`).
         let mut d = -(h * dg * h);
         if let Some(n) = &self.null_projector {
             let hh = h * h;
@@ -123,6 +131,11 @@ impl GramInverse {
     /// Tikhonov regularization never truncates, so its rank is full.
     pub fn rank_of(g: MatRef<'_, f64>, reg: Regularization) -> Result<usize> {
         let q = g.nrows();
+        guard::check(
+            "the eigenvalues of G + dG",
+            guard::f64_bytes(&[3, q, q]),
+            &format!("Q = {q}"),
+        )?;
         let rcond = match reg {
             Regularization::Pinv { rcond } => rcond,
             Regularization::Tikhonov { .. } => return Ok(q),

@@ -8,9 +8,13 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
 
 use crate::data::{Block, Data};
-use crate::edmd::{add_stacked_at_b, check_features, map_tasks, select_columns, EdmdFit, Scratch};
+use crate::edmd::{
+    add_stacked_at_b, check_features, map_tasks, select_columns, tasks_in_flight, try_map_tasks,
+    EdmdFit, Scratch,
+};
 use crate::error::{KoopError, Result};
 use crate::features::FeatureMap;
+use crate::guard;
 use crate::linalg::GramInverse;
 use crate::noise::{psd_sqrt, row_block_stream, NoiseModel};
 
@@ -45,6 +49,24 @@ pub enum Order {
     Second,
 }
 
+/// Bytes of one task accumulator of [`delta_gram_pass`] (`dG`, `dA`, `dPP`, the feature scratch,
+/// `dPsi`, the `J C` rows and the stacked GEMM operands), and of its whole pass.
+fn delta_gram_bytes(data: &Data, q: usize, nx: usize, hess: bool) -> (usize, usize) {
+    let (nz, bp) = (data.nz(), crate::data::BLOCK_PAIRS);
+    let task = guard::total(&[
+        guard::f64_bytes(&[3, q, q]),
+        Scratch::bytes(nz, q, true, hess),
+        guard::f64_bytes(&[bp + 1, q]),
+        guard::f64_bytes(&[bp, nx, q]),
+        guard::f64_bytes(&[2, bp, nx + 1, q]),
+    ]);
+    let n = tasks_in_flight(data, task);
+    (
+        task,
+        guard::total(&[task.saturating_mul(n), guard::f64_bytes(&[4, q, q])]),
+    )
+}
+
 /// The streaming pass shared by every `dG`, `dA` estimate: `dpsi(block, row, jac_row, hess_row, out)`
 /// gives `dPsi` of one row; `jsj_root` (`C` with `C C^T = S`) adds `sum_m J_m S J_m^T` to `dG`.
 fn delta_gram_pass<F>(
@@ -64,6 +86,12 @@ where
         data.nz(),
         jsj_root.map_or(0, |c| c.nrows()),
     );
+    let (task_bytes, pass_bytes) = delta_gram_bytes(data, q, nx, need_hess);
+    guard::check(
+        "the dG, dA pass",
+        pass_bytes,
+        &format!("Q = {q}, nz = {nz}: per-task Q x Q sums and feature derivatives of the tasks in flight"),
+    )?;
     struct Acc {
         dg: Mat<f64>,
         da: Mat<f64>,
@@ -86,6 +114,7 @@ where
     };
     let total = map_tasks(
         data,
+        task_bytes,
         init,
         |acc, b| {
             acc.s.eval(fm, data, b, true, need_hess);
@@ -180,7 +209,18 @@ fn noisy_coordinates(noise: &NoiseModel, data: &Data) -> Result<usize> {
 
 /// `dK = d(pinv G)[dG] A + pinv(G) dA`.
 pub fn delta_koopman_from_gram(fit: &EdmdFit, d: DeltaGram) -> Result<DeltaKoopman> {
+    let q = fit.k.nrows();
+    guard::check(
+        "dK and the pinv derivative",
+        guard::f64_bytes(&[10, q, q]),
+        &format!("Q = {q}"),
+    )?;
     let dk = fit.inverse.derivative(d.dg.as_ref()) * &fit.a + &fit.inverse.h * &d.da;
+    if dk.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
+        return Err(KoopError::NonFinite(
+            "dK has NaN or infinite entries (dG or dA overflowed: the perturbation or the features are too large)".into(),
+        ));
+    }
     let perturbed = &fit.g + &d.dg + &d.dpp;
     let perturbed_rank = GramInverse::rank_of(perturbed.as_ref(), fit.inverse.regularization)?;
     Ok(DeltaKoopman {
@@ -302,6 +342,18 @@ pub fn noise_ensemble(
     if n_samples == 0 {
         return Ok(Vec::new());
     }
+    let task_bytes = ensemble_task_bytes(data, fit, q, nx, n_samples);
+    let in_flight = tasks_in_flight(data, task_bytes);
+    guard::check(
+        "the noise ensemble",
+        guard::total(&[
+            task_bytes.saturating_mul(in_flight),
+            guard::f64_bytes(&[n_samples + 4, q, q.max(3 * nz)]),
+        ]),
+        &format!(
+            "n_samples = {n_samples}, Q = {q}, nz = {nz}: per task an S x Q (3 nz) sum and the (513 nx) x Q (3 nz) coefficients, {in_flight} tasks in flight, then S results of Q x nz"
+        ),
+    )?;
     let mu = noise.mean();
     let sel = fm.selection();
     let h = fit.inverse.h.as_ref();
@@ -329,18 +381,22 @@ pub fn noise_ensemble(
         pv: Vec<f64>,
         jv: Vec<f64>,
     }
-    let init = || Acc {
-        t: Mat::zeros(n_samples, ncol),
-        s: Scratch::new(nz, q, true, false),
-        phi: vec![0.0; (bp + 1) * nx * ncol],
-        dx: vec![0.0; n_samples * (bp + 1) * nx],
-        resid: vec![0.0; nz],
-        g: vec![0.0; nz],
-        pv: vec![0.0; nvx],
-        jv: vec![0.0; nvx],
+    let what = "a task's ensemble sums";
+    let init = || -> Result<Acc> {
+        Ok(Acc {
+            t: guard::try_zeros(n_samples, ncol, what)?,
+            s: Scratch::try_new(nz, q, true, false)?,
+            phi: guard::try_vec((bp + 1) * nx * ncol, 0.0, what)?,
+            dx: guard::try_vec(n_samples * (bp + 1) * nx, 0.0, what)?,
+            resid: vec![0.0; nz],
+            g: vec![0.0; nz],
+            pv: vec![0.0; nvx],
+            jv: vec![0.0; nvx],
+        })
     };
-    let total = map_tasks(
+    let total = try_map_tasks(
         data,
+        task_bytes,
         init,
         |acc, b| {
             acc.s.eval(fm, data, b, true, false);
@@ -420,7 +476,7 @@ pub fn noise_ensemble(
             matmul(acc.t.as_mut(), Accum::Add, dxm, phim, 1.0, Par::Seq);
         },
         |a, b| a.t += &b.t,
-    )
+    )?
     .ok_or_else(|| KoopError::NotEnoughData("no snapshot pair".into()))?;
     let inv = 1.0 / data.n_pairs() as f64;
     let mut out = Vec::with_capacity(n_samples);
@@ -430,7 +486,29 @@ pub fn noise_ensemble(
         if let Some(n) = &fit.inverse.null_projector {
             d += h * h * ts.as_ref().subcols(nz, nz) + n * ts.as_ref().subcols(2 * nz, nz);
         }
+        if d.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
+            return Err(KoopError::NonFinite(format!(
+                "ensemble member {s} (dK_s B) has NaN or infinite entries (a noise draw or the features are too large)"
+            )));
+        }
         out.push(d);
     }
     Ok(out)
+}
+
+/// Bytes of one task accumulator of [`noise_ensemble`] (an upper bound: the null-space columns
+/// counted when `G` is rank-deficient).
+fn ensemble_task_bytes(data: &Data, fit: &EdmdFit, q: usize, nx: usize, s: usize) -> usize {
+    let (nz, bp) = (data.nz(), crate::data::BLOCK_PAIRS);
+    let width = if fit.inverse.null_projector.is_some() {
+        3 * nz
+    } else {
+        nz
+    };
+    guard::total(&[
+        guard::f64_bytes(&[s, q, width]),
+        Scratch::bytes(nz, q, true, false),
+        guard::f64_bytes(&[bp + 1, nx, q, width]),
+        guard::f64_bytes(&[s, bp + 1, nx]),
+    ])
 }

@@ -4,6 +4,7 @@ use faer::linalg::solvers::DenseSolveCore;
 use faer::{c64, Mat, MatRef};
 
 use crate::error::{KoopError, Result};
+use crate::guard;
 
 /// Eigendecomposition of `K` with left eigenvectors as the rows of `W* = inv(Xi)`.
 #[derive(Clone, Debug)]
@@ -41,11 +42,24 @@ impl Spectrum {
         if k.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
             return Err(KoopError::NonFinite("K has NaN or infinite entries".into()));
         }
+        // faer's Schur form and eigenvectors (real and complex), Xi, and W* with its LU.
+        guard::check(
+            "the eigendecomposition of K",
+            guard::c64_bytes(&[8, q, q]),
+            &format!("Q = {q}"),
+        )?;
         let evd = k
             .eigen()
             .map_err(|e| KoopError::Numerical(format!("eigendecomposition of K failed: {e:?}")))?;
         let s = evd.S().column_vector();
         let u = evd.U();
+        let finite = |v: &c64| v.re.is_finite() && v.im.is_finite();
+        if !(s.iter().all(finite) && u.col_iter().all(|c| c.iter().all(finite))) {
+            return Err(KoopError::Numerical(
+                "the eigendecomposition of K returned NaN or infinite eigenvalues or eigenvectors"
+                    .into(),
+            ));
+        }
         let mut idx: Vec<usize> = (0..q).collect();
         idx.sort_by(|&i, &j| order(&s[i], &s[j]));
         let eigenvalues: Vec<c64> = idx.iter().map(|&i| s[i]).collect();
@@ -78,7 +92,7 @@ impl Spectrum {
                 .sqrt()
         };
         let condition = fro(&xi) * fro(&w);
-        if !condition.is_finite() {
+        if !condition.is_finite() || !w.col_iter().all(|c| c.iter().all(finite)) {
             return Err(KoopError::Numerical(
                 "the eigenvectors of K are linearly dependent (K is defective); the modal form does not exist".into(),
             ));

@@ -413,7 +413,7 @@ fn chunked_accumulation_merges_to_one_shot() {
     let dict = poly(3, 3);
     let q = dict.n_features();
     let data = data_of(2, 1, &trajs);
-    let mut one = GramAccumulator::new(q);
+    let mut one = GramAccumulator::new(q).unwrap();
     one.accumulate(&dict, &data).unwrap();
 
     // Chunk 1: rows 0..=800 of trajectory 0; chunk 2: rows 800.. of trajectory 0 plus trajectory 1
@@ -428,9 +428,9 @@ fn chunked_accumulation_merges_to_one_shot() {
         u: trajs[0].u[800..].to_vec(),
         len: 700,
     };
-    let mut a1 = GramAccumulator::new(q);
+    let mut a1 = GramAccumulator::new(q).unwrap();
     a1.accumulate(&dict, &data_of(2, 1, &[c1])).unwrap();
-    let mut a2 = GramAccumulator::new(q);
+    let mut a2 = GramAccumulator::new(q).unwrap();
     a2.accumulate(&dict, &data_of(2, 1, &[c2, trajs[1].clone()]))
         .unwrap();
     a1.merge(&a2).unwrap();
@@ -456,7 +456,7 @@ fn chunked_accumulation_merges_to_one_shot() {
     ));
 
     // Accumulating in two calls on the same accumulator also works.
-    let mut twice = GramAccumulator::new(q);
+    let mut twice = GramAccumulator::new(q).unwrap();
     twice
         .accumulate(&dict, &data_of(2, 1, &trajs[..1]))
         .unwrap();
@@ -467,14 +467,14 @@ fn chunked_accumulation_merges_to_one_shot() {
     assert!(rel(twice.g_sum.as_ref(), one.g_sum.as_ref()) <= 1e-13);
 
     // Mismatched Q.
-    let mut other = GramAccumulator::new(q + 1);
+    let mut other = GramAccumulator::new(q + 1).unwrap();
     assert!(matches!(other.merge(&one), Err(KoopError::Shape(_))));
     assert!(matches!(
         other.accumulate(&dict, &data),
         Err(KoopError::Shape(_))
     ));
     assert!(matches!(
-        GramAccumulator::new(q).fit(PINV),
+        GramAccumulator::new(q).unwrap().fit(PINV),
         Err(KoopError::NotEnoughData(_))
     ));
 }
@@ -1243,7 +1243,7 @@ fn check_eigen_sensitivity(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, sel: &[usize
     let all: Vec<usize> = (0..q).collect();
     let db = select_columns(dk, sel);
     let em = rel(
-        es.modal_error_matrix(&spec, sel, &all).as_ref(),
+        es.modal_error_matrix(&spec, sel, &all).unwrap().as_ref(),
         db.as_ref(),
     );
     assert!(
@@ -1266,7 +1266,7 @@ fn check_eigen_sensitivity(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, sel: &[usize
     };
     let fd_modal = (modal(&lp, &xp, &wp) - modal(&lm, &xm, &wm)) * faer::Scale(s2);
     let et = rel(
-        es.modal_error_matrix(&spec, sel, &kept).as_ref(),
+        es.modal_error_matrix(&spec, sel, &kept).unwrap().as_ref(),
         fd_modal.as_ref(),
     );
     assert!(
@@ -1284,7 +1284,7 @@ fn check_eigen_sensitivity(k: MatRef<'_, f64>, dk: MatRef<'_, f64>, sel: &[usize
         p * &bcols
     };
     for n in [1usize, 3, 10] {
-        let h = es.horizon_error_matrix(&spec, sel, n);
+        let h = es.horizon_error_matrix(&spec, sel, n).unwrap();
         let p = horner_power_delta(k, dk, bcols.as_ref(), n);
         let kp = k + dk * faer::Scale(e);
         let km = k - dk * faer::Scale(e);
@@ -1331,12 +1331,14 @@ fn power_delta_matches_exact_sum_and_fd() {
     let (k, dk) = random_k(19);
     let b = select_columns(Mat::<f64>::identity(6, 6).as_ref(), &[1, 2, 4]);
     assert_eq!(
-        power_delta(k.as_ref(), dk.as_ref(), b.as_ref(), 0).norm_l2(),
+        power_delta(k.as_ref(), dk.as_ref(), b.as_ref(), 0)
+            .unwrap()
+            .norm_l2(),
         0.0
     );
     let e = 1e-6;
     for n in [1usize, 2, 3, 10] {
-        let p = power_delta(k.as_ref(), dk.as_ref(), b.as_ref(), n);
+        let p = power_delta(k.as_ref(), dk.as_ref(), b.as_ref(), n).unwrap();
         let want = horner_power_delta(k.as_ref(), dk.as_ref(), b.as_ref(), n);
         let kp = &k + &dk * faer::Scale(e);
         let km = &k - &dk * faer::Scale(e);
@@ -1358,7 +1360,8 @@ fn power_delta_matches_exact_sum_and_fd() {
         dj.as_ref(),
         Mat::<f64>::identity(2, 2).as_ref(),
         2,
-    );
+    )
+    .unwrap();
     let want = &dj * &j + &j * &dj;
     assert!(rel(p.as_ref(), want.as_ref()) < 1e-15);
 }
@@ -1400,7 +1403,7 @@ fn paper_tensors_contract_to_factored_form() {
     let q: usize = 6;
     let spec = Spectrum::new(k.as_ref()).unwrap();
     let es = EigenSensitivity::new(&spec, dk.as_ref(), 1e-8).unwrap();
-    let (cl, cxi, cw) = paper_tensors(&spec, 6).unwrap();
+    let (cl, cxi, cw) = paper_tensors(&spec, 6, 1e-8).unwrap();
     assert_eq!(
         (cl.len(), cxi.len(), cw.len()),
         (q * q * q, q.pow(4), q.pow(4))
@@ -1432,7 +1435,7 @@ fn paper_tensors_contract_to_factored_form() {
     eprintln!("paper tensors: dlambda {e1:.1e} dXi {e2:.1e} dW {e3:.1e}");
     assert!(e1 < 1e-10 && e2 < 1e-10 && e3 < 1e-10);
     assert!(matches!(
-        paper_tensors(&spec, 5),
+        paper_tensors(&spec, 5, 1e-8),
         Err(KoopError::InvalidArgument(_))
     ));
 }
@@ -1504,7 +1507,7 @@ fn defective_jordan_block_errors_without_nan() {
             if let Ok(es) = EigenSensitivity::new(&spec, dk.as_ref(), 0.0) {
                 assert!(all_finite_c(es.c.as_ref()) && all_finite_c(es.e.as_ref()));
                 assert!(all_finite(
-                    es.horizon_error_matrix(&spec, &[0, 1], 3).as_ref()
+                    es.horizon_error_matrix(&spec, &[0, 1], 3).unwrap().as_ref()
                 ));
             }
         }

@@ -427,6 +427,9 @@ fn fit<'py>(
     fit_dict(py, &r)
 }
 
+/// An accumulator's identity in its state: (dictionary fingerprint or None, Q, nx, nu).
+type AccState = (Option<u64>, usize, usize, usize);
+
 /// Mergeable sums of a fit over chunks of a data set.
 #[pyclass(module = "koopfast._core", name = "GramAccumulator")]
 struct PyGramAccumulator {
@@ -436,10 +439,10 @@ struct PyGramAccumulator {
 #[pymethods]
 impl PyGramAccumulator {
     #[new]
-    fn new(n_features: usize) -> Self {
-        PyGramAccumulator {
-            inner: GramAccumulator::new(n_features),
-        }
+    fn new(n_features: usize) -> PyResult<Self> {
+        Ok(PyGramAccumulator {
+            inner: GramAccumulator::new(n_features).map_err(to_py)?,
+        })
     }
 
     fn accumulate<'py>(
@@ -483,19 +486,29 @@ impl PyGramAccumulator {
     fn state<'py>(
         &self,
         py: Python<'py>,
-    ) -> (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, usize) {
+    ) -> (
+        Bound<'py, PyArray2<f64>>,
+        Bound<'py, PyArray2<f64>>,
+        usize,
+        Option<AccState>,
+    ) {
         (
             to_np2(py, self.inner.g_sum.as_ref()),
             to_np2(py, self.inner.a_sum.as_ref()),
             self.inner.n_pairs,
+            self.inner
+                .identity
+                .map(|i| (i.dictionary, i.n_features, i.nx, i.nu)),
         )
     }
 
     #[staticmethod]
+    #[pyo3(signature = (g_sum, a_sum, n_pairs, identity = None))]
     fn from_state(
         g_sum: PyReadonlyArray2<'_, f64>,
         a_sum: PyReadonlyArray2<'_, f64>,
         n_pairs: usize,
+        identity: Option<AccState>,
     ) -> PyResult<Self> {
         let g = mat(&g_sum, "g_sum")?.to_owned();
         let a = mat(&a_sum, "a_sum")?.to_owned();
@@ -509,6 +522,14 @@ impl PyGramAccumulator {
                 g_sum: g,
                 a_sum: a,
                 n_pairs,
+                identity: identity.map(|(dictionary, n_features, nx, nu)| {
+                    koopfast::identity::AccumulatorIdentity {
+                        dictionary,
+                        n_features,
+                        nx,
+                        nu,
+                    }
+                }),
             },
         })
     }
@@ -755,7 +776,7 @@ fn modal_error_matrix<'py>(
     let m = run(py, || {
         let s = Spectrum::new(km)?;
         let e = EigenSensitivity::new(&s, dkm, gap_tol)?;
-        Ok(e.modal_error_matrix(&s, &selection, &kept))
+        e.modal_error_matrix(&s, &selection, &kept)
     })?;
     Ok(to_np2(py, m.as_ref()))
 }
@@ -788,10 +809,10 @@ fn horizon_error_matrix<'py>(
         if modal {
             let s = Spectrum::new(km)?;
             let e = EigenSensitivity::new(&s, dkm, gap_tol)?;
-            Ok(e.horizon_error_matrix(&s, &selection, n))
+            e.horizon_error_matrix(&s, &selection, n)
         } else {
             let b = edmd::select_columns(Mat::<f64>::identity(q, q).as_ref(), &selection);
-            Ok(es::power_delta(km, dkm, b.as_ref(), n))
+            es::power_delta(km, dkm, b.as_ref(), n)
         }
     })?;
     Ok(to_np2(py, m.as_ref()))
@@ -811,7 +832,7 @@ fn paper_tensors<'py>(
     let q = km.nrows();
     let (cl, cx, cw) = run(py, || {
         let s = Spectrum::new(km)?;
-        es::paper_tensors(&s, max_q)
+        es::paper_tensors(&s, max_q, 1e-8)
     })?;
     let e = |e: numpy::ndarray::ShapeError| KoopfastError::new_err(e.to_string());
     let cl = numpy::ndarray::Array::from_shape_vec((q, q, q), cl)
