@@ -248,8 +248,9 @@ pub fn check_fit_memory(q: usize, data: &Data) -> Result<()> {
     guard::check(
         "the fit",
         pass.max(algebra),
+        &format!("Q = {q}"),
         &format!(
-            "Q = {q}: {n} task accumulators of Q x 2Q in flight, then about {FIT_MATRICES} Q x Q matrices"
+            "{n} task accumulators of Q x 2Q in flight, then about {FIT_MATRICES} Q x Q matrices"
         ),
     )
 }
@@ -262,6 +263,7 @@ impl GramAccumulator {
             "the accumulator's G and A sums",
             guard::f64_bytes(&[2, q, q]),
             &format!("Q = {q}"),
+            "",
         )?;
         let what = "the accumulator's G and A sums";
         Ok(GramAccumulator {
@@ -308,7 +310,8 @@ impl GramAccumulator {
         guard::check(
             "the fit's per-task [G | A] sums",
             task_bytes.saturating_mul(in_flight),
-            &format!("Q = {q}: {in_flight} task accumulators of Q x 2Q in flight"),
+            &format!("Q = {q}"),
+            &format!("{in_flight} task accumulators of Q x 2Q in flight"),
         )?;
         // Per task: [G | A] sums (Q x 2Q). Features are evaluated column-major, feature by
         // feature down the rows of a block, and PsiY is PsiX shifted by one row.
@@ -412,6 +415,7 @@ impl GramAccumulator {
             "the normalized G and A",
             guard::f64_bytes(&[2, q, q]),
             &format!("Q = {q}"),
+            "",
         )?;
         let inv = 1.0 / self.n_pairs as f64;
         Ok((
@@ -426,7 +430,8 @@ impl GramAccumulator {
         guard::check(
             "the fit from the accumulated sums",
             guard::f64_bytes(&[FIT_MATRICES, q, q]),
-            &format!("Q = {q}: about {FIT_MATRICES} Q x Q matrices"),
+            &format!("Q = {q}"),
+            &format!("about {FIT_MATRICES} Q x Q matrices"),
         )?;
         let (g, a) = self.normalized()?;
         EdmdFit::from_gram(g, a, self.n_pairs, reg)
@@ -471,6 +476,7 @@ impl EdmdFit {
             "the fit from G and A",
             guard::f64_bytes(&[FIT_MATRICES - 2, q, q]),
             &format!("Q = {q}"),
+            "",
         )?;
         // Symmetrize: block sums are symmetric only up to rounding.
         let g = (&g + g.transpose()) * faer::Scale(0.5);
@@ -505,4 +511,71 @@ pub fn fit(fm: &dyn FeatureMap, data: &Data, reg: Regularization) -> Result<Edmd
 /// `K B`: the columns of `K` at the selected features (Q x nz).
 pub fn select_columns(k: MatRef<'_, f64>, selection: &[usize]) -> Mat<f64> {
     Mat::from_fn(k.nrows(), selection.len(), |i, j| k[(i, selection[j])])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{Trajectory, BLOCKS_PER_TASK};
+
+    #[test]
+    fn waves_give_the_same_sums_as_one_wave() {
+        // 40 tasks; per-task sums of values of very different magnitudes, so that any other
+        // order of additions would change the bits.
+        let len = 40 * BLOCKS_PER_TASK * BLOCK_PAIRS + 1;
+        let x: Vec<f64> = (0..len)
+            .map(|i| ((i as f64) * 0.618).sin() * 10f64.powi((i % 17) as i32 - 8))
+            .collect();
+        let data = Data::new(1, 0, vec![Trajectory { x: &x, u: &[], len }]).unwrap();
+        let n_tasks = data.tasks().len();
+        assert_eq!(n_tasks, 40);
+        let run = |task_bytes: usize, threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| {
+                    let flight = tasks_in_flight(&data, task_bytes);
+                    let sum = try_map_tasks(
+                        &data,
+                        task_bytes,
+                        || Ok([0.0f64; 2]),
+                        |acc, b| {
+                            for r in 0..b.pairs {
+                                acc[0] += x[b.start + r];
+                                acc[1] += x[b.start + r] * x[b.start + r + 1];
+                            }
+                        },
+                        |a, b| {
+                            a[0] += b[0];
+                            a[1] += b[1];
+                        },
+                    )
+                    .unwrap()
+                    .unwrap();
+                    (sum, flight)
+                })
+        };
+        let (one, flight) = run(0, 2);
+        assert_eq!(flight, n_tasks);
+        for threads in [1, 2, 3] {
+            // Accumulators too big for one wave: waves of one task per thread.
+            let (waves, flight) = run(usize::MAX / 4096, threads);
+            assert_eq!(flight, threads + 1);
+            assert_eq!(
+                waves.map(f64::to_bits),
+                one.map(f64::to_bits),
+                "{threads} threads"
+            );
+        }
+        // A failing init is the pass's error.
+        let r = try_map_tasks(
+            &data,
+            0,
+            || -> Result<f64> { Err(KoopError::ResourceLimit("test".into())) },
+            |_, _| {},
+            |_, _| {},
+        );
+        assert!(matches!(r, Err(KoopError::ResourceLimit(_))));
+    }
 }

@@ -74,6 +74,7 @@ impl EigenSensitivity {
             "the eigen-sensitivities (C = W* dK Xi and E)",
             guard::c64_bytes(&[5, q, q]),
             &format!("Q = {q}"),
+            "",
         )?;
         spec.check_separated(gap_tol)?;
         // Nearly parallel eigenvectors (K close to defective) make W* = inv(Xi) meaningless even
@@ -128,6 +129,7 @@ impl EigenSensitivity {
             "the modal error matrix (dXi, dW*)",
             guard::c64_bytes(&[3, q, q.max(selection.len())]),
             &format!("Q = {q}"),
+            "",
         )?;
         let dxi = self.delta_right(spec);
         let dw = self.delta_left(spec);
@@ -169,6 +171,7 @@ impl EigenSensitivity {
             "the horizon error matrix",
             guard::c64_bytes(&[3, q, q.max(selection.len())]),
             &format!("Q = {q}, horizon n = {n}"),
+            "",
         )?;
         let l = &spec.eigenvalues;
         let mut dn = Mat::<c64>::zeros(q, q);
@@ -234,7 +237,9 @@ fn power_parts(b: c64, m: u64) -> (f64, c64) {
 /// With `|b| >= |a|` (the expression is symmetric) and `d = (a - b) / b`, so `|1 + d| <= 1`:
 /// `b^(n-1) * ((1 + d)^n - 1) / d`, the quotient as `expm1(n log1p(d)) / d` (no cancellation when
 /// `d` is small; it is `n` at `d = 0` and at most `min(n, 2 / |d|)` in modulus, so only `b^(n-1)`
-/// can overflow, which is decided on logarithms).
+/// can overflow, which is decided on logarithms). The relative error is about `n eps` for complex
+/// `b` (the rounding of the phase `(n - 1) arg b`, which is the conditioning of `b -> b^n`), a few
+/// `eps` for real ones.
 pub fn divided_power(a: c64, b: c64, n: u64) -> Option<c64> {
     let zero = c64::new(0.0, 0.0);
     if n == 0 {
@@ -323,6 +328,7 @@ pub fn power_delta(
             guard::f64_bytes(&[4, q, nz])
         },
         &format!("Q = {q}, horizon n = {n}"),
+        "",
     )?;
     let out = if by_squaring {
         power_delta_by_squaring(k, dk, b_cols, n as u64).ok_or_else(|| {
@@ -415,7 +421,8 @@ pub fn paper_tensors(spec: &Spectrum, max_q: usize, gap_tol: f64) -> Result<Pape
             guard::c64_bytes(&[2, q, q, q, q]),
             guard::c64_bytes(&[q, q, q]),
         ]),
-        &format!("Q = {q}: 2 Q^4 + Q^3 complex numbers"),
+        &format!("Q = {q}"),
+        "2 Q^4 + Q^3 complex numbers",
     )?;
     spec.check_separated(gap_tol)?;
     if spec.condition > MAX_EIGENVECTOR_CONDITION {
@@ -459,4 +466,166 @@ pub fn paper_tensors(spec: &Spectrum, max_q: usize, gap_tol: f64) -> Result<Pape
         ));
     }
     Ok((cl, cxi, cw))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn c(re: f64, im: f64) -> c64 {
+        c64::new(re, im)
+    }
+
+    /// `sum_{k<n} a^k b^(n-1-k)`, term by term.
+    fn explicit_sum(a: c64, b: c64, n: u64) -> c64 {
+        let mut s = c(0.0, 0.0);
+        for k in 0..n {
+            s += a.powu(k as u32) * b.powu((n - 1 - k) as u32);
+        }
+        s
+    }
+
+    fn rel(x: c64, y: c64) -> f64 {
+        (x - y).norm() / y.norm()
+    }
+
+    #[test]
+    fn divided_power_matches_explicit_sums_for_small_n() {
+        let base = [
+            c(0.9, 0.0),
+            c(-0.7, 0.0),
+            c(0.6, 0.5),
+            c(-0.3, -0.8),
+            c(1.0, 0.0),
+            c(1.2, 0.1),
+            c(0.0, 1.0),
+        ];
+        let gaps = [0.0, 1e-12, 1e-9, 1e-6, 1e-3, 0.3];
+        let mut worst = 0.0f64;
+        for &b in &base {
+            for &g in &gaps {
+                for a in [
+                    b * (1.0 + g),
+                    b + c(0.0, g),
+                    b * c((g * 3.0).cos(), (g * 3.0).sin()),
+                    -b,
+                    c(0.0, 0.0),
+                ] {
+                    for n in 0..40u64 {
+                        let want = explicit_sum(a, b, n);
+                        // Both argument orders (the expression is symmetric).
+                        for got in [divided_power(a, b, n), divided_power(b, a, n)] {
+                            let got = got.unwrap();
+                            // Relative to the sum's scale (it cancels to 0 at a = -b, n even).
+                            let scale = want
+                                .norm()
+                                .max(a.norm().max(b.norm()).powi(n.max(1) as i32 - 1));
+                            let e = (got - want).norm() / scale.max(1e-300);
+                            worst = worst.max(e);
+                            assert!(
+                                e < 1e-12,
+                                "a = {a}, b = {b}, n = {n}: {got} vs {want} ({e:e})"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        eprintln!("divided_power vs explicit sums, n < 40: worst rel err {worst:.1e}");
+    }
+
+    /// `((1 + d)^n - 1) / d = sum_{k>=1} C(n, k) d^(k-1)`, summed until the terms vanish: an
+    /// independent reference when `n |d|` is moderate (the terms then decay like `(n d)^k / k!`).
+    fn binomial_series(d: c64, n: u64) -> c64 {
+        let mut term = c(n as f64, 0.0);
+        let mut s = term;
+        for k in 1..400u64 {
+            term = term * d * ((n - k) as f64 / (k + 1) as f64);
+            s += term;
+            if term.norm() < 1e-20 * s.norm() {
+                break;
+            }
+        }
+        s
+    }
+
+    #[test]
+    fn divided_power_at_horizon_beyond_u32() {
+        // n = 2^32 + 2 (where a 32-bit exponent wraps to 2) and near-equal eigenvalues; b^(n-1)
+        // is exact for b in {1, -1, i}, and a = b (1 + d) with d exact.
+        let n = (1u64 << 32) + 2;
+        let cases = [
+            (c(1.0, 0.0), c(-(2f64.powi(-30)), 0.0)),
+            (c(-1.0, 0.0), c(-(2f64.powi(-31)), 0.0)),
+            (c(0.0, 1.0), c(-(2f64.powi(-31)), 2f64.powi(-33))),
+            (c(1.0, 0.0), c(-(2f64.powi(-34)), -(2f64.powi(-32)))),
+        ];
+        for (b, d) in cases {
+            let a = b * (c(1.0, 0.0) + d);
+            let bpow = match ((n - 1) % 4, b.im != 0.0) {
+                (r, true) => [c(1.0, 0.0), c(0.0, 1.0), c(-1.0, 0.0), c(0.0, -1.0)][r as usize],
+                (r, false) => c(b.re.powi((r % 2) as i32), 0.0),
+            };
+            let want = bpow * binomial_series(d, n);
+            let t = std::time::Instant::now();
+            let got = divided_power(a, b, n).unwrap();
+            let e = rel(got, want);
+            eprintln!(
+                "n = 2^32 + 2, b = {b}, d = {d}: rel err {e:.1e} in {:?}",
+                t.elapsed()
+            );
+            // A complex b carries its phase (n - 1) arg b, whose rounding is n eps relative (the
+            // conditioning of b -> b^n); real b have exact signs.
+            let tol = if b.im != 0.0 {
+                8.0 * n as f64 * f64::EPSILON
+            } else {
+                1e-12
+            };
+            assert!(
+                e < tol,
+                "b = {b}, d = {d}: {got} vs {want} ({e:e} > {tol:e})"
+            );
+        }
+    }
+
+    #[test]
+    fn divided_power_overflow_is_reported() {
+        assert_eq!(divided_power(c(1.01, 0.0), c(1.02, 0.0), 1 << 20), None);
+        assert_eq!(divided_power(c(2.0, 0.0), c(2.0, 0.0), 2000), None);
+        // Decaying modes underflow to zero, the correct limit.
+        assert_eq!(
+            divided_power(c(0.5, 0.1), c(0.5, 0.1 + 1e-12), u64::MAX),
+            Some(c(0.0, 0.0))
+        );
+        // |lambda| = 1: d(K^n) grows like n, which stays finite.
+        let v = divided_power(c(1.0, 0.0), c(1.0, 0.0), u64::MAX).unwrap();
+        assert_eq!(v, c(u64::MAX as f64, 0.0));
+    }
+
+    fn lcg_mat(seed: u64, q: usize, scale: f64) -> Mat<f64> {
+        let mut s = seed;
+        Mat::from_fn(q, q, |_, _| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * scale
+        })
+    }
+
+    #[test]
+    fn squaring_matches_recurrence() {
+        let q = 7;
+        let k = lcg_mat(3, q, 0.6);
+        let dk = lcg_mat(4, q, 1.0);
+        let b = Mat::from_fn(q, 3, |i, j| if i == j + 1 { 1.0 } else { 0.0 });
+        for n in 1..48usize {
+            let r = power_delta_recurrence(k.as_ref(), dk.as_ref(), b.as_ref(), n);
+            let s = power_delta_by_squaring(k.as_ref(), dk.as_ref(), b.as_ref(), n as u64).unwrap();
+            let e = (&s - &r).norm_l2() / r.norm_l2();
+            assert!(e < 1e-12, "n = {n}: rel err {e:e}");
+        }
+        // Overflow of the powers is detected, not returned.
+        let big = &k * faer::Scale(10.0);
+        assert!(power_delta_by_squaring(big.as_ref(), dk.as_ref(), b.as_ref(), 1 << 40).is_none());
+    }
 }

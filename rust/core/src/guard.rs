@@ -138,16 +138,26 @@ pub fn format_bytes(b: usize) -> String {
 }
 
 /// Refuses with `ResourceLimit` if `bytes` exceeds the memory limit. `what` names the buffers
-/// ("the fit's [G | A] sums"), `cause` the parameters that size them ("Q = 41664, 2 tasks in
-/// flight").
-pub fn check(what: &str, bytes: usize, cause: &str) -> Result<()> {
+/// ("the fit"), `cause` the parameters that size them ("Q = 41664"), `detail` how (may be empty):
+/// "the fit would need 155.20 GiB at Q = 41664 (1 task accumulator ...), above the memory limit
+/// of 4.00 GiB ...".
+pub fn check(what: &str, bytes: usize, cause: &str, detail: &str) -> Result<()> {
     let limit = memory_limit()?;
     if bytes > limit {
+        let detail = if detail.is_empty() {
+            String::new()
+        } else {
+            format!(" ({detail})")
+        };
+        let names: Vec<&str> = cause
+            .split(',')
+            .map(|p| p.split('=').next().unwrap_or(p).trim())
+            .collect();
         return Err(KoopError::ResourceLimit(format!(
-            "{what} would need {} ({cause}), above the memory limit of {}; reduce {cause_head}, or raise the limit (set_memory_limit, or the {MEMORY_LIMIT_ENV} environment variable)",
+            "{what} would need {} at {cause}{detail}, above the memory limit of {}: lower {}, or raise the limit (set_memory_limit, or the {MEMORY_LIMIT_ENV} environment variable)",
             format_bytes(bytes),
             format_bytes(limit),
-            cause_head = cause.split(',').next().unwrap_or(cause).trim(),
+            names.join(" or "),
         )));
     }
     Ok(())

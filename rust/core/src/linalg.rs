@@ -60,6 +60,7 @@ impl GramInverse {
             "the pseudo-inverse of G",
             guard::f64_bytes(&[7, q, q]),
             &format!("Q = {q}"),
+            "",
         )?;
         if g.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
             return Err(KoopError::NonFinite("G has NaN or infinite entries".into()));
@@ -135,11 +136,17 @@ impl GramInverse {
             "the eigenvalues of G + dG",
             guard::f64_bytes(&[3, q, q]),
             &format!("Q = {q}"),
+            "",
         )?;
         let rcond = match reg {
             Regularization::Pinv { rcond } => rcond,
             Regularization::Tikhonov { .. } => return Ok(q),
         };
+        if g.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
+            return Err(KoopError::NonFinite(
+                "the perturbed Gram matrix G + dG + dPsi^T dPsi / M has NaN or infinite entries (the perturbation is too large)".into(),
+            ));
+        }
         let s = g
             .self_adjoint_eigenvalues(Side::Lower)
             .map_err(|e| KoopError::Numerical(format!("eigenvalues of G + dG failed: {e:?}")))?;

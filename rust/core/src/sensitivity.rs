@@ -90,7 +90,8 @@ where
     guard::check(
         "the dG, dA pass",
         pass_bytes,
-        &format!("Q = {q}, nz = {nz}: per-task Q x Q sums and feature derivatives of the tasks in flight"),
+        &format!("Q = {q}, nz = {nz}"),
+        "per-task Q x Q sums and feature derivatives of the tasks in flight",
     )?;
     struct Acc {
         dg: Mat<f64>,
@@ -214,6 +215,7 @@ pub fn delta_koopman_from_gram(fit: &EdmdFit, d: DeltaGram) -> Result<DeltaKoopm
         "dK and the pinv derivative",
         guard::f64_bytes(&[10, q, q]),
         &format!("Q = {q}"),
+        "",
     )?;
     let dk = fit.inverse.derivative(d.dg.as_ref()) * &fit.a + &fit.inverse.h * &d.da;
     if dk.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
@@ -350,10 +352,11 @@ pub fn noise_ensemble(
             task_bytes.saturating_mul(in_flight),
             guard::f64_bytes(&[n_samples + 4, q, q.max(3 * nz)]),
         ]),
+        &format!("n_samples = {n_samples}, Q = {q}"),
         &format!(
-            "n_samples = {n_samples}, Q = {q}, nz = {nz}: per task an S x Q (3 nz) sum and the (513 nx) x Q (3 nz) coefficients, {in_flight} tasks in flight, then S results of Q x nz"
+            "nz = {nz}; per task an S x Q (3 nz) sum and (513 nx) x Q (3 nz) coefficients, {in_flight} tasks in flight, then S results of Q x nz"
         ),
-    )?;
+)?;
     let mu = noise.mean();
     let sel = fm.selection();
     let h = fit.inverse.h.as_ref();

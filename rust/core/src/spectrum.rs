@@ -47,6 +47,7 @@ impl Spectrum {
             "the eigendecomposition of K",
             guard::c64_bytes(&[8, q, q]),
             &format!("Q = {q}"),
+            "",
         )?;
         let evd = k
             .eigen()

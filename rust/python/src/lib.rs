@@ -482,7 +482,8 @@ impl PyGramAccumulator {
         self.inner.n_pairs
     }
 
-    /// (g_sum, a_sum, n_pairs), for pickling and sending to other processes.
+    /// (g_sum, a_sum, n_pairs, identity), for pickling and sending to other processes.
+    #[allow(clippy::type_complexity)]
     fn state<'py>(
         &self,
         py: Python<'py>,

@@ -1,0 +1,56 @@
+"""A fit under an address-space limit (issue 9).
+
+faer's x86 GEMM backend gave every thread that ran a matrix product a thread-local packing
+buffer of 2 x (machine L3 from /sys), 960 MiB per thread on a VM reporting a 480 MiB L3, so
+under ``ulimit -v`` a tiny fit aborted the interpreter (SIGABRT, which Python cannot catch).
+koopfast builds faer without the feature that enables that sizing (see Cargo.toml); the buffer
+is then 4 MiB per thread. The fit runs in a subprocess whose RLIMIT_AS is 1.5 GB, with several
+worker threads, and must give the same operator as an unlimited fit.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import koopfast as kf
+import numpy as np
+import pytest
+
+LIMIT = 1_500_000_000
+
+CHILD = """
+import resource, sys
+resource.setrlimit(resource.RLIMIT_AS, ({limit}, {limit}))
+import numpy as np
+import koopfast as kf
+rng = np.random.default_rng(7)
+X, U = rng.uniform(-1, 1, (20000, 2)), rng.uniform(-1, 1, (20000, 1))
+K = kf.EDMDc().fit(X, U).koopman_operator_
+np.save(sys.argv[1], K)
+print("fitted", K.shape)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_AS semantics are Linux's")
+def test_fit_under_an_address_space_limit(tmp_path):
+    out = tmp_path / "k.npy"
+    env = dict(os.environ)
+    env["RAYON_NUM_THREADS"] = "4"  # several threads run GEMMs, each with its own buffer
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(Path(kf.__file__).resolve().parents[1]), env.get("PYTHONPATH", "")]
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", CHILD.format(limit=LIMIT), str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, f"rc {r.returncode} (SIGABRT is -6)\n{r.stdout}\n{r.stderr}"
+    assert "fitted (20, 20)" in r.stdout
+    rng = np.random.default_rng(7)
+    X, U = rng.uniform(-1, 1, (20000, 2)), rng.uniform(-1, 1, (20000, 1))
+    np.testing.assert_array_equal(np.load(out), kf.EDMDc().fit(X, U).koopman_operator_)
