@@ -354,9 +354,10 @@ pub fn noise_ensemble(
         ]),
         &format!("n_samples = {n_samples}, Q = {q}"),
         &format!(
-            "nz = {nz}; per task an S x Q (3 nz) sum and (513 nx) x Q (3 nz) coefficients, {in_flight} tasks in flight, then S results of Q x nz"
+            "nz = {nz}; {in_flight} tasks in flight, each with S x Q (3 nz) sums and \
+             (513 nx) x Q (3 nz) coefficients, then S results of Q x nz"
         ),
-)?;
+    )?;
     let mu = noise.mean();
     let sel = fm.selection();
     let h = fit.inverse.h.as_ref();
