@@ -250,7 +250,7 @@ pub fn check_fit_memory(q: usize, data: &Data) -> Result<()> {
         pass.max(algebra),
         &format!("Q = {q}"),
         &format!(
-            "{n} task accumulators of Q x 2Q in flight, then about {FIT_MATRICES} Q x Q matrices"
+            "Q x 2Q task accumulators in flight: {n}, then about {FIT_MATRICES} Q x Q matrices"
         ),
     )
 }
@@ -311,7 +311,7 @@ impl GramAccumulator {
             "the fit's per-task [G | A] sums",
             task_bytes.saturating_mul(in_flight),
             &format!("Q = {q}"),
-            &format!("{in_flight} task accumulators of Q x 2Q in flight"),
+            &format!("Q x 2Q task accumulators in flight: {in_flight}"),
         )?;
         // Per task: [G | A] sums (Q x 2Q). Features are evaluated column-major, feature by
         // feature down the rows of a block, and PsiY is PsiX shifted by one row.

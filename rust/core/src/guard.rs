@@ -50,7 +50,12 @@ pub fn memory_limit() -> Result<usize> {
         return Ok(o);
     }
     let env = FROM_ENV.get_or_init(|| match std::env::var(MEMORY_LIMIT_ENV) {
-        Ok(s) => parse_memory_size(&s).map(Some).map_err(|e| e.to_string()),
+        Ok(s) => parse_memory_size(&s).map(Some).map_err(|e| match e {
+            KoopError::InvalidArgument(m) => {
+                format!("the {MEMORY_LIMIT_ENV} environment variable: {m}")
+            }
+            other => other.to_string(),
+        }),
         Err(std::env::VarError::NotPresent) => Ok(None),
         Err(std::env::VarError::NotUnicode(_)) => Err(format!(
             "{MEMORY_LIMIT_ENV} is not valid unicode; expected a size such as 8G"
@@ -71,7 +76,7 @@ pub fn parse_memory_size(s: &str) -> Result<usize> {
     }
     let bad = || {
         KoopError::InvalidArgument(format!(
-            "{MEMORY_LIMIT_ENV} / memory limit {s:?} is not a size: expected bytes or a positive number with K, M, G or T (powers of 1024), e.g. 8G, or 'unlimited'"
+            "memory limit {s:?} is not a size: expected bytes or a positive number with K, M, G or T (powers of 1024), e.g. 8G, or 'unlimited'"
         ))
     };
     let body = t

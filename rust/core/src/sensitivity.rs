@@ -354,7 +354,7 @@ pub fn noise_ensemble(
         ]),
         &format!("n_samples = {n_samples}, Q = {q}"),
         &format!(
-            "nz = {nz}; {in_flight} tasks in flight, each with S x Q (3 nz) sums and \
+            "nz = {nz}; tasks in flight: {in_flight}, each with S x Q (3 nz) sums and \
              (513 nx) x Q (3 nz) coefficients, then S results of Q x nz"
         ),
     )?;
