@@ -1431,7 +1431,7 @@ def test_regression_ensemble_nan_is_an_error(estimator):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         m = kf.EDMDc(kf.Trigonometric(angles=[0], multipliers=[0])).fit(_hex(_HUGE_X))
-        with pytest.raises(kf.NonFiniteError, match="ensemble_"):
+        with pytest.raises(kf.NonFiniteError, match="ensemble"):
             kf.NoiseSensitivity(m, kf.UniformNoise(0.0, 0.0), estimator, n_samples=1)
 
 

@@ -201,12 +201,11 @@ def test_truncated_modal_is_the_derivative_of_the_truncated_prediction(n_modes, 
     assert D.shape == B.shape
     assert rel(D, fd.real) < 1e-5, (name, n_modes, kept)
     x, u = test_points
-    np.testing.assert_allclose(
-        s.prediction_error(x, u, method="modal", n_modes=n_modes),
-        m.transform(x, u) @ D[:, :2],
-        rtol=1e-13,
-        atol=1e-15,
-    )
+    # The same products summed in another order: rounding bounded by the sum of |terms|.
+    psi = m.transform(x, u)
+    bound = 1e-13 * (np.abs(psi) @ np.abs(D[:, :2])) + 1e-15
+    diff = np.abs(s.prediction_error(x, u, method="modal", n_modes=n_modes) - psi @ D[:, :2])
+    assert np.all(diff <= bound), (diff / bound).max()
 
 
 @pytest.mark.parametrize(

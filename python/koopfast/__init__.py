@@ -16,6 +16,8 @@ from ._core import (
     ResourceLimitError,
     ShapeError,
     UnsupportedError,
+    memory_limit,
+    set_memory_limit,
 )
 from .deconvolution import DeconvolvedAccumulator, DeconvolvedEDMDc
 from .dictionary import Concat, CustomDictionary, Dictionary, Polynomial, RadialBasis, Trigonometric
@@ -63,5 +65,7 @@ __all__ = [
     "UnsupportedError",
     "add_noise",
     "delta_koopman",
+    "memory_limit",
     "paper_uniform",
+    "set_memory_limit",
 ]

@@ -33,6 +33,8 @@ __all__ = [
     "Deconvolution",
     "DeconvolvedAccumulator",
     "fit_deconvolved",
+    "set_memory_limit",
+    "memory_limit",
 ]
 
 _F64: TypeAlias = NDArray[np.float64]
@@ -309,6 +311,10 @@ def fit_deconvolved(
     alpha: float | None = None,
     n_blocks: int = 20,
 ) -> tuple[FittedModel, Deconvolution]: ...
+def set_memory_limit(limit: int | str) -> None:
+    """The core's memory limit: bytes, or a size such as "8G" or "unlimited"."""
+
+def memory_limit() -> int: ...
 
 @final
 class DeconvolvedAccumulator:

@@ -19,6 +19,12 @@ pub trait FeatureMap: Sync {
     fn dictionary(&self) -> Option<&AnyDictionary> {
         None
     }
+    /// A fingerprint of the dictionary's hyperparameters
+    /// ([`crate::identity::dictionary_fingerprint`]); `None` when the features come from outside
+    /// the core and cannot be identified.
+    fn fingerprint(&self) -> Option<u64> {
+        None
+    }
     /// Feature values only, column-major (feature `f` of row `r` at `psi[f * ld + r]`), of the
     /// `b.pairs + 1` rows of block `b`: the fit's layout.
     fn eval_block_columns(&self, b: &Block, z: &[f64], psi: &mut [f64], ld: usize);
@@ -37,6 +43,9 @@ pub trait FeatureMap: Sync {
 impl FeatureMap for AnyDictionary {
     fn dictionary(&self) -> Option<&AnyDictionary> {
         Some(self)
+    }
+    fn fingerprint(&self) -> Option<u64> {
+        Some(crate::identity::dictionary_fingerprint(self))
     }
     fn eval_block_columns(&self, b: &Block, z: &[f64], psi: &mut [f64], ld: usize) {
         self.eval_columns(z, b.pairs + 1, psi, ld)

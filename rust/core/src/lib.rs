@@ -15,6 +15,8 @@ pub mod edmd;
 pub mod eigen_sensitivity;
 pub mod error;
 pub mod features;
+pub mod guard;
+pub mod identity;
 pub mod linalg;
 pub mod model;
 pub mod noise;

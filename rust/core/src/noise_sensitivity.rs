@@ -303,9 +303,9 @@ impl NoiseSensitivity {
                 Ok(e) => {
                     let spec = model.spectrum()?;
                     let d = if horizon > 1 {
-                        e.horizon_error_matrix(spec, sel, horizon)
+                        e.horizon_error_matrix(spec, sel, horizon)?
                     } else {
-                        e.modal_error_matrix(spec, sel, &kept_modes(&spec.eigenvalues, r))
+                        e.modal_error_matrix(spec, sel, &kept_modes(&spec.eigenvalues, r))?
                     };
                     return Ok(ErrorMatrix { d, fallback: None });
                 }
@@ -324,7 +324,7 @@ impl NoiseSensitivity {
                 self.dk.as_ref(),
                 b.as_ref(),
                 horizon,
-            )
+            )?
         };
         Ok(ErrorMatrix { d, fallback })
     }

@@ -313,3 +313,42 @@ pub fn slice2<'a>(a: &'a PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<&'a 
     }
     a.as_slice().map_err(|_| err())
 }
+
+/// A 2-D float64 array, borrowed when it already is aligned and C-contiguous, else converted
+/// once (arrays from pickles or Dask's out-of-band frames may be unaligned views): what the
+/// streaming passes read row-major.
+pub struct Rows2<'py>(pub PyReadonlyArray2<'py, f64>);
+
+impl<'a, 'py> FromPyObject<'a, 'py> for Rows2<'py> {
+    type Error = PyErr;
+
+    fn extract(ob: Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
+        if let Ok(a) = ob.cast::<numpy::PyArray2<f64>>() {
+            // SAFETY: reading the flags of a live array object.
+            let aligned = unsafe {
+                (*a.as_array_ptr()).fields.flags & numpy::npyffi::flags::NPY_ARRAY_ALIGNED != 0
+            };
+            if aligned && a.is_c_contiguous() {
+                return Ok(Rows2(a.try_readonly().map_err(|e| {
+                    pyo3::exceptions::PyTypeError::new_err(format!("array cannot be read: {e}"))
+                })?));
+            }
+        }
+        let any = ob.to_owned();
+        let v = coerce(&any, "array")?;
+        if v.ndim() != 2 {
+            return Err(ShapeError::new_err(format!(
+                "expected a 2-D array (snapshots as rows), got shape {:?}",
+                v.shape()
+            )));
+        }
+        let a2 = v
+            .as_untyped()
+            .clone()
+            .cast_into::<numpy::PyArray2<f64>>()
+            .map_err(PyErr::from)?;
+        Ok(Rows2(a2.try_readonly().map_err(|e| {
+            pyo3::exceptions::PyTypeError::new_err(format!("array cannot be read: {e}"))
+        })?))
+    }
+}

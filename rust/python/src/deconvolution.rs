@@ -4,11 +4,11 @@ use std::sync::{Arc, Mutex};
 
 use koopfast::deconvolution::{DeconvolvedAccumulator, DeconvolvedFit};
 use koopfast::model::{regularization, Features, FittedModel};
-use numpy::{PyArray1, PyReadonlyArray2};
+use numpy::PyArray1;
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 
-use crate::convert::{matrix, np1, np2, np3};
+use crate::convert::{matrix, np1, np2, np3, Rows2};
 use crate::dictionary::PyDictionary;
 use crate::errors::{run, to_py, KoopfastError};
 use crate::model::{data, PyFittedModel};
@@ -118,8 +118,8 @@ impl PyDeconvolution {
 pub fn fit_deconvolved(
     py: Python<'_>,
     dictionary: PyDictionary,
-    xs: Vec<PyReadonlyArray2<'_, f64>>,
-    us: Vec<PyReadonlyArray2<'_, f64>>,
+    xs: Vec<Rows2<'_>>,
+    us: Vec<Rows2<'_>>,
     noise: PyRef<'_, PyNoiseModel>,
     rcond: Option<f64>,
     alpha: Option<f64>,
@@ -182,12 +182,7 @@ impl PyDeconvolvedAccumulator {
     }
 
     /// Adds every snapshot pair of the (noisy) trajectories `xs[k]` (T_k, nx), `us[k]` (T_k, nu).
-    fn accumulate(
-        &self,
-        py: Python<'_>,
-        xs: Vec<PyReadonlyArray2<'_, f64>>,
-        us: Vec<PyReadonlyArray2<'_, f64>>,
-    ) -> PyResult<()> {
+    fn accumulate(&self, py: Python<'_>, xs: Vec<Rows2<'_>>, us: Vec<Rows2<'_>>) -> PyResult<()> {
         let d = data(&xs, &us)?;
         run(py, || {
             // The chunk's sums are formed without the lock; only the merge holds it.
@@ -226,8 +221,8 @@ impl PyDeconvolvedAccumulator {
         py: Python<'_>,
         rcond: Option<f64>,
         alpha: Option<f64>,
-        xs: Option<Vec<PyReadonlyArray2<'_, f64>>>,
-        us: Option<Vec<PyReadonlyArray2<'_, f64>>>,
+        xs: Option<Vec<Rows2<'_>>>,
+        us: Option<Vec<Rows2<'_>>>,
     ) -> PyResult<(PyFittedModel, PyDeconvolution)> {
         let reg = regularization(rcond, alpha).map_err(to_py)?;
         let (xs, us) = (xs.unwrap_or_default(), us.unwrap_or_default());

@@ -9,7 +9,7 @@ use numpy::{PyReadonlyArray2, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 
-use crate::convert::{matrix, npd, slice2, Points};
+use crate::convert::{matrix, npd, slice2, Points, Rows2};
 use crate::errors::{run, to_py, KoopfastError, ShapeError};
 
 /// A built-in dictionary held in Rust (immutable).
@@ -250,11 +250,11 @@ impl PyPrecomputed {
     #[pyo3(signature = (selection, values, jacobians, hessians = None))]
     fn new(
         selection: Vec<usize>,
-        values: Vec<PyReadonlyArray2<'_, f64>>,
+        values: Vec<Rows2<'_>>,
         jacobians: Vec<PyReadonlyArrayDyn<'_, f64>>,
         hessians: Option<Vec<PyReadonlyArrayDyn<'_, f64>>>,
     ) -> PyResult<Self> {
-        let q = values.first().map_or(0, |v| v.shape()[1]);
+        let q = values.first().map_or(0, |v| v.0.shape()[1]);
         let nz = selection.len();
         let flat = |a: &PyReadonlyArrayDyn<'_, f64>| -> PyResult<Vec<f64>> {
             // Logical (row-major) order whatever the memory layout.
@@ -262,7 +262,7 @@ impl PyPrecomputed {
         };
         let psi = values
             .iter()
-            .map(|v| Ok(slice2(v, "values")?.to_vec()))
+            .map(|v| Ok(slice2(&v.0, "values")?.to_vec()))
             .collect::<PyResult<Vec<_>>>()?;
         let jac = jacobians.iter().map(flat).collect::<PyResult<Vec<_>>>()?;
         let hess = hessians

@@ -18,6 +18,27 @@ pub(crate) use convert::slice2;
 pub(crate) use dictionary::PyDictionary;
 pub(crate) use errors::{run, to_py, ShapeError};
 
+/// Sets the process-wide memory limit of the core: bytes, or a size such as "8G" or "unlimited".
+#[pyfunction]
+fn set_memory_limit(limit: &Bound<'_, PyAny>) -> PyResult<()> {
+    let bytes = if let Ok(s) = limit.extract::<String>() {
+        koopfast::guard::parse_memory_size(&s).map_err(to_py)?
+    } else {
+        limit.extract::<usize>().map_err(|_| {
+            pyo3::exceptions::PyTypeError::new_err(
+                "the memory limit must be a positive integer of bytes or a size string such as '8G'",
+            )
+        })?
+    };
+    koopfast::guard::set_memory_limit(bytes).map_err(to_py)
+}
+
+/// The memory limit in force, in bytes.
+#[pyfunction]
+fn memory_limit() -> PyResult<usize> {
+    koopfast::guard::memory_limit().map_err(to_py)
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
@@ -35,6 +56,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<deconvolution::PyDeconvolution>()?;
     m.add_class::<deconvolution::PyDeconvolvedAccumulator>()?;
     m.add_function(wrap_pyfunction!(deconvolution::fit_deconvolved, m)?)?;
+    m.add_function(wrap_pyfunction!(set_memory_limit, m)?)?;
+    m.add_function(wrap_pyfunction!(memory_limit, m)?)?;
     control::register(m)?;
     Ok(())
 }

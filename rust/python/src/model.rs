@@ -7,14 +7,15 @@ use koopfast::data::{Data, Trajectory};
 use koopfast::edmd::GramAccumulator;
 use koopfast::eigen_sensitivity::paper_tensors;
 use koopfast::features::FeatureMap;
+use koopfast::identity::AccumulatorIdentity;
 use koopfast::linalg::Regularization;
 use koopfast::model::{regularization, row_major, FittedModel, TrainingSet};
 use koopfast::sensitivity::{self, DeltaKoopman};
-use numpy::{PyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{PyArray1, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 
-use crate::convert::{mat_ref, matrix, np1, np2, np2c, npd, slice2, Points, Values};
+use crate::convert::{mat_ref, matrix, np1, np2, np2c, npd, slice2, Points, Rows2, Values};
 use crate::dictionary::{features, PyDictionary};
 use crate::errors::{run, run_held, to_py, KoopfastError, ShapeError};
 
@@ -23,10 +24,7 @@ const DETACH_ROWS: usize = 64;
 
 /// Borrowed trajectories as validated core data (the Python layer coerced each array to a
 /// C-contiguous float64 2-D array).
-pub fn data<'a>(
-    xs: &'a [PyReadonlyArray2<'_, f64>],
-    us: &'a [PyReadonlyArray2<'_, f64>],
-) -> PyResult<Data<'a>> {
+pub fn data<'a>(xs: &'a [Rows2<'_>], us: &'a [Rows2<'_>]) -> PyResult<Data<'a>> {
     if xs.len() != us.len() {
         return Err(ShapeError::new_err(format!(
             "{} state arrays but {} input arrays",
@@ -34,10 +32,15 @@ pub fn data<'a>(
             us.len()
         )));
     }
-    let nx = xs.first().map_or(0, |x| x.shape()[1]);
-    let nu = us.first().map_or(0, |u| u.shape()[1]);
+    let nx = xs.first().map_or(0, |x| x.0.shape()[1]);
+    let nu = us.first().map_or(0, |u| u.0.shape()[1]);
     let mut ts = Vec::with_capacity(xs.len());
-    for (k, (x, u)) in xs.iter().zip(us).enumerate() {
+    for (k, (x, u)) in xs
+        .iter()
+        .map(|a| &a.0)
+        .zip(us.iter().map(|a| &a.0))
+        .enumerate()
+    {
         if x.shape()[1] != nx || u.shape()[1] != nu {
             return Err(ShapeError::new_err(format!(
                 "trajectory {k}: X is {:?} and U is {:?}, but the first has {nx} states and {nu} inputs",
@@ -118,8 +121,8 @@ impl PyFittedModel {
     fn fit(
         py: Python<'_>,
         features: &Bound<'_, PyAny>,
-        xs: Vec<PyReadonlyArray2<'_, f64>>,
-        us: Vec<PyReadonlyArray2<'_, f64>>,
+        xs: Vec<Rows2<'_>>,
+        us: Vec<Rows2<'_>>,
         rcond: Option<f64>,
         alpha: Option<f64>,
     ) -> PyResult<Self> {
@@ -148,8 +151,8 @@ impl PyFittedModel {
     fn _from_parts(
         py: Python<'_>,
         features: &Bound<'_, PyAny>,
-        xs: Option<Vec<PyReadonlyArray2<'_, f64>>>,
-        us: Option<Vec<PyReadonlyArray2<'_, f64>>>,
+        xs: Option<Vec<Rows2<'_>>>,
+        us: Option<Vec<Rows2<'_>>>,
         nx: usize,
         nu: usize,
         gram: &Bound<'_, PyAny>,
@@ -449,15 +452,11 @@ impl PyFittedModel {
 
     /// First-order `dK` for perturbations `dxs[k]` (T_k, nx) of the training states (or
     /// (T_k, nx + nu): states and inputs).
-    fn delta_koopman(
-        &self,
-        py: Python<'_>,
-        dxs: Vec<PyReadonlyArray2<'_, f64>>,
-    ) -> PyResult<PyDeltaKoopman> {
+    fn delta_koopman(&self, py: Python<'_>, dxs: Vec<Rows2<'_>>) -> PyResult<PyDeltaKoopman> {
         let m = &*self.inner;
         let d: Vec<&[f64]> = dxs
             .iter()
-            .map(|a| slice2(a, "dX"))
+            .map(|a| slice2(&a.0, "dX"))
             .collect::<PyResult<_>>()?;
         let r = run(py, || {
             let data = m.training_data()?;
@@ -526,7 +525,7 @@ impl PyFittedModel {
     ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
         let m = &*self.inner;
         let q = m.n_features();
-        let (cl, cx, cw) = run(py, || paper_tensors(m.spectrum()?, max_q))?;
+        let (cl, cx, cw) = run(py, || paper_tensors(m.spectrum()?, max_q, 1e-8))?;
         Ok((
             npd(py, &[q, q, q], cl)?.into_any(),
             npd(py, &[q, q, q, q], cx)?.into_any(),
@@ -612,17 +611,12 @@ impl PyGramAccumulator {
             dict: dictionary,
             nx,
             nu,
-            inner: Mutex::new(GramAccumulator::new(q)),
+            inner: Mutex::new(GramAccumulator::new(q).map_err(to_py)?),
         })
     }
 
     /// Adds every snapshot pair of the trajectories `xs[k]` (T_k, nx), `us[k]` (T_k, nu).
-    fn accumulate(
-        &self,
-        py: Python<'_>,
-        xs: Vec<PyReadonlyArray2<'_, f64>>,
-        us: Vec<PyReadonlyArray2<'_, f64>>,
-    ) -> PyResult<()> {
+    fn accumulate(&self, py: Python<'_>, xs: Vec<Rows2<'_>>, us: Vec<Rows2<'_>>) -> PyResult<()> {
         let d = data(&xs, &us)?;
         if d.nx != self.nx || d.nu != self.nu {
             return Err(ShapeError::new_err(format!(
@@ -633,7 +627,7 @@ impl PyGramAccumulator {
         let dict = &self.dict.inner;
         // Sums of a chunk are formed without the lock; only the merge holds it.
         run(py, || {
-            let mut part = GramAccumulator::new(dict.n_features());
+            let mut part = GramAccumulator::new(dict.n_features())?;
             part.accumulate(dict, &d)?;
             self.lock().merge(&part)
         })
@@ -646,12 +640,6 @@ impl PyGramAccumulator {
             return Err(KoopfastError::new_err(
                 "cannot merge an accumulator with itself (its pairs would count twice)",
             ));
-        }
-        if o.nx != self.nx || o.nu != self.nu {
-            return Err(ShapeError::new_err(format!(
-                "cannot merge accumulators with (nx, nu) = ({}, {}) and ({}, {})",
-                self.nx, self.nu, o.nx, o.nu
-            )));
         }
         let theirs = o.lock().clone();
         run(py, || self.lock().merge(&theirs))
@@ -670,8 +658,8 @@ impl PyGramAccumulator {
         py: Python<'_>,
         rcond: Option<f64>,
         alpha: Option<f64>,
-        xs: Option<Vec<PyReadonlyArray2<'_, f64>>>,
-        us: Option<Vec<PyReadonlyArray2<'_, f64>>>,
+        xs: Option<Vec<Rows2<'_>>>,
+        us: Option<Vec<Rows2<'_>>>,
     ) -> PyResult<PyFittedModel> {
         let reg = regularization(rcond, alpha).map_err(to_py)?;
         let (xs, us) = (xs.unwrap_or_default(), us.unwrap_or_default());
@@ -689,16 +677,18 @@ impl PyGramAccumulator {
     }
 
     #[staticmethod]
+    #[pyo3(signature = (dictionary, nx, nu, g_sum, a_sum, n_pairs, identity = None))]
     fn _from_state(
         dictionary: PyDictionary,
         nx: usize,
         nu: usize,
-        g_sum: PyReadonlyArray2<'_, f64>,
-        a_sum: PyReadonlyArray2<'_, f64>,
+        g_sum: Rows2<'_>,
+        a_sum: Rows2<'_>,
         n_pairs: usize,
+        identity: Option<(Option<u64>, usize, usize, usize)>,
     ) -> PyResult<Self> {
-        let g: Mat<f64> = mat_ref(&g_sum, "g_sum")?.to_owned();
-        let a: Mat<f64> = mat_ref(&a_sum, "a_sum")?.to_owned();
+        let g: Mat<f64> = mat_ref(&g_sum.0, "g_sum")?.to_owned();
+        let a: Mat<f64> = mat_ref(&a_sum.0, "a_sum")?.to_owned();
         let q = dictionary.inner.n_features();
         if g.nrows() != q || g.ncols() != q || a.nrows() != q || a.ncols() != q {
             return Err(ShapeError::new_err(format!(
@@ -710,6 +700,12 @@ impl PyGramAccumulator {
             g_sum: g,
             a_sum: a,
             n_pairs,
+            identity: identity.map(|(dictionary, n_features, nx, nu)| AccumulatorIdentity {
+                dictionary,
+                n_features,
+                nx,
+                nu,
+            }),
         };
         Ok(s)
     }
@@ -726,6 +722,8 @@ impl PyGramAccumulator {
             np2(py, acc.g_sum.as_ref()),
             np2(py, acc.a_sum.as_ref()),
             acc.n_pairs,
+            acc.identity
+                .map(|i| (i.dictionary, i.n_features, i.nx, i.nu)),
         )
             .into_pyobject(py)?;
         Ok((

@@ -300,8 +300,11 @@ impl DeconvolvedAccumulator {
             ws: plan::Workspace,
             parts: Vec<(usize, GroupSums)>,
         }
+        // One task's workspace and its per-group sums (a task touches one or two groups).
+        let task_bytes = plan.workspace_bytes() + 2 * 8 * (ng + q * q);
         let total = map_tasks(
             data,
+            task_bytes,
             || Task {
                 ws: plan.workspace(),
                 parts: Vec::new(),

@@ -376,6 +376,12 @@ impl Plan {
         self.n_slots + self.n_wave_cols + self.nz + 2
     }
 
+    /// Bytes of one [`Workspace`] (for the memory guard of the parallel pass).
+    pub fn workspace_bytes(&self) -> usize {
+        let ld = crate::data::BLOCK_PAIRS + 1;
+        8 * ld * (self.nz + self.n_wave_cols + 2 + self.n_slots)
+    }
+
     pub fn workspace(&self) -> Workspace {
         let ld = crate::data::BLOCK_PAIRS + 1;
         Workspace {
