@@ -53,14 +53,28 @@ pub struct TrainingSet {
 
 impl TrainingSet {
     /// Copies validated data, so that later edits of the caller's arrays cannot change the model.
-    pub fn copy_of(data: &Data<'_>) -> Self {
-        TrainingSet {
+    pub fn copy_of(data: &Data<'_>) -> Result<Self> {
+        let values: usize = data
+            .trajectories
+            .iter()
+            .map(|t| t.x.len() + t.u.len())
+            .sum();
+        crate::guard::check(
+            "the model's copy of its training data",
+            crate::guard::f64_bytes(&[values]),
+            &format!(
+                "{} snapshots",
+                data.trajectories.iter().map(|t| t.len).sum::<usize>()
+            ),
+            "",
+        )?;
+        Ok(TrainingSet {
             nx: data.nx,
             nu: data.nu,
             x: data.trajectories.iter().map(|t| t.x.to_vec()).collect(),
             u: data.trajectories.iter().map(|t| t.u.to_vec()).collect(),
             len: data.trajectories.iter().map(|t| t.len).collect(),
-        }
+        })
     }
 
     /// A borrowed view for the streaming passes (already validated: no second scan).
@@ -129,7 +143,7 @@ impl FittedModel {
         let fit = edmd::fit(features.as_map(), data, reg)?;
         Self::new(
             Arc::new(features),
-            Some(Arc::new(TrainingSet::copy_of(data))),
+            Some(Arc::new(TrainingSet::copy_of(data)?)),
             fit,
             data.nx,
             data.nu,
@@ -173,7 +187,9 @@ impl FittedModel {
         };
         Self::new(
             Arc::new(features),
-            training.map(|d| Arc::new(TrainingSet::copy_of(d))),
+            training
+                .map(|d| TrainingSet::copy_of(d).map(Arc::new))
+                .transpose()?,
             fit,
             nx,
             nu,
@@ -214,7 +230,9 @@ impl FittedModel {
         let fit = acc.fit(reg)?;
         Self::new(
             Arc::new(Features::Dictionary(dict)),
-            training.map(|d| Arc::new(TrainingSet::copy_of(d))),
+            training
+                .map(|d| TrainingSet::copy_of(d).map(Arc::new))
+                .transpose()?,
             fit,
             nx,
             nu,
@@ -242,7 +260,9 @@ impl FittedModel {
         let fit = EdmdFit::from_gram(g, a, n_pairs, reg)?;
         let m = Self::new(
             Arc::new(features),
-            training.map(|d| Arc::new(TrainingSet::copy_of(d))),
+            training
+                .map(|d| TrainingSet::copy_of(d).map(Arc::new))
+                .transpose()?,
             fit,
             nx,
             nu,

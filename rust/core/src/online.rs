@@ -42,7 +42,14 @@ impl OnlineEstimator {
         }
         let n_samples = ensemble.len();
         let width = (2 + n_samples) * nz;
-        let mut coef = vec![0.0; q * width];
+        let what = "the online coefficients [F | D | D_1 .. D_S]";
+        crate::guard::check(
+            what,
+            crate::guard::f64_bytes(&[q, 2 + n_samples, nz]),
+            &format!("Q = {q}, n_samples = {n_samples}"),
+            "",
+        )?;
+        let mut coef = crate::guard::try_vec(q * width, 0.0, what)?;
         for (blk, m) in std::iter::once(f)
             .chain(std::iter::once(d))
             .chain(ensemble.iter())
