@@ -393,8 +393,8 @@ def add_noise(
         return (noisy, dXs) if return_noise else noisy
     arr = _states(X, "X")
     dX = _noise_for(arr, noise, gen)
-    noisy = _finite_sum(arr, dX, "X")
-    return (noisy, dX) if return_noise else noisy
+    one = _finite_sum(arr, dX, "X")
+    return (one, dX) if return_noise else one
 
 
 def _states(x, name: str) -> np.ndarray:

@@ -289,7 +289,8 @@ def as_reference(obj, dt: float = 0.1, duration: float | None = None) -> Referen
             raise _core.KoopfastError("a reference given as a callable needs a duration")
         return Reference.from_function(obj, duration, dt)
     if isinstance(obj, (tuple, list)) and len(obj) in (2, 3):
-        return Reference.from_poses(*obj, dt=dt)
+        velocities = obj[2] if len(obj) == 3 else None
+        return Reference.from_poses(obj[0], obj[1], velocities, dt=dt)
     raise TypeError(
         "a reference must be a Reference, a callable t -> pose or a tuple "
         f"(t, poses[, velocities]), got {type(obj).__name__}"

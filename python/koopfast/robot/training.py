@@ -88,8 +88,8 @@ class TrainingProtocol:
             self.n_holds,
             rng=rng,
             params=params,
-            v_range=tuple(self.v_range),
-            omega_range=tuple(self.omega_range),
-            hold_steps=tuple(self.hold_steps),
+            v_range=(float(self.v_range[0]), float(self.v_range[1])),
+            omega_range=(float(self.omega_range[0]), float(self.omega_range[1])),
+            hold_steps=(int(self.hold_steps[0]), int(self.hold_steps[1])),
             pose0=np.asarray(start_pose, dtype=float),
         )

@@ -336,8 +336,8 @@ def collect_rosbot(
         raise ValueError(f"n_trials must be a positive integer, got {n_trials!r}")
     if int(n_steps) != n_steps or n_steps < 1:
         raise ValueError(f"n_steps must be a positive integer, got {n_steps!r}")
-    ks = (int(hold_steps), int(hold_steps)) if np.isscalar(hold_steps) else hold_steps
-    k_lo, k_hi = (int(k) for k in ks)  # type: ignore[union-attr]
+    ks = (hold_steps, hold_steps) if isinstance(hold_steps, (int, np.integer)) else hold_steps
+    k_lo, k_hi = (int(k) for k in ks)
     if k_lo < 1 or k_hi < k_lo:
         raise ValueError(f"hold_steps must be >= 1 with min <= max, got {hold_steps!r}")
     for name, r in (("v_range", v_range), ("omega_range", omega_range)):
