@@ -7,7 +7,8 @@ python3 -m pip install --quiet --upgrade pip
 python3 -m pip install --quiet ".[test]"
 cargo fmt --all -- --check
 cargo clippy --release --workspace --all-targets -- -D warnings
-cargo test --release -p koopfast
+# The binding crate is named too, so that shared crates get the wheel's features (no second build).
+cargo test --release -p koopfast -p koopfast-python
 ruff check python tests benches
 ruff format --check python tests benches
 # The stubs match the binary, and the package type-checks against them.
