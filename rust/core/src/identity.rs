@@ -83,6 +83,39 @@ pub fn dictionary_fingerprint(d: &AnyDictionary) -> u64 {
     h.0
 }
 
+/// A fingerprint of a noise model's kind and parameters (the same in every process).
+pub fn noise_fingerprint(noise: &crate::noise::NoiseModel) -> u64 {
+    use crate::noise::NoiseModel;
+    let mut h = Fnv::new();
+    let mut values = |kind: u64, vs: &[&[f64]]| {
+        h.u64(kind);
+        for v in vs {
+            h.usize(v.len());
+            for &x in *v {
+                h.f64(x);
+            }
+        }
+    };
+    match noise {
+        NoiseModel::Uniform { low, high } => values(1, &[low, high]),
+        NoiseModel::Gaussian { mean, std } => values(2, &[mean, std]),
+        NoiseModel::Samples { rows, nx } => {
+            values(3, &[rows]);
+            h.usize(*nx);
+        }
+    }
+    h.0
+}
+
+/// One fingerprint of several (order matters).
+pub fn combine(parts: &[u64]) -> u64 {
+    let mut h = Fnv::new();
+    for &p in parts {
+        h.u64(p);
+    }
+    h.0
+}
+
 /// The identity of a set of sums: dictionary fingerprint (`None` for features evaluated outside
 /// the core, e.g. a user's Python callable, which cannot be fingerprinted), `Q`, `nx`, `nu`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

@@ -619,17 +619,3 @@ impl FromStr for Outputs {
         }
     }
 }
-
-/// A user dictionary's features for training data it cannot evaluate itself.
-pub fn precomputed(
-    q: usize,
-    nz: usize,
-    selection: Vec<usize>,
-    psi: Vec<Vec<f64>>,
-    jac: Vec<Vec<f64>>,
-    hess: Option<Vec<Vec<f64>>>,
-) -> Result<Features> {
-    Ok(Features::Precomputed(Precomputed::new(
-        q, nz, selection, psi, jac, hess,
-    )?))
-}

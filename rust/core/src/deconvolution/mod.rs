@@ -164,26 +164,12 @@ pub struct DeconvolvedAccumulator {
 const STATE_VERSION: f64 = 1.0;
 const STATE_HEADER: usize = 8;
 
-/// FNV-1a over formatted text: a fingerprint of the dictionary and noise model that is the same
-/// in every process (for merging accumulators built elsewhere).
-struct Fnv(u64);
-
-impl std::fmt::Write for Fnv {
-    fn write_str(&mut self, s: &str) -> std::fmt::Result {
-        for b in s.bytes() {
-            self.0 ^= u64::from(b);
-            self.0 = self.0.wrapping_mul(0x0100_0000_01b3);
-        }
-        Ok(())
-    }
-}
-
+/// A fingerprint of the dictionary, the noise model and the layout that is the same in every
+/// process (for merging accumulators built elsewhere).
 fn fingerprint(fm: &dyn FeatureMap, noise: &NoiseModel, nx: usize, nu: usize) -> u64 {
-    use std::fmt::Write;
-    let mut h = Fnv(0xcbf2_9ce4_8422_2325);
-    // Debug output of f64 round-trips, so equal text means equal parameters.
-    let _ = write!(h, "{:?}|{:?}|{nx}|{nu}", fm.dictionary(), noise);
-    h.0
+    use crate::identity::{combine, dictionary_fingerprint, noise_fingerprint};
+    let dict = fm.dictionary().map_or(0, dictionary_fingerprint);
+    combine(&[dict, noise_fingerprint(noise), nx as u64, nu as u64])
 }
 
 /// Checks cheaply (no data pass) whether the deconvolved estimator exists for this dictionary and
