@@ -35,6 +35,7 @@ __all__ = [
     "fit_deconvolved",
     "set_memory_limit",
     "memory_limit",
+    "stack_points",
 ]
 
 _F64: TypeAlias = NDArray[np.float64]
@@ -315,6 +316,7 @@ def set_memory_limit(limit: int | str) -> None:
     """The core's memory limit: bytes, or a size such as "8G" or "unlimited"."""
 
 def memory_limit() -> int: ...
+def stack_points(x: ArrayLike, u: ArrayLike | None, nx: int, nu: int) -> tuple[_F64, bool]: ...
 
 @final
 class DeconvolvedAccumulator:

@@ -233,8 +233,10 @@ class CustomDictionary(Dictionary):
         vals: list[np.ndarray] = []
         jacs: list[np.ndarray] = []
         hess: list[np.ndarray] | None = [] if self.hessian is not None else None
+        nx, nu = xs[0].shape[1], us[0].shape[1]
         for x, u in zip(xs, us, strict=True):
-            e = self.evaluate(np.hstack([x, u]), hessian=hess is not None)
+            z, _ = _core.stack_points(x, u, nx, nu)
+            e = self.evaluate(z, hessian=hess is not None)
             vals.append(e.values)
             jacs.append(e.jacobian)  # type: ignore[arg-type]  # asked for: not None
             if hess is not None:

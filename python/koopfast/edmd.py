@@ -8,7 +8,7 @@ import numpy as np
 
 from . import _core
 from ._params import Params
-from ._validation import as_matrix, as_real_array, check_count, real, trajectories
+from ._validation import as_real_array, check_count, real, trajectories
 from .dictionary import CustomDictionary, Dictionary, Polynomial, coordinate_names
 
 
@@ -204,7 +204,7 @@ class EDMDc(Params, _Fitted):
 
     # -- evaluation ----------------------------------------------------------------------------
     def _user_features(self, x, u) -> tuple[np.ndarray, bool]:
-        z, single = _points(x, u, self.nx_, self.nu_)
+        z, single = _core.stack_points(x, u, self.nx_, self.nu_)
         return self.dictionary_.evaluate(z, jacobian=False).values, single
 
     def _apply(self, x, u, outputs: int, delta_koopman=None) -> np.ndarray:
@@ -306,30 +306,6 @@ class EDMDc(Params, _Fitted):
         from sklearn.utils import Tags, TargetTags
 
         return Tags(estimator_type="regressor", target_tags=TargetTags(required=False))
-
-
-def _points(x, u, nx: int, nu: int) -> tuple[np.ndarray, bool]:
-    """``Z`` (n, nx + nu) from query points; whether a single point was given (user
-    dictionaries only: built-in ones take the points in the core)."""
-    xa = as_real_array(x, "x")
-    single = xa.ndim == 1
-    if u is None:
-        z = np.atleast_2d(xa)
-        if z.shape[-1] != nx + nu:
-            raise _core.ShapeError(f"x must be (n, {nx}) with u (n, {nu}), got shape {xa.shape}")
-    else:
-        ua = as_real_array(u, "u")
-        if single:
-            xa, ua = xa[None, :], np.atleast_1d(ua)[None, :]
-        elif ua.ndim == 1 and nu == 1:
-            ua = ua[:, None]
-        if xa.ndim != 2 or xa.shape[1] != nx or ua.ndim != 2 or ua.shape != (xa.shape[0], nu):
-            raise _core.ShapeError(
-                f"x must be ({nx},) or (n, {nx}) and u ({nu},) or (n, {nu}), "
-                f"got {np.shape(x)} and {np.shape(u)}"
-            )
-        z = np.hstack([xa, ua])
-    return as_matrix(z, "z"), single
 
 
 class GramAccumulator:

@@ -34,18 +34,14 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ..noise import as_rng as _as_rng
+
 __all__ = [
     "RosbotParams",
     "Rosbot",
     "collect_rosbot",
     "wrap_angle",
 ]
-
-
-def _as_rng(rng: np.random.Generator | int | None) -> np.random.Generator:
-    if isinstance(rng, np.random.Generator):
-        return rng
-    return np.random.default_rng(rng)
 
 
 def wrap_angle(a: ArrayLike) -> np.ndarray:

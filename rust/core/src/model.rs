@@ -506,16 +506,23 @@ impl FittedModel {
     }
 }
 
-/// `out = psi C[:, :out.len()]` for a row-major `C` of `width` columns.
+/// `out = psi C[:, :out.len()]` for a row-major `C` of `width` columns: the online estimator's
+/// product kernel (one implementation of `Psi C` for predictions, errors and the step).
 #[inline]
 pub fn apply_row(psi: &[f64], coef: &[f64], width: usize, out: &mut [f64]) {
-    out.fill(0.0);
-    for (r, &p) in psi.iter().enumerate() {
-        let row = &coef[r * width..r * width + out.len()];
-        for (o, c) in out.iter_mut().zip(row) {
-            *o += p * c;
-        }
+    if out.len() == width {
+        return crate::online::row_times_matrix(psi, coef, width, out);
     }
+    let mut small = [0.0f64; 64];
+    let mut large = Vec::new();
+    let full: &mut [f64] = if width <= small.len() {
+        &mut small[..width]
+    } else {
+        large.resize(width, 0.0);
+        &mut large
+    };
+    crate::online::row_times_matrix(psi, coef, width, full);
+    out.copy_from_slice(&full[..out.len()]);
 }
 
 fn check_points(z: &[f64], rows: usize, nz: usize) -> Result<()> {

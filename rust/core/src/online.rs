@@ -267,7 +267,7 @@ unsafe fn row_times_matrix_avx2(psi: &[f64], coef: &[f64], w: usize, out: &mut [
 
 /// The per-step product, on 4-wide AVX2 lanes with FMA where the CPU has them (the crate is built
 /// for baseline x86-64, whose SSE2 lanes are 2 wide).
-fn row_times_matrix(psi: &[f64], coef: &[f64], w: usize, out: &mut [f64]) {
+pub(crate) fn row_times_matrix(psi: &[f64], coef: &[f64], w: usize, out: &mut [f64]) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")

@@ -33,6 +33,23 @@ fn set_memory_limit(limit: &Bound<'_, PyAny>) -> PyResult<()> {
     koopfast::guard::set_memory_limit(bytes).map_err(to_py)
 }
 
+/// `(z, single)`: query points stacked as `z = [x, u]` rows (n, nx + nu), and whether one point
+/// was given (the one place that builds `z` from `x` and `u`; a user dictionary evaluates it).
+#[pyfunction]
+#[pyo3(signature = (x, u, nx, nu))]
+fn stack_points<'py>(
+    py: Python<'py>,
+    x: &Bound<'py, PyAny>,
+    u: Option<&Bound<'py, PyAny>>,
+    nx: usize,
+    nu: usize,
+) -> PyResult<(Bound<'py, PyAny>, bool)> {
+    let p = convert::Points::extract(x, u, nx, nu)?;
+    errors::run_held(|| koopfast::error::check_finite("x or u", p.z.iter().copied()))?;
+    let z = convert::npd(py, &[p.rows, nx + nu], p.z)?.into_any();
+    Ok((z, p.single))
+}
+
 /// The memory limit in force, in bytes.
 #[pyfunction]
 fn memory_limit() -> PyResult<usize> {
@@ -58,6 +75,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(deconvolution::fit_deconvolved, m)?)?;
     m.add_function(wrap_pyfunction!(set_memory_limit, m)?)?;
     m.add_function(wrap_pyfunction!(memory_limit, m)?)?;
+    m.add_function(wrap_pyfunction!(stack_points, m)?)?;
     control::register(m)?;
     Ok(())
 }
