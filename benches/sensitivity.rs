@@ -14,21 +14,10 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use koopfast::dictionary::{AnyDictionary, Polynomial};
 use koopfast::edmd;
 use koopfast::linalg::Regularization;
-use koopfast::noise::NoiseModel;
 use koopfast::sensitivity::{noise_ensemble, noise_mean_delta_koopman, Order};
 
 mod common;
-use common::{one_trajectory, vanderpol, Lcg};
-
-/// The paper's noise model U[0, c |x(0)|] per state, with the `|x(0)|` of the LCG trajectory.
-fn paper_noise(seed: u64, c: f64) -> NoiseModel {
-    let mut rng = Lcg(seed);
-    let x0 = [rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0)];
-    NoiseModel::Uniform {
-        low: vec![0.0; 2],
-        high: vec![c * x0[0].abs(), c * x0[1].abs()],
-    }
-}
+use common::{one_trajectory, paper_noise, vanderpol};
 
 fn bench_sensitivity(c: &mut Criterion) {
     let (m, seed, level) = (200_000, 42, 0.2);

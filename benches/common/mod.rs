@@ -64,3 +64,14 @@ pub fn one_trajectory<'a>(xs: &'a [f64], us: &'a [f64]) -> koopfast::data::Data<
     let len = us.len();
     koopfast::data::Data::new(2, 1, vec![koopfast::data::Trajectory { x: xs, u: us, len }]).unwrap()
 }
+
+/// The paper's noise model U[0, c |x(0)|] per state, with the `|x(0)|` of the LCG trajectory of
+/// [`vanderpol`] with the same seed.
+pub fn paper_noise(seed: u64, c: f64) -> koopfast::noise::NoiseModel {
+    let mut rng = Lcg(seed);
+    let x0 = [rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0)];
+    koopfast::noise::NoiseModel::Uniform {
+        low: vec![0.0; 2],
+        high: vec![c * x0[0].abs(), c * x0[1].abs()],
+    }
+}
