@@ -10,7 +10,7 @@ use pyo3::types::PyTuple;
 
 use crate::convert::{matrix, np1, np2, np3, Rows2};
 use crate::dictionary::PyDictionary;
-use crate::errors::{run, to_py, KoopfastError};
+use crate::errors::{run, to_py};
 use crate::model::{data, PyFittedModel};
 use crate::noise::PyNoiseModel;
 
@@ -155,7 +155,7 @@ pub struct PyDeconvolvedAccumulator {
 
 impl PyDeconvolvedAccumulator {
     fn lock(&self) -> std::sync::MutexGuard<'_, DeconvolvedAccumulator> {
-        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+        crate::shared::lock(&self.inner)
     }
 }
 
@@ -194,14 +194,7 @@ impl PyDeconvolvedAccumulator {
 
     /// Adds another accumulator's sums, block by block.
     fn merge(&self, py: Python<'_>, other: &Bound<'_, PyDeconvolvedAccumulator>) -> PyResult<()> {
-        let o = other.get();
-        if std::ptr::eq(o, self) {
-            return Err(KoopfastError::new_err(
-                "cannot merge an accumulator with itself (its pairs would count twice)",
-            ));
-        }
-        let theirs = o.lock().clone();
-        run(py, || self.lock().merge(&theirs))
+        crate::shared::merge_into(py, &self.inner, &other.get().inner, |a, b| a.merge(b))
     }
 
     #[getter]

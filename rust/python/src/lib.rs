@@ -10,6 +10,7 @@ mod errors;
 mod model;
 mod noise;
 mod sensitivity;
+mod shared;
 
 use pyo3::prelude::*;
 

@@ -591,8 +591,7 @@ pub struct PyGramAccumulator {
 
 impl PyGramAccumulator {
     fn lock(&self) -> std::sync::MutexGuard<'_, GramAccumulator> {
-        // A panic inside a lock only ever happens between whole updates: the sums stay valid.
-        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+        crate::shared::lock(&self.inner)
     }
 }
 
@@ -635,14 +634,7 @@ impl PyGramAccumulator {
 
     /// Adds another accumulator's sums (another chunk of the same data set).
     fn merge(&self, py: Python<'_>, other: &Bound<'_, PyGramAccumulator>) -> PyResult<()> {
-        let o = other.get();
-        if std::ptr::eq(o, self) {
-            return Err(KoopfastError::new_err(
-                "cannot merge an accumulator with itself (its pairs would count twice)",
-            ));
-        }
-        let theirs = o.lock().clone();
-        run(py, || self.lock().merge(&theirs))
+        crate::shared::merge_into(py, &self.inner, &other.get().inner, |a, b| a.merge(b))
     }
 
     #[getter]
