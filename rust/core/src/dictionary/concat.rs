@@ -1,6 +1,6 @@
 //! Several dictionaries on the same `z`, sharing one `[1, z]` block.
 
-use super::{base_selection, eval_full, separable_full, AnyDictionary, Dictionary, Extras, Term};
+use super::{AnyDictionary, Dictionary, Extras, Term};
 use crate::error::{KoopError, Result};
 
 /// Several dictionaries on the same `z`, sharing one `[1, z]` block.
@@ -88,22 +88,7 @@ impl Extras for Concat {
 }
 
 impl Dictionary for Concat {
-    fn n_features(&self) -> usize {
-        1 + self.nz + self.n_extras
-    }
-    fn dim_z(&self) -> usize {
-        self.nz
-    }
-    /// `[1, 2, ..., nz]`.
-    fn selection(&self) -> Vec<usize> {
-        base_selection(self.nz)
-    }
-    fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>) {
-        eval_full(self, self.nz, z, psi, jac, hess);
-    }
-    fn separable(&self) -> Result<Vec<Term>> {
-        separable_full(self, self.nz)
-    }
+    builtin_dictionary_methods!();
     fn derivative_operators(&self) -> Option<super::DerivativeOperators> {
         super::derivative_full(self, self.nz)
     }

@@ -7,6 +7,35 @@
 
 use crate::error::{KoopError, Result};
 
+/// The methods every built-in dictionary shares: `[1, z]` and then its extras (the `Extras`
+/// trait), on a type with an `nz` field. Used inside each `impl Dictionary for ...`.
+macro_rules! builtin_dictionary_methods {
+    () => {
+        fn n_features(&self) -> usize {
+            1 + self.nz + super::Extras::n_extras(self)
+        }
+        fn dim_z(&self) -> usize {
+            self.nz
+        }
+        /// `[1, 2, ..., nz]`.
+        fn selection(&self) -> Vec<usize> {
+            super::base_selection(self.nz)
+        }
+        fn eval(
+            &self,
+            z: &[f64],
+            psi: &mut [f64],
+            jac: Option<&mut [f64]>,
+            hess: Option<&mut [f64]>,
+        ) {
+            super::eval_full(self, self.nz, z, psi, jac, hess);
+        }
+        fn separable(&self) -> $crate::error::Result<Vec<super::Term>> {
+            super::separable_full(self, self.nz)
+        }
+    };
+}
+
 mod concat;
 mod polynomial;
 mod radial_basis;

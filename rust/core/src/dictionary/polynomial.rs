@@ -1,6 +1,6 @@
 //! All monomials up to a total degree, with sparse derivative tables and a column-major fast path.
 
-use super::{base_selection, check_nz, eval_full, separable_full, Atom, Dictionary, Extras, Term};
+use super::{check_nz, Atom, Dictionary, Extras, Term};
 use crate::error::{KoopError, Result};
 
 /// Upper bound on the number of features of a [`Polynomial`], so that a typo in `nz` or `degree`
@@ -334,22 +334,7 @@ impl Dictionary for Polynomial {
         polynomial_columns(self, z, rows, psi, ld)
     }
 
-    fn n_features(&self) -> usize {
-        1 + self.nz + self.recipe.len()
-    }
-    fn dim_z(&self) -> usize {
-        self.nz
-    }
-    /// `[1, 2, ..., nz]`.
-    fn selection(&self) -> Vec<usize> {
-        base_selection(self.nz)
-    }
-    fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>) {
-        eval_full(self, self.nz, z, psi, jac, hess);
-    }
-    fn separable(&self) -> Result<Vec<Term>> {
-        separable_full(self, self.nz)
-    }
+    builtin_dictionary_methods!();
     fn derivative_operators(&self) -> Option<super::DerivativeOperators> {
         super::derivative_full(self, self.nz)
     }

@@ -1,6 +1,6 @@
 //! Radial basis functions (thin plate, Gaussian) around fixed centers.
 
-use super::{base_selection, check_nz, eval_full, separable_full, Atom, Dictionary, Extras, Term};
+use super::{check_nz, Atom, Dictionary, Extras, Term};
 use crate::error::{KoopError, Result};
 
 /// The radial profile of a [`RadialBasis`] dictionary, `r = ||z - c||_2`.
@@ -222,22 +222,7 @@ impl Extras for RadialBasis {
 }
 
 impl Dictionary for RadialBasis {
-    fn n_features(&self) -> usize {
-        1 + self.nz + self.n_centers
-    }
-    fn dim_z(&self) -> usize {
-        self.nz
-    }
-    /// `[1, 2, ..., nz]`.
-    fn selection(&self) -> Vec<usize> {
-        base_selection(self.nz)
-    }
-    fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>) {
-        eval_full(self, self.nz, z, psi, jac, hess);
-    }
-    fn separable(&self) -> Result<Vec<Term>> {
-        separable_full(self, self.nz)
-    }
+    builtin_dictionary_methods!();
 }
 
 #[cfg(test)]

@@ -1,8 +1,6 @@
 //! Sines and cosines of angle coordinates, alone and times other coordinates.
 
-use super::{
-    base_selection, check_nz, eval_full, separable_full, Atom, Dictionary, Extras, Term, Wave,
-};
+use super::{check_nz, Atom, Dictionary, Extras, Term, Wave};
 use crate::error::{KoopError, Result};
 
 /// Sines and cosines of some coordinates ("angles"), alone and multiplied by other coordinates.
@@ -190,22 +188,7 @@ impl Extras for Trigonometric {
 }
 
 impl Dictionary for Trigonometric {
-    fn n_features(&self) -> usize {
-        1 + self.nz + self.n_extras()
-    }
-    fn dim_z(&self) -> usize {
-        self.nz
-    }
-    /// `[1, 2, ..., nz]`.
-    fn selection(&self) -> Vec<usize> {
-        base_selection(self.nz)
-    }
-    fn eval(&self, z: &[f64], psi: &mut [f64], jac: Option<&mut [f64]>, hess: Option<&mut [f64]>) {
-        eval_full(self, self.nz, z, psi, jac, hess);
-    }
-    fn separable(&self) -> Result<Vec<Term>> {
-        separable_full(self, self.nz)
-    }
+    builtin_dictionary_methods!();
     fn derivative_operators(&self) -> Option<super::DerivativeOperators> {
         super::derivative_full(self, self.nz)
     }
