@@ -29,13 +29,23 @@ class DeconvolvedEDMDc(EDMDc):
     on_inputs : bool, default False
         The noise model covers ``[x, u]``: the inputs were measured with noise too.
 
-    Fitted attributes
-    -----------------
-    Those of ``EDMDc`` (``koopman_operator_`` is ``K_deconvolved``, ``gram_`` and ``cross_`` are
-    ``G_dec`` and ``A_dec``), ``deconvolution_`` (the fit's details), ``n_dropped_eigenvalues_``
-    (non-positive eigenvalues of ``G_dec`` dropped), ``jackknife_koopman_`` (J, Q, Q: the
-    leave-one-block-out operators) and ``block_pairs_`` (J,). A model fitted on the same noisy
-    data gives its estimated error and band with
+    Attributes
+    ----------
+    koopman_operator_, gram_, cross_ : ndarray (Q, Q)
+        As for ``EDMDc``, here ``K_deconvolved``, ``G_dec`` and ``A_dec``; the other fitted
+        attributes of ``EDMDc`` too.
+    deconvolution_ : object
+        The fit's details.
+    n_dropped_eigenvalues_ : int
+        Non-positive eigenvalues of ``G_dec`` dropped.
+    jackknife_koopman_ : ndarray (J, Q, Q)
+        The leave-one-block-out operators.
+    block_pairs_ : ndarray (J,)
+        Pairs per jackknife block.
+
+    Notes
+    -----
+    A model fitted on the same noisy data gives its estimated error and band with
     ``NoiseSensitivity(noisy_model, noise, deconvolved=this)``.
     """
 

@@ -149,15 +149,21 @@ class EDMDc(Params, _Fitted):
     alpha : float or None
         If given, Tikhonov regularization ``(G + alpha I)^-1 A`` instead of the pseudo-inverse.
 
-    Fitted attributes
-    -----------------
-    model_ (the core model), nx_, nu_, n_features_in_ (= nx_), dictionary_ (the built
-    dictionary); read from the core: koopman_operator_ (Q, Q), gram_ ``G``, cross_ ``A``, rank_,
-    singular_values_ (Q,), n_pairs_ ``M``, n_features_ ``Q``, selection_ (nz,), B_ (Q, nz),
-    eigenvalues_ (Q,), eigenvectors_ ``Xi``, left_eigenvectors_ ``W* = inv(Xi)``, modes_ ``W* B``
-    (Q, nz), X_train_ and U_train_ (copies of the training trajectories). Arrays are read-only:
-    use ``with_koopman_operator`` for a model with another ``K``.
+    Attributes
+    ----------
+    model_ : koopfast._core.FittedModel
+        The core model, which owns the fitted state; the read-only properties below
+        (``koopman_operator_``, ``gram_``, ``cross_``, ``rank_``, ``singular_values_``,
+        ``n_pairs_``, ``n_features_``, ``selection_``, ``B_``, ``eigenvalues_``,
+        ``eigenvectors_``, ``left_eigenvectors_``, ``modes_``, ``X_train_``, ``U_train_``) read
+        it. Use ``with_koopman_operator`` for a model with another ``K``.
+    nx_, nu_ : int
+        State and input dimensions; ``n_features_in_`` equals ``nx_``.
+    dictionary_ : Dictionary
+        The dictionary built for ``nz = nx + nu``.
 
+    Notes
+    -----
     Cross-validation: pass lists of trajectories (``X`` a list of (T_k, nx) arrays, ``U`` the
     matching list); scikit-learn's splitters then split by trajectory, so no snapshot pair ever
     crosses a boundary. Splitting one long array by rows would join the rows around each held-out

@@ -146,18 +146,29 @@ class NoiseSensitivity:
 
     Attributes
     ----------
-    estimator_ : str, the estimator used; fallback_reason_ : why it differs, or None.
-    delta_koopman_ (Q, Q): the estimated ``K_fitted - K_clean``.
-    clean_koopman_ (Q, Q): the estimate of the clean operator (``K_deconvolved`` for the
-    deconvolved estimator).
-    ensemble_ (S, Q, nz): the band's members ``D_s``; the std at ``z`` is the root mean square of
-    ``Psi(z) D_s`` (first-order draws, or the scaled jackknife members).
-    band_ : "ensemble", "jackknife" or "none".
-    delta_eigenvalues_ (Q,), delta_eigenvectors_ (Q, Q), delta_left_eigenvectors_ (Q, Q): factored
-    eigen-sensitivities to ``delta_koopman_`` (None with near-repeated eigenvalues).
-    perturbed_rank_ : rank of the perturbed Gram matrix (expansions); n_dropped_ : non-positive
-    eigenvalues of the deconvolved Gram matrix dropped.
+    estimator_ : str
+        The estimator used.
+    fallback_reason_ : str or None
+        Why it differs from ``estimator``, or None.
+    delta_koopman_ : ndarray (Q, Q)
+        The estimated ``K_fitted - K_clean``.
+    clean_koopman_ : ndarray (Q, Q)
+        The estimate of the clean operator (``K_deconvolved`` for the deconvolved estimator).
+    ensemble_ : ndarray (S, Q, nz)
+        The band's members ``D_s``; the std at ``z`` is the root mean square of ``Psi(z) D_s``
+        (first-order draws, or the scaled jackknife members).
+    band_ : str
+        "ensemble", "jackknife" or "none".
+    delta_eigenvalues_, delta_eigenvectors_, delta_left_eigenvectors_ : ndarray or None
+        (Q,), (Q, Q), (Q, Q): factored eigen-sensitivities to ``delta_koopman_`` (None with
+        near-repeated eigenvalues).
+    perturbed_rank_ : int
+        Rank of the perturbed Gram matrix (expansions).
+    n_dropped_ : int
+        Non-positive eigenvalues of the deconvolved Gram matrix dropped.
 
+    Notes
+    -----
     Sign convention everywhere: ``prediction(K_fitted) - prediction(K_clean)``.
     """
 
