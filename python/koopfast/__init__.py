@@ -23,6 +23,7 @@ from .deconvolution import DeconvolvedAccumulator, DeconvolvedEDMDc
 from .dictionary import Concat, CustomDictionary, Dictionary, Polynomial, RadialBasis, Trigonometric
 from .edmd import EDMDc, GramAccumulator, NotFittedError, RankWarning
 from .noise import GaussianNoise, SampledNoise, UniformNoise, add_noise, paper_uniform
+from .noise_estimate import EstimatedNoise, NoiseAccumulator, WhiteNoiseWarning, estimate_noise
 from .sensitivity import (
     DeconvolutionWarning,
     ModalFallbackWarning,
@@ -42,11 +43,13 @@ __all__ = [
     "DeconvolvedEDMDc",
     "Dictionary",
     "EDMDc",
+    "EstimatedNoise",
     "GaussianNoise",
     "GramAccumulator",
     "KoopfastError",
     "ModalFallbackWarning",
     "NearRepeatedEigenvaluesError",
+    "NoiseAccumulator",
     "NoiseSensitivity",
     "NonFiniteError",
     "NotEnoughDataError",
@@ -63,8 +66,10 @@ __all__ = [
     "Trigonometric",
     "UniformNoise",
     "UnsupportedError",
+    "WhiteNoiseWarning",
     "add_noise",
     "delta_koopman",
+    "estimate_noise",
     "memory_limit",
     "paper_uniform",
     "set_memory_limit",

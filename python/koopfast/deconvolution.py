@@ -9,6 +9,7 @@ from ._validation import check_count, trajectories
 from .dictionary import CustomDictionary
 from .edmd import EDMDc, _dictionary, _regularization
 from .noise import core_noise
+from .noise_estimate import estimate_noise
 
 
 class DeconvolvedEDMDc(EDMDc):
@@ -21,8 +22,10 @@ class DeconvolvedEDMDc(EDMDc):
         (where the noise's characteristic function is not near zero), Gaussian RadialBasis under
         Gaussian noise, and Concat of those; otherwise ``fit`` raises ``UnsupportedError`` naming
         the feature and the condition.
-    noise : UniformNoise | GaussianNoise | SampledNoise
+    noise : UniformNoise | GaussianNoise | SampledNoise | EstimatedNoise, or "estimate"
         The noise on the training states, independent across snapshots and across coordinates.
+        ``"estimate"``: ``estimate_noise(X, U)`` of the training data at ``fit`` (zero mean,
+        Gaussian shape; the mean is not identifiable from the data), kept as ``noise_``.
     rcond, alpha : as for ``EDMDc`` (applied to the positive part of ``G_dec``).
     n_blocks : int, default 20
         Contiguous blocks of pairs of the jackknife (1: none).
@@ -33,7 +36,8 @@ class DeconvolvedEDMDc(EDMDc):
     -----------------
     Those of ``EDMDc`` (``koopman_operator_`` is ``K_deconvolved``, ``gram_`` and ``cross_`` are
     ``G_dec`` and ``A_dec``), ``deconvolution_`` (the fit's details), ``n_dropped_eigenvalues_``
-    (non-positive eigenvalues of ``G_dec`` dropped), ``jackknife_koopman_`` (J, Q, Q: the
+    (non-positive eigenvalues of ``G_dec`` dropped), ``noise_`` (the noise model used),
+    ``jackknife_koopman_`` (J, Q, Q: the
     leave-one-block-out operators) and ``block_pairs_`` (J,). A model fitted on the same noisy
     data gives its estimated error and band with
     ``NoiseSensitivity(noisy_model, noise, deconvolved=this)``.
@@ -64,11 +68,24 @@ class DeconvolvedEDMDc(EDMDc):
         n_blocks = check_count(self.n_blocks, "n_blocks", 1, 100_000)
         xs, us = trajectories(X, U)
         nx, nu = xs[0].shape[1], us[0].shape[1]
-        noise = core_noise(self.noise, nx + (nu if self.on_inputs else 0))
+        given = self.noise
+        if isinstance(self.noise, str):
+            if self.noise != "estimate":
+                raise _core.KoopfastError(
+                    f"noise must be a noise model or 'estimate', got {self.noise!r}"
+                )
+            if self.on_inputs:
+                raise _core.KoopfastError(
+                    "noise='estimate' estimates the noise on the states only: give a noise "
+                    "model to use on_inputs=True"
+                )
+            given = estimate_noise(xs, us)
+        noise = core_noise(given, nx + (nu if self.on_inputs else 0))
         built = d.build(nx + nu)
         model, details = _core.fit_deconvolved(built, xs, us, noise, **reg, n_blocks=n_blocks)
         self._set_model(model, built)
         self._set_details(details)
+        self.noise_ = given
         return self
 
     def _set_details(self, details: _core.Deconvolution) -> None:
@@ -108,6 +125,11 @@ class DeconvolvedAccumulator:
             raise _core.UnsupportedError("deconvolved fitting needs a built-in dictionary")
         self._reg = _regularization(template.rcond, template.alpha)
         nx, nu = int(nx), int(nu)
+        if isinstance(template.noise, str):
+            raise _core.KoopfastError(
+                "a DeconvolvedAccumulator needs the noise before the first chunk: estimate it "
+                "with a NoiseAccumulator over the same chunks first, and give its estimate()"
+            )
         noise = core_noise(template.noise, nx + (nu if template.on_inputs else 0))
         n_blocks = check_count(template.n_blocks, "n_blocks", 1, 100_000)
         self._acc = _core.DeconvolvedAccumulator(d.build(nx + nu), noise, nx, nu, n_blocks)
@@ -134,4 +156,5 @@ class DeconvolvedAccumulator:
         m = DeconvolvedEDMDc(**self.template.get_params(deep=False))
         m._set_model(model, model.dictionary)
         m._set_details(details)
+        m.noise_ = self.template.noise
         return m

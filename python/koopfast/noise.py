@@ -415,6 +415,10 @@ def _finite_sum(x: np.ndarray, d: np.ndarray, name: str) -> np.ndarray:
 def core_noise(noise, n: int) -> _core.NoiseModel:
     """The core noise model of a koopfast noise model on ``n`` noisy coordinates (a one-entry
     model is broadcast to all of them)."""
+    from .noise_estimate import EstimatedNoise
+
+    if isinstance(noise, EstimatedNoise):
+        noise = noise.model
     if not isinstance(noise, (UniformNoise, GaussianNoise, SampledNoise)):
         raise TypeError(
             "noise must be a koopfast.noise model (UniformNoise, GaussianNoise, SampledNoise), "

@@ -5,6 +5,7 @@ validates arguments and turns the core's notes into warnings."""
 
 from __future__ import annotations
 
+import copy
 import warnings
 
 import numpy as np
@@ -117,14 +118,45 @@ def delta_koopman(model: EDMDc, dX, dU=None) -> np.ndarray:
     return res.delta_koopman
 
 
+def _noise_or_estimate(noise, m: _core.FittedModel, on_inputs: bool):
+    """``noise``, or for ``"estimate"`` the noise estimated from the model's training data."""
+    if isinstance(noise, str):
+        if noise != "estimate":
+            raise _core.KoopfastError(f"noise must be a noise model or 'estimate', got {noise!r}")
+        if on_inputs:
+            raise _core.KoopfastError(
+                "noise='estimate' estimates the noise on the states only (the inputs are its "
+                "regressors): give a noise model to use on_inputs=True"
+            )
+        from .noise_estimate import estimate_noise
+
+        xs, us = m.training_data()
+        return estimate_noise(xs, us)
+    return noise
+
+
+def _tolerance(noise_tolerance, noise) -> float:
+    """The relative standard uncertainty of the noise scale: as given, or for an estimated
+    noise its own relative standard error, else 0."""
+    if noise_tolerance is None:
+        from .noise_estimate import EstimatedNoise
+
+        return noise.relative_std_error if isinstance(noise, EstimatedNoise) else 0.0
+    tol = check_fraction(noise_tolerance, "noise_tolerance")
+    return tol
+
+
 class NoiseSensitivity:
     """Noise sensitivity of a fitted model, computed on its own (noisy) training data.
 
     Parameters
     ----------
     model : EDMDc, fitted (keeps its training trajectories).
-    noise : UniformNoise | GaussianNoise | SampledNoise, the noise on the training states
-        (independent across snapshots; across coordinates too for the deconvolved estimator).
+    noise : UniformNoise | GaussianNoise | SampledNoise | EstimatedNoise, or "estimate"
+        The noise on the training states (independent across snapshots; across coordinates too
+        for the deconvolved estimator). ``"estimate"``: ``estimate_noise`` of the model's
+        training data (zero mean, Gaussian shape; call ``estimate_noise`` yourself to give the
+        mean or the shape).
     estimator : "deconvolved" (default), "second_order" or "first_order"
         ``"deconvolved"``: ``K_fitted - K_deconvolved``, where ``K_deconvolved`` is fitted on
         unbiased estimates of the clean Gram moments (method.md, last section): consistent, with
@@ -143,6 +175,13 @@ class NoiseSensitivity:
         A deconvolved model already fitted on the same training data (e.g. merged from chunks
         with ``DeconvolvedAccumulator``): its operator and jackknife are used instead of a new
         deconvolved fit (``estimator`` must then be "deconvolved").
+    noise_tolerance : float or None
+        The relative standard uncertainty of the noise's scale (0.1: the noise's size is known
+        to about 10 %). The band (``prediction_std``, the online estimator's std) then also
+        holds ``noise_tolerance * Psi(z) dD/dlog(scale)``, the first-order change of the
+        estimated error with the noise scale (a central difference of two refits at
+        ``1 +- 5 %`` of the scale, same estimator). None: an estimated noise's own
+        ``relative_std_error``, otherwise 0.
 
     Attributes
     ----------
@@ -158,6 +197,9 @@ class NoiseSensitivity:
     perturbed_rank_ : rank of the perturbed Gram matrix (expansions); n_dropped_ : non-positive
     eigenvalues of the deconvolved Gram matrix dropped.
 
+    noise_ : the noise model used (the estimate for ``noise="estimate"``);
+    noise_tolerance_ : the tolerance applied.
+
     Sign convention everywhere: ``prediction(K_fitted) - prediction(K_clean)``.
     """
 
@@ -172,6 +214,7 @@ class NoiseSensitivity:
         gap_tol: float = 1e-8,
         on_inputs: bool = False,
         deconvolved=None,
+        noise_tolerance: float | None = None,
     ):
         m = _fitted_with_data(model)
         if estimator not in ESTIMATORS:
@@ -183,7 +226,9 @@ class NoiseSensitivity:
         self.n_blocks = check_count(n_blocks, "n_blocks", 0, 100_000)
         self.gap_tol = check_fraction(gap_tol, "gap_tol")
         self.random_state, self.on_inputs = random_state, bool(on_inputs)
-        noise_core = core_noise(noise, m.nx + (m.nu if on_inputs else 0))
+        self.noise_tolerance = noise_tolerance
+        self.noise_ = _noise_or_estimate(noise, m, self.on_inputs)
+        noise_core = core_noise(self.noise_, m.nx + (m.nu if on_inputs else 0))
         if deconvolved is not None:
             from .deconvolution import DeconvolvedEDMDc
 
@@ -217,7 +262,25 @@ class NoiseSensitivity:
                 stacklevel=2,
             )
         _warn_rank(m.rank, self.core_.perturbed_rank)
+        self.noise_tolerance_ = _tolerance(noise_tolerance, self.noise_)
+        self._untolerated = self.core_
+        if self.noise_tolerance_ > 0:
+            self.core_ = self.core_.with_noise_tolerance(noise_core, self.noise_tolerance_)
         self._eig = None
+
+    def with_noise_tolerance(self, noise_tolerance: float) -> NoiseSensitivity:
+        """This estimate with another ``noise_tolerance`` (the band widened from the untolerated
+        one; the estimate itself is reused, only the two refits of the derivative are made)."""
+        tol = check_fraction(noise_tolerance, "noise_tolerance")
+        out = copy.copy(self)
+        out.noise_tolerance = noise_tolerance
+        out.noise_tolerance_ = tol
+        m = self.model._m()
+        noise_core = core_noise(self.noise_, m.nx + (m.nu if self.on_inputs else 0))
+        base = self._untolerated
+        out.core_ = base.with_noise_tolerance(noise_core, tol) if tol > 0 else base
+        out._eig = None
+        return out
 
     # -- the estimate --------------------------------------------------------------------------
     @property

@@ -20,6 +20,7 @@ pub mod identity;
 pub mod linalg;
 pub mod model;
 pub mod noise;
+pub mod noise_estimate;
 pub mod noise_sensitivity;
 pub mod online;
 pub mod sensitivity;

@@ -16,6 +16,8 @@ use crate::noise::NoiseModel;
 use crate::online::{ensemble_rms, OnlineEstimator};
 use crate::sensitivity::{self, Order};
 
+pub mod tolerance;
+
 /// Options of [`FittedModel::noise_sensitivity`].
 #[derive(Clone, Copy, Debug)]
 pub struct SensitivityOptions {

@@ -9,6 +9,7 @@ mod dictionary;
 mod errors;
 mod model;
 mod noise;
+mod noise_estimate;
 mod sensitivity;
 mod shared;
 
@@ -78,5 +79,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(memory_limit, m)?)?;
     m.add_function(wrap_pyfunction!(stack_points, m)?)?;
     control::register(m)?;
+    noise_estimate::register(m)?;
     Ok(())
 }

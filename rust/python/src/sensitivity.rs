@@ -241,6 +241,20 @@ impl PyNoiseSensitivity {
         })
     }
 
+    /// This estimate with its band widened by a relative standard uncertainty `tolerance` of
+    /// the noise's scale (`noise` is the model it was computed with).
+    fn with_noise_tolerance(
+        &self,
+        py: Python<'_>,
+        noise: PyRef<'_, crate::noise::PyNoiseModel>,
+        tolerance: f64,
+    ) -> PyResult<PyNoiseSensitivity> {
+        let noise = noise.inner.clone();
+        let (m, s) = (&*self.model, &self.inner);
+        let inner = run(py, || s.with_noise_tolerance(m, &noise, tolerance))?;
+        Ok(PyNoiseSensitivity::new(self.model.clone(), inner))
+    }
+
     /// `(estimator, note)`: the per-step estimator (outputs 'state' or 'all').
     #[pyo3(signature = (outputs = "state", method = "direct", n_modes = None))]
     fn online(

@@ -1,0 +1,125 @@
+//! A noise level known only roughly: the relative standard uncertainty `tol` of the noise's scale
+//! (the noise `e` is `(1 + eps) e_given` with `std(eps) = tol`) widens the band by the first-order
+//! response of the estimated error to that scale, `tol * d D / d log(scale)`, where `D = dK B` is
+//! the error matrix. The derivative is a central difference of two refits at the scales
+//! `1 +- SCALE_STEP` with the same estimator (no band, so it costs two passes over the data).
+
+use faer::Mat;
+
+use super::{NoiseSensitivity, SensitivityOptions};
+use crate::edmd::select_columns;
+use crate::error::{KoopError, Result};
+use crate::model::FittedModel;
+use crate::noise::NoiseModel;
+
+/// Relative step of the central difference in the noise scale. The estimated error is smooth in
+/// the scale (polynomial for the deconvolved polynomial fit, quadratic for the expansions), so
+/// the step only needs to stay well above rounding.
+pub const SCALE_STEP: f64 = 0.05;
+
+/// The noise `f e`: every draw scaled by `f` (mean by `f`, std by `|f|`).
+pub fn scaled_noise(noise: &NoiseModel, f: f64) -> Result<NoiseModel> {
+    if !(f.is_finite() && f > 0.0) {
+        return Err(KoopError::InvalidArgument(format!(
+            "the noise scale factor must be finite and > 0, got {f}"
+        )));
+    }
+    #[allow(unreachable_patterns)]
+    match noise {
+        NoiseModel::Uniform { low, high } => Ok(NoiseModel::Uniform {
+            low: low.iter().map(|v| v * f).collect(),
+            high: high.iter().map(|v| v * f).collect(),
+        }),
+        NoiseModel::Gaussian { mean, std } => Ok(NoiseModel::Gaussian {
+            mean: mean.iter().map(|v| v * f).collect(),
+            std: std.iter().map(|v| v * f).collect(),
+        }),
+        NoiseModel::Samples { rows, nx } => Ok(NoiseModel::Samples {
+            rows: rows.iter().map(|v| v * f).collect(),
+            nx: *nx,
+        }),
+        _ => Err(KoopError::Unsupported(
+            "noise_tolerance is not implemented for this noise model".into(),
+        )),
+    }
+}
+
+impl NoiseSensitivity {
+    /// `d dK / d log(scale)` (Q x Q) of this estimate's estimator on `model`'s training data.
+    pub fn noise_scale_derivative(
+        &self,
+        model: &FittedModel,
+        noise: &NoiseModel,
+    ) -> Result<Mat<f64>> {
+        let opts = SensitivityOptions {
+            estimator: self.estimator,
+            n_samples: 0,
+            seed: 0,
+            n_blocks: 1,
+            gap_tol: self.gap_tol,
+        };
+        let at = |f: f64| -> Result<Mat<f64>> {
+            let s = model.noise_sensitivity(&scaled_noise(noise, f)?, &opts)?;
+            if s.estimator != self.estimator {
+                return Err(KoopError::Numerical(format!(
+                    "the {} estimator is not available at a noise scale of {f}",
+                    self.estimator.name()
+                )));
+            }
+            Ok(s.dk)
+        };
+        let (hi, lo) = (at(1.0 + SCALE_STEP)?, at(1.0 - SCALE_STEP)?);
+        Ok((hi - lo) * faer::Scale(0.5 / SCALE_STEP))
+    }
+
+    /// This estimate with its band widened by a relative standard uncertainty `tolerance` of the
+    /// noise scale: the members are rescaled so that their mean square is the band's variance
+    /// plus `(tolerance * Psi dD/dlog(scale) B)^2`. `tolerance = 0` returns a copy.
+    pub fn with_noise_tolerance(
+        &self,
+        model: &FittedModel,
+        noise: &NoiseModel,
+        tolerance: f64,
+    ) -> Result<NoiseSensitivity> {
+        if !(tolerance.is_finite() && tolerance >= 0.0) {
+            return Err(KoopError::InvalidArgument(format!(
+                "noise_tolerance must be a finite number >= 0, got {tolerance}"
+            )));
+        }
+        if self.dk.nrows() != model.n_features() {
+            return Err(KoopError::Shape(format!(
+                "the estimate has Q = {}, the model {}",
+                self.dk.nrows(),
+                model.n_features()
+            )));
+        }
+        let mut members = self.members.clone();
+        if tolerance > 0.0 {
+            let d = self.noise_scale_derivative(model, noise)?;
+            let s = members.len() as f64;
+            if s > 0.0 {
+                let grow = ((s + 1.0) / s).sqrt();
+                for m in members.iter_mut() {
+                    *m *= faer::Scale(grow);
+                }
+            }
+            let scale = tolerance * (s + 1.0).sqrt();
+            members.push(select_columns(d.as_ref(), model.selection()) * faer::Scale(scale));
+        }
+        Ok(NoiseSensitivity {
+            estimator: self.estimator,
+            fallback: self.fallback.clone(),
+            dk: self.dk.clone(),
+            dg: self.dg.clone(),
+            da: self.da.clone(),
+            perturbed_rank: self.perturbed_rank,
+            members,
+            band: self.band,
+            clean_koopman: self.clean_koopman.clone(),
+            n_dropped: self.n_dropped,
+            deconvolved: self.deconvolved.clone(),
+            gap_tol: self.gap_tol,
+            eigen: std::sync::OnceLock::new(),
+        })
+    }
+}
