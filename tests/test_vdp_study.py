@@ -90,7 +90,11 @@ def test_trial_true_error_matches_an_independent_numpy_fit():
                 mse / np.mean(res["arrays"]["true"][:, i] ** 2), rel=1e-12
             )
     for band, center in vdp.BANDS.items():
-        sd = res["arrays"]["std" if band == vdp.BAND else "jackknife_std"]
+        sd = res["arrays"][
+            {vdp.BAND: "std", vdp.JACKKNIFE: "jackknife_std", vdp.ESTIMATED_BAND: "estimated_std"}[
+                band
+            ]
+        ]
         assert sd.shape == (20, 2) and np.all(sd >= 0) and np.any(sd > 0)
         for i, s in enumerate(vdp.STATES):
             miss = res["arrays"]["true"][:, i] - res["arrays"][center][:, i]
@@ -291,11 +295,12 @@ def test_study_writes_complete_outputs(study_dir):
     assert res["complete"] is True and len(res["trials"]) == 8
     with open(out / "trials.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 8 * 6
-    assert {r["estimator"] for r in rows} == {*vdp.ESTIMATORS, *vdp.BANDS}
+    n_rows = len(vdp.ESTIMATORS) + len(vdp.ESTIMATED) + len(vdp.BANDS)
+    assert len(rows) == 8 * n_rows
+    assert {r["estimator"] for r in rows} == {*vdp.ESTIMATORS, *vdp.ESTIMATED, *vdp.BANDS}
     with open(out / "summary.csv") as f:
         summary = list(csv.DictReader(f))
-    assert len(summary) == 2 * 2 * 6
+    assert len(summary) == 2 * 2 * n_rows
     for p in ("fig4_mse_ratio.png", doc["files"]["fig3"]):
         assert (out / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = (out / "report.md").read_text()

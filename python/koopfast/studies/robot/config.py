@@ -75,8 +75,10 @@ class RobotStudyConfig:
         theta ~ U[+-offset[1]].
     weights, rho, bounds, horizon, iters : the Koopman layer (see ``KoopmanController``).
     estimators : tuple of str
-        Estimators of the Proposed controller: ``"default"`` (NoiseSensitivity's default) and
-        named ones; duplicates (the default *is* a named one) are run once.
+        Estimators of the Proposed controller: ``"default"`` (NoiseSensitivity's default),
+        named ones, and ``"estimated_noise"`` (deconvolved with the noise estimated from the
+        training data, zero mean assumed); duplicates (the default *is* a named one) are run
+        once.
     multipliers : tuple of int
         The inputs multiplying sin/cos theta in the dictionary.
     """
@@ -96,7 +98,7 @@ class RobotStudyConfig:
     bounds: tuple[tuple[float, float], ...] = ((-1.0, 1.0), (-3.0, 3.0))
     horizon: int = 3
     iters: int = 20
-    estimators: tuple[str, ...] = ("default", "second_order")
+    estimators: tuple[str, ...] = ("default", "second_order", "estimated_noise")
     multipliers: tuple[int, ...] = (3, 4)
 
     @classmethod

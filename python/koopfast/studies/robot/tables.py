@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from .config import RobotStudyConfig
-from .trials import INPUTS, NOISE_FREE, PROPOSED
+from .trials import ESTIMATED, INPUTS, NOISE_FREE, PROPOSED
 
 __all__ = ["checks", "decompose", "explained", "find_row", "summarize"]
 
@@ -136,6 +136,43 @@ def _traj_row(c, name, est, plant, m: np.ndarray, draws_vary: bool = True) -> di
     }
 
 
+def _estimated_checks(results: dict, tr, default: str, add) -> None:
+    """Issue 14's targets: the noise std estimated from the training data (x, y within 10 % at
+    every c, the noise-free heading below 10 % of x's) and Proposed with that noise within 1.3 x
+    of Proposed with the known noise (trajectory MSE)."""
+    cfg: RobotStudyConfig = results["config"]
+    for c in cfg.noise_levels:
+        lv = [d for d in results["draws"] if d["c"] == float(c)]
+        est = np.array([d["noise_std_estimated"] for d in lv])  # (D, 3)
+        true = np.array(lv[0]["noise_std_true"])
+        rel = est[:, :2] / true[:2] - 1
+        worst = float(np.max(np.abs(rel)))
+        add(
+            f"estimated x, y noise std within 10 %, c={c:g}",
+            worst,
+            worst <= 0.1,
+            f"relative error over draws: x {rel[:, 0].mean():+.3f} (min {rel[:, 0].min():+.3f}, "
+            f"max {rel[:, 0].max():+.3f}), y {rel[:, 1].mean():+.3f} (min {rel[:, 1].min():+.3f},"
+            f" max {rel[:, 1].max():+.3f})",
+        )
+        head = float(np.max(est[:, 2] / est[:, 0]))
+        add(
+            f"estimated heading noise std < 10 % of x's, c={c:g}",
+            head,
+            head < 0.1,
+            f"max over draws; heading std {est[:, 2].mean():.3g} (true 0)",
+        )
+        p = find_row(tr, c=c, controller=PROPOSED, estimator=ESTIMATED)
+        k = find_row(tr, c=c, controller=PROPOSED, estimator=default)
+        add(
+            f"Proposed [{ESTIMATED}] <= 1.3 x Proposed [{default}], c={c:g}",
+            p["mse_xy"] / k["mse_xy"],
+            p["mse_xy"] <= 1.3 * k["mse_xy"],
+            f"estimated {p['mse_xy']:.3g} +- {p['std_xy']:.2g}, known {k['mse_xy']:.3g} +- "
+            f"{k['std_xy']:.2g}",
+        )
+
+
 def find_row(rows, **match):
     return next(r for r in rows if all(r[k] == v for k, v in match.items()))
 
@@ -184,6 +221,8 @@ def checks(results: dict, summary: dict) -> list[dict]:
                 p["mse_xy"] <= 1.5 * nom,
                 f"Proposed {p['mse_xy']:.3g}, Nominal {nom:.3g}",
             )
+    if ESTIMATED in results["estimators"]:
+        _estimated_checks(results, tr, default, add)
     for r in du:
         if r["estimator"] != default:
             continue

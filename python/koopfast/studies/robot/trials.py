@@ -20,6 +20,7 @@ __all__ = [
     "INPUTS",
     "NOISE_FREE",
     "PROPOSED",
+    "ESTIMATED",
     "DrawTask",
     "controller",
     "estimator_order",
@@ -31,6 +32,9 @@ __all__ = [
     "test_cases",
 ]
 
+#: The Proposed controller's estimator with the noise estimated from the noisy training data
+#: (``NoiseSensitivity(noisy, "estimate")``: deconvolved, zero mean assumed; issue 14).
+ESTIMATED = "estimated_noise"
 #: Controllers whose runs do not depend on the training noise.
 NOISE_FREE = ("Kanayama", "Ideal", "Nominal")
 PROPOSED = "Proposed"
@@ -41,6 +45,9 @@ def sensitivity(model: EDMDc, noise, estimator: str) -> tuple[NoiseSensitivity, 
     """``NoiseSensitivity`` with ``estimator`` ("default" = the library's default), and the name
     of the estimator actually used."""
     # No band is needed here (the study scores the estimate itself).
+    if estimator == ESTIMATED:
+        sens = NoiseSensitivity(model, "estimate", n_samples=0, n_blocks=1, noise_tolerance=0.0)
+        return sens, ESTIMATED
     if estimator == "default":
         sens = NoiseSensitivity(model, noise, n_samples=0, n_blocks=1)
     else:
@@ -139,6 +146,7 @@ def run_draw(task: DrawTask) -> dict:
             s, used = sensitivity(noisy, noise, est)
             requested[est] = used
             sens.setdefault(used, s)
+    estimated = sens.get(ESTIMATED)
     c_noisy = controller(noisy, cfg, name="Noisy")
     u_noisy = refine_all(c_noisy, task.points)
     sel = noisy.selection_[: noisy.nx_]
@@ -154,6 +162,9 @@ def run_draw(task: DrawTask) -> dict:
         "delta_koopman": {},
         "k_noisy": noisy.koopman_operator_,
         "paths": {},
+        # The noise estimated from the noisy training data (x, y, theta std) and the truth.
+        "noise_std_estimated": None if estimated is None else estimated.noise_.std.tolist(),
+        "noise_std_true": np.sqrt(np.diag(noise.covariance)).tolist(),
     }
     out["paths"]["Noisy"] = run_trials(c_noisy, params, ref, cases[:1])[0].poses
     for used, s in sens.items():

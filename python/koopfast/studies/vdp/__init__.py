@@ -22,7 +22,16 @@ Grid: ``M`` snapshot pairs x noise level ``c`` x trials. One trial:
      ``Psi(z_t) (K(noisy) - K_deconvolved) B`` with ``K_deconvolved`` fitted on unbiased
      estimates of the clean moments (method.md, last section);
    * ``jackknife_band``: that estimate with its block-jackknife standard deviation over
-     ``n_blocks`` contiguous blocks of pairs.
+     ``n_blocks`` contiguous blocks of pairs;
+   * ``deconvolved_estimated_mean`` / ``deconvolved_estimated``: the deconvolved estimate with
+     the noise estimated from the noisy training data (``estimate_noise``), with the true mean
+     given / with zero mean assumed (``NoiseSensitivity(noisy, "estimate")``), and
+     ``estimated_band``: the latter with its band (jackknife plus the estimate's own standard
+     error as ``noise_tolerance``);
+   * the misspecification table (``misspecification``: one cell by default, the largest M at
+     the c nearest 0.2): the deconvolved estimate given a wrong noise model
+     (:data:`MISSPECIFIED`: amplitude +-5/10/20 %, Gaussian of the true moments, zero mean),
+     without and with ``noise_tolerance = 0.1``.
 
 Scores per trial, estimator and state ``i``: ``mse = mean_t (est_ti - e_ti)^2`` (paper eq. mse),
 ``mse_true = mean_t e_ti^2`` and ``ratio = mse / mse_true`` (1 = no better than predicting zero);
@@ -78,10 +87,13 @@ from .trials import (
     BAND,
     BANDS,
     DEFAULT,
+    ESTIMATED,
+    ESTIMATED_BAND,
     ESTIMATORS,
     FITS,
     JACKKNIFE,
     LABELS,
+    MISSPECIFIED,
     STATES,
     TrialData,
     TrialSpec,
@@ -98,10 +110,13 @@ __all__ = [
     "BAND",
     "BANDS",
     "DEFAULT",
+    "ESTIMATED",
+    "ESTIMATED_BAND",
     "ESTIMATORS",
     "FITS",
     "JACKKNIFE",
     "LABELS",
+    "MISSPECIFIED",
     "REFERENCE",
     "REFERENCE_COVERAGE",
     "STATES",

@@ -71,6 +71,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--band-k", type=number, default=2.0, help="band half-width in std (default 2)"
     )
+    parser.add_argument(
+        "--misspecification",
+        choices=("one", "all", "none"),
+        default="one",
+        help="cells of the misspecified-noise table: one (largest M, c nearest 0.2; default), "
+        "all, none",
+    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -101,6 +108,7 @@ def config_from_args(args: argparse.Namespace) -> StudyConfig:
         chunk_pairs=args.chunk_pairs,
         coverage_k=args.band_k,
         n_blocks=args.blocks,
+        misspecification=args.misspecification,
         figures=not args.no_figures,
     )
     cfg.validate()

@@ -19,6 +19,7 @@ __all__ = [
     "QUICK_TRIALS",
     "LIMITS",
     "StudyConfig",
+    "misspecification_cell",
     "trial_specs",
 ]
 
@@ -67,6 +68,9 @@ class StudyConfig:
     chunk_pairs: int | None = None
     coverage_k: float = 2.0
     n_blocks: int = 20
+    #: the misspecification table's cells: "one" (the largest M at the c nearest 0.2), "all",
+    #: or "none"
+    misspecification: str = "one"
     figures: bool = True
     extra: dict = field(default_factory=dict)
 
@@ -116,6 +120,10 @@ class StudyConfig:
         if not (math.isfinite(self.coverage_k) and self.coverage_k > 0):
             raise StudyUsageError(f"--band-k must be > 0, got {show(self.coverage_k)}")
         check_range(self.coverage_k, "--band-k", *L["band_k"])
+        if self.misspecification not in ("one", "all", "none"):
+            raise StudyUsageError(
+                f"--misspecification must be one, all or none, got {show(self.misspecification)}"
+            )
         n_trials = len(self.pairs) * len(self.noise) * self.trials
         if n_trials > L["grid_trials"]:
             raise StudyUsageError(
@@ -127,6 +135,18 @@ class StudyConfig:
                 f"--test-steps: the grid stores {show(n_trials * self.n_test)} test steps "
                 f"(trials x test steps), at most {show(L['grid_test_steps'])} are allowed"
             )
+
+
+def misspecification_cell(cfg: StudyConfig) -> tuple[int, float]:
+    """The (M, c) of the misspecification table for ``misspecification="one"``: the largest M
+    at the noise level nearest 0.2 (the issue's setting)."""
+    return int(max(cfg.pairs)), float(min(cfg.noise, key=lambda c: (abs(c - 0.2), c)))
+
+
+def _misspecified(cfg: StudyConfig, M, c) -> bool:
+    if cfg.misspecification == "all":
+        return True
+    return cfg.misspecification == "one" and (int(M), float(c)) == misspecification_cell(cfg)
 
 
 def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
@@ -143,6 +163,7 @@ def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
             chunk_pairs=cfg.chunk_pairs,
             coverage_k=cfg.coverage_k,
             n_blocks=cfg.n_blocks,
+            misspecification=_misspecified(cfg, M, c),
         )
         for M in cfg.pairs
         for c in cfg.noise

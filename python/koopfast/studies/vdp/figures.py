@@ -61,8 +61,9 @@ def figure_error(results: Sequence[dict], M: int, c: float, k: float):
         }
         t = np.arange(1, arr["true"].size + 1)
         if len(pick) == 1:
-            for band, center in BANDS.items():
-                sd = pick[0]["arrays"][_STD_KEY[band]][:, 1]
+            for band, key in _STD_KEY.items():  # Fig. 3's bands (not the estimated noise's)
+                center = BANDS[band]
+                sd = pick[0]["arrays"][key][:, 1]
                 lo, hi = arr[center] - k * sd, arr[center] + k * sd
                 label = f"{center.replace('_', ' ')} $\\pm{k:g}$ std" + (
                     " (jackknife)" if band == JACKKNIFE else " (ensemble)"

@@ -9,13 +9,15 @@ from typing import Any
 
 import numpy as np
 
-from .trials import BANDS, ESTIMATORS, JACKKNIFE, STATES
+from .trials import BANDS, ESTIMATED, ESTIMATORS, JACKKNIFE, MISSPECIFIED, STATES
 
 __all__ = [
     "REFERENCE",
     "REFERENCE_COVERAGE",
     "aggregate",
     "checks",
+    "misspecification_rows",
+    "noise_estimate_rows",
     "pivot",
     "reference_rows",
     "trial_rows",
@@ -61,7 +63,7 @@ def trial_rows(results: Sequence[dict]) -> list[dict]:
         sp = r["spec"]
         base = {"M": sp["n_pairs"], "c": sp["c"], "trial": sp["trial"]}
         warn = sum(r["warnings"].values())
-        for name in ESTIMATORS:
+        for name in (*ESTIMATORS, *ESTIMATED):
             row = {**base, "estimator": name}
             for s in STATES:
                 m = r["metrics"][name][s]
@@ -101,7 +103,7 @@ def aggregate(results: Sequence[dict]) -> list[dict]:
         groups.setdefault((r["spec"]["n_pairs"], r["spec"]["c"]), []).append(r)
     rows = []
     for (M, c), rs in sorted(groups.items()):
-        for name in ESTIMATORS:
+        for name in (*ESTIMATORS, *ESTIMATED):
             row = {"M": M, "c": c, "estimator": name, "trials": len(rs)}
             for s in STATES:
                 m = [r["metrics"][name][s] for r in rs]
@@ -126,6 +128,51 @@ def aggregate(results: Sequence[dict]) -> list[dict]:
                 row[f"median_calibration_{s}"] = _nanmedian(
                     [r["bands"][band][s]["calibration"] for r in rs]
                 )
+            rows.append(row)
+    return rows
+
+
+def noise_estimate_rows(results: Sequence[dict]) -> list[dict]:
+    """Per (M, c): the estimated / true noise variance of x1 and x2 (mean, min and max over
+    trials) and the share of trials whose white-noise diagnostic passed."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["spec"]["n_pairs"], r["spec"]["c"]), []).append(r)
+    rows = []
+    for (M, c), rs in sorted(groups.items()):
+        row: dict[str, Any] = {"M": M, "c": repr(float(c)), "trials": len(rs)}
+        ratios = np.array([r["noise_estimate"]["variance_ratio"] for r in rs], dtype=float)
+        for i, s in enumerate(STATES):
+            row[f"var ratio {s} mean"] = float(ratios[:, i].mean())
+            row[f"{s} min"] = float(ratios[:, i].min())
+            row[f"{s} max"] = float(ratios[:, i].max())
+        row["rel. std error"] = float(
+            np.mean([r["noise_estimate"]["relative_std_error"] for r in rs])
+        )
+        row["white"] = float(np.mean([all(r["noise_estimate"]["white"]) for r in rs]))
+        rows.append(row)
+    return rows
+
+
+def misspecification_rows(results: Sequence[dict]) -> list[dict]:
+    """Per (M, c) with the misspecification run and per misspecified noise model: the x2 ratio
+    and the x1/x2 band coverage without and with ``noise_tolerance``, means over trials (with
+    the x2 coverage's min and max)."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        if r.get("misspecified"):
+            groups.setdefault((r["spec"]["n_pairs"], r["spec"]["c"]), []).append(r)
+    rows = []
+    for (M, c), rs in sorted(groups.items()):
+        for name in MISSPECIFIED:
+            row: dict[str, Any] = {"M": M, "c": repr(float(c)), "noise given": name}
+            for tag in ("without", "with"):
+                got = [r["misspecified"][name][tag] for r in rs]
+                cov2 = [g["band"]["x2"]["coverage"] for g in got]
+                row[f"ratio x2 {tag}"] = _nanmean([g["ratio"]["x2"]["ratio"] for g in got])
+                row[f"coverage x1 {tag}"] = _nanmean([g["band"]["x1"]["coverage"] for g in got])
+                row[f"coverage x2 {tag}"] = _nanmean(cov2)
+                row[f"x2 min-max {tag}"] = f"{np.min(cov2):.2f}-{np.max(cov2):.2f}"
             rows.append(row)
     return rows
 

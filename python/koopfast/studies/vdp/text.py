@@ -11,10 +11,21 @@ from .tables import (
     REFERENCE_COVERAGE,
     TARGET_MIN_PAIRS,
     checks,
+    misspecification_rows,
+    noise_estimate_rows,
     pivot,
     reference_rows,
 )
-from .trials import BAND, BANDS, ESTIMATORS, JACKKNIFE, LABELS
+from .trials import (
+    BAND,
+    BANDS,
+    ESTIMATED,
+    ESTIMATED_BAND,
+    ESTIMATORS,
+    JACKKNIFE,
+    LABELS,
+    MISSPECIFICATION_TOLERANCE,
+)
 
 __all__ = ["report_markdown", "summary_text"]
 
@@ -219,6 +230,22 @@ def report_markdown(
         rp.markdown_table(pivot(agg, "median_calibration_x2", bands, pairs, noise)),
         "\nCoverage of the true x1 error:\n",
         rp.markdown_table(pivot(agg, "coverage_x1", bands, pairs, noise)),
+        "\n## Noise you don't have to know (issue 14)\n",
+        "The deconvolved estimate with the noise estimated from the noisy training data "
+        "(`estimate_noise`: third differences regressed on the inputs' lags; Gaussian shape): "
+        "`deconvolved_estimated_mean` with the true noise mean given, `deconvolved_estimated` "
+        'with zero mean assumed (`NoiseSensitivity(noisy, "estimate")`, the mean is not '
+        "identifiable from the data). x2 ratio (mean over trials), beside the known noise:\n",
+        rp.markdown_table(pivot(agg, "ratio_x2", ("deconvolved", *ESTIMATED), pairs, noise)),
+        "\nx1 ratio:\n",
+        rp.markdown_table(pivot(agg, "ratio_x1", ("deconvolved", *ESTIMATED), pairs, noise)),
+        "\nEstimated / true noise variance (mean, min and max over trials), the std's "
+        "relative standard error and the share of trials passing the white-noise diagnostic:\n",
+        rp.markdown_table(noise_estimate_rows(results)),
+        f"\nCoverage (+- {k:g} std) of the true x2 error by `estimated_band` (the "
+        "jackknife with the estimate's own standard error as `noise_tolerance`):\n",
+        rp.markdown_table(pivot(agg, "coverage_x2", [ESTIMATED_BAND], pairs, noise)),
+        _misspecification_text(results, k),
         "\n## Checks (issue 8's acceptance figures, x2, means over trials)\n",
         rp.markdown_table(chk, ["criterion", "value", "pass", "detail"])
         if chk
@@ -259,6 +286,19 @@ def report_markdown(
     return "\n".join(p.rstrip("\n") + "\n" for p in parts)
 
 
+def _misspecification_text(results, k: float) -> str:
+    rows = misspecification_rows(results)
+    if not rows:
+        return "\nNo misspecification run in this grid (`--misspecification`).\n"
+    return (
+        "\n### Misspecified noise, without and with `noise_tolerance = "
+        f"{MISSPECIFICATION_TOLERANCE:g}`\n"
+        "The deconvolved estimate given a wrong noise model in place of the true "
+        f"U[0, c |x0|]: x2 ratio and coverage (+- {k:g} std) of the true error (means over "
+        "trials; the x2 coverage's min-max over trials):\n" + rp.markdown_table(rows)
+    )
+
+
 def summary_text(agg, cfg: StudyConfig) -> str:
     """The one-screen summary: x2 ratio (mean over trials) per estimator and c against M, and the
     bands' coverage."""
@@ -270,8 +310,11 @@ def summary_text(agg, cfg: StudyConfig) -> str:
         "deconvolved": "deconvolved",
         BAND: f"2nd +-{cfg.coverage_k:g}sd cover",
         JACKKNIFE: f"jackknife +-{cfg.coverage_k:g}sd cover",
+        "deconvolved_estimated_mean": "dec., est. noise+mean",
+        "deconvolved_estimated": "dec., est. noise",
+        ESTIMATED_BAND: f"est. noise +-{cfg.coverage_k:g}sd cover",
     }
-    rows = pivot(agg, "ratio_x2", ESTIMATORS, pairs, noise) + pivot(
+    rows = pivot(agg, "ratio_x2", (*ESTIMATORS, *ESTIMATED), pairs, noise) + pivot(
         agg, "coverage_x2", list(BANDS), pairs, noise
     )
     for r in rows:

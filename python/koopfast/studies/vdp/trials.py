@@ -13,7 +13,8 @@ import numpy as np
 from ...deconvolution import DeconvolvedAccumulator, DeconvolvedEDMDc
 from ...dictionary import Polynomial
 from ...edmd import EDMDc, GramAccumulator
-from ...noise import UniformNoise, add_noise, paper_uniform
+from ...noise import GaussianNoise, UniformNoise, add_noise, paper_uniform
+from ...noise_estimate import estimate_noise
 from ...sensitivity import NoiseSensitivity, delta_koopman
 from ...systems import collect_vanderpol
 from ..executors import task_seed
@@ -22,7 +23,10 @@ __all__ = [
     "BAND",
     "BANDS",
     "DEFAULT",
+    "ESTIMATED",
+    "ESTIMATED_BAND",
     "ESTIMATORS",
+    "MISSPECIFIED",
     "FITS",
     "JACKKNIFE",
     "LABELS",
@@ -41,10 +45,16 @@ __all__ = [
 
 #: point estimators of the true error, in report order
 ESTIMATORS = ("first_order_exact", "first_order_mean", "second_order", "deconvolved")
+#: the deconvolved estimate with the noise estimated from the noisy training data
+#: (``estimate_noise``, issue 14): with the true noise mean given, and with zero mean assumed
+#: (``NoiseSensitivity(noisy, "estimate")``, whose band holds the estimate's own standard error
+#: as ``noise_tolerance``)
+ESTIMATED = ("deconvolved_estimated_mean", "deconvolved_estimated")
 BAND = "second_order_band"
 JACKKNIFE = "jackknife_band"
+ESTIMATED_BAND = "estimated_band"
 #: error bands: name -> the estimator at their center
-BANDS = {BAND: "second_order", JACKKNIFE: "deconvolved"}
+BANDS = {BAND: "second_order", JACKKNIFE: "deconvolved", ESTIMATED_BAND: "deconvolved_estimated"}
 #: the estimator ``NoiseSensitivity(model, noise)`` uses by default
 DEFAULT = "deconvolved"
 LABELS = {
@@ -54,7 +64,27 @@ LABELS = {
     "deconvolved": "deconvolved (library default)",
     BAND: "second order +- k std band (first-order ensemble)",
     JACKKNIFE: "deconvolved +- k std band (block jackknife)",
+    "deconvolved_estimated_mean": "deconvolved, estimated noise, mean given",
+    "deconvolved_estimated": "deconvolved, estimated noise, zero mean assumed",
+    ESTIMATED_BAND: "deconvolved (estimated noise) +- k std band",
 }
+#: the misspecified noise models of the misspecification table (issue 14), given to
+#: ``NoiseSensitivity`` in place of the true ``U[0, c |x0|]``: name -> (the true noise -> the
+#: model given)
+MISSPECIFIED = {
+    **{
+        f"amplitude {p:+d} %": (lambda f: lambda n: UniformNoise(n.low * f, n.high * f))(
+            1 + p / 100
+        )
+        for p in (-20, -10, -5, 5, 10, 20)
+    },
+    "gaussian, true mean and variance": lambda n: GaussianNoise(
+        n.mean, np.sqrt(np.diag(n.covariance))
+    ),
+    "uniform, zero mean": lambda n: UniformNoise(n.low - n.mean, n.high - n.mean),
+}
+#: the relative noise-scale uncertainty of the table's "with tolerance" columns
+MISSPECIFICATION_TOLERANCE = 0.1
 STATES = ("x1", "x2")
 
 
@@ -74,6 +104,7 @@ class TrialSpec:
     chunk_pairs : int or None, pairs per chunk for chunked fitting
     coverage_k : float, band half-width in standard deviations
     n_blocks : int, contiguous blocks of pairs of the deconvolved estimator's jackknife
+    misspecification : bool, also score the misspecified noise models (:data:`MISSPECIFIED`)
     """
 
     n_pairs: int
@@ -86,6 +117,7 @@ class TrialSpec:
     chunk_pairs: int | None = None
     coverage_k: float = 2.0
     n_blocks: int = 20
+    misspecification: bool = False
 
 
 @dataclass
@@ -216,6 +248,46 @@ def _deconvolved(spec, data, noisy, xt, ut, accs) -> tuple[np.ndarray, np.ndarra
     return s.prediction_error(xt, ut), s.prediction_std(xt, ut), s.n_dropped_
 
 
+def _estimated(spec, data, noisy, xt, ut) -> tuple[dict, np.ndarray, dict]:
+    """The deconvolved estimates with the noise estimated from the noisy training data (always
+    from the full trajectory, also in chunked trials), the zero-mean one's band, and the noise
+    estimate's figures."""
+    given_mean = estimate_noise(data.Xn, data.U, mean=data.noise.mean)
+    s_mean = NoiseSensitivity(noisy, given_mean, n_blocks=spec.n_blocks, noise_tolerance=0.0)
+    s = NoiseSensitivity(noisy, "estimate", n_blocks=spec.n_blocks)
+    est = {
+        "deconvolved_estimated_mean": s_mean.prediction_error(xt, ut),
+        "deconvolved_estimated": s.prediction_error(xt, ut),
+    }
+    e = s.noise_
+    info = {
+        "variance_ratio": (e.variance / np.diag(data.noise.covariance)).tolist(),
+        "relative_std_error": e.relative_std_error,
+        "discrepancy": e.discrepancy.tolist(),
+        "white": e.white.tolist(),
+    }
+    return est, s.prediction_std(xt, ut), info
+
+
+def _misspecified(spec, data, noisy, xt, ut, true) -> dict:
+    """Per misspecified noise model, without and with ``noise_tolerance``: the x2 ratio and the
+    band's x1/x2 coverage."""
+    out = {}
+    for name, make in MISSPECIFIED.items():
+        given = make(data.noise)
+        base = NoiseSensitivity(noisy, given, n_blocks=spec.n_blocks)
+        wide = base.with_noise_tolerance(MISSPECIFICATION_TOLERANCE)
+        row = {}
+        for tag, s in (("without", base), ("with", wide)):
+            e, sd = s.prediction_error(xt, ut), s.prediction_std(xt, ut)
+            row[tag] = {
+                "ratio": _scores(e, true),
+                "band": band_scores(e, sd, true, spec.coverage_k),
+            }
+        out[name] = row
+    return out
+
+
 def _scores(est: np.ndarray, true: np.ndarray) -> dict:
     out = {}
     for i, s in enumerate(STATES):
@@ -287,6 +359,11 @@ def finish_trial(
         est["deconvolved"], jk_std, dropped = _deconvolved(
             spec, data, noisy, xt, ut, deconvolved_accs
         )
+        estimated, est_std, noise_info = _estimated(spec, data, noisy, xt, ut)
+        est |= estimated
+        misspecified = (
+            _misspecified(spec, data, noisy, xt, ut, true) if spec.misspecification else None
+        )
     counts: dict[str, int] = {}
     for w in caught:
         counts[w.category.__name__] = counts.get(w.category.__name__, 0) + 1
@@ -296,7 +373,12 @@ def finish_trial(
         "bands": {
             BAND: band_scores(est["second_order"], std, true, spec.coverage_k),
             JACKKNIFE: band_scores(est["deconvolved"], jk_std, true, spec.coverage_k),
+            ESTIMATED_BAND: band_scores(
+                est["deconvolved_estimated"], est_std, true, spec.coverage_k
+            ),
         },
+        "noise_estimate": noise_info,
+        "misspecified": misspecified,
         "warnings": counts,
         "ranks": {
             "clean": clean.rank_,
@@ -314,6 +396,7 @@ def finish_trial(
             **est,
             "std": std,
             "jackknife_std": jk_std,
+            "estimated_std": est_std,
         },
     }
 
