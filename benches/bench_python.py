@@ -42,6 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 import koopfast  # noqa: E402
+import reference.noise_estimate as rne  # noqa: E402
 import reference.vectorized as rn  # noqa: E402
 from koopfast.deconvolution import DeconvolvedEDMDc  # noqa: E402
 from koopfast.dictionary import Polynomial  # noqa: E402
@@ -310,6 +311,19 @@ def main() -> None:
         f"[1b] deconvolved fit: rust {fmt_time(t_dec)} ({t_dec / t_plain:.2f}x the plain fit "
         f"{fmt_time(t_plain)} in this run; target <= 3x), numpy {fmt_time(t_np_dec)}, ratio "
         f"{t_np_dec / t_dec:.1f}x, max rel diff K {d_dec:.2e}"
+    )
+
+    # 1c. noise estimate: against the numpy transcription, and against the plain fit ------------
+    Xn = koopfast.add_noise(X, noise, SEED)
+    t_est = median_time(lambda: koopfast.estimate_noise(Xn, U), reps)
+    t_plain = median_time(lambda: EDMDc(Polynomial(3)).fit(Xn, U), reps)
+    t_np_est = median_time(lambda: rne.residual_variance([Xn], [U], 3), reps)
+    d_est = rel(koopfast.estimate_noise(Xn, U).variance, rne.residual_variance([Xn], [U], 3))
+    rows.append((f"1c. estimate_noise, M={m}", t_est, t_np_est, 1.0, f"var: {d_est:.1e}"))
+    print(
+        f"[1c] estimate_noise: rust {fmt_time(t_est)} ({t_est / t_plain:.2f}x the plain fit "
+        f"{fmt_time(t_plain)} in this run; target <= 0.5x), numpy {fmt_time(t_np_est)}, ratio "
+        f"{t_np_est / t_est:.1f}x, max rel diff variance {d_est:.2e}"
     )
 
     # 2. memory ---------------------------------------------------------------------------------
