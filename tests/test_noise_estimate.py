@@ -61,6 +61,12 @@ def test_matches_numpy_transcription(order):
         want = 0.5 * rn.relative_variance_error(n - (1 + order * 2), order, kurt)
         assert e.relative_std_error == pytest.approx(want, rel=1e-10)
         np.testing.assert_allclose(e.std_error, e.std * want, rtol=1e-10)
+        np.testing.assert_allclose(
+            e.lag_correlation, rn.residual_lag_correlation(xs, us, order), rtol=1e-8
+        )
+        r1, se = rn.white_lag_correlation(order, n - (1 + order * 2))
+        assert e.lag_correlation_white == pytest.approx(r1, rel=1e-12)
+        assert e.lag_correlation_error == pytest.approx(se, rel=1e-10)
 
 
 def test_no_inputs_matches_numpy():
@@ -159,15 +165,25 @@ def test_robot_heading_noise_free():
 
 
 # -- the white-noise diagnostic ------------------------------------------------------------------
-def test_coloured_noise_warns():
+@pytest.mark.parametrize("phi", [0.3, 0.7, -0.5])
+def test_coloured_noise_warns(phi):
     rng = np.random.default_rng(2)
     X, U = collect_vanderpol(20_000, rng)
     e = rng.normal(size=X.shape)
-    for t in range(1, e.shape[0]):  # AR(1), rho = 0.7
-        e[t] = 0.7 * e[t - 1] + np.sqrt(1 - 0.49) * e[t]
-    with pytest.warns(kf.WhiteNoiseWarning, match="not white"):
+    for t in range(1, e.shape[0]):  # AR(1)
+        e[t] = phi * e[t - 1] + np.sqrt(1 - phi**2) * e[t]
+    with pytest.warns(kf.WhiteNoiseWarning, match="does not look white"):
         est = kf.estimate_noise(X + 0.01 * e, U)
-    assert not est.white.all()
+    assert not est.white.any()
+
+
+def test_white_noise_lag_correlation_is_calibrated():
+    X, U = collect_vanderpol(20_000, np.random.default_rng(3))
+    zs = []
+    for s in range(6):
+        e = _quiet(kf.estimate_noise, kf.add_noise(X, kf.GaussianNoise(0, 0.01), s), U)
+        zs.append((e.lag_correlation - e.lag_correlation_white) / e.lag_correlation_error)
+    assert np.all(np.abs(zs) < 4.5) and 0.4 < np.std(zs) < 1.8, zs
 
 
 def test_coarse_sampling_warns():

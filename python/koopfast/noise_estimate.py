@@ -27,7 +27,8 @@ from .noise import GaussianNoise, UniformNoise
 __all__ = ["EstimatedNoise", "NoiseAccumulator", "WhiteNoiseWarning", "estimate_noise"]
 
 #: The white-noise diagnostic warns where the estimates of orders ``k`` and ``k + 1`` differ by
-#: more than this fraction and by more than ``WHITE_Z`` of their standard errors, on coordinates
+#: more than this fraction, or the residuals' lag-1 autocorrelation is off its white-noise value
+#: by more than this, and by more than ``WHITE_Z`` standard errors, on coordinates
 #: whose std is above ``WHITE_FLOOR`` times the largest (a noise-free coordinate's residual is the
 #: signal's, which the diagnostic is not about).
 WHITE_REL, WHITE_Z, WHITE_FLOOR = 0.02, 4.0, 1e-3
@@ -56,6 +57,9 @@ class EstimatedNoise:
     discrepancy : ndarray (nx,), ``variance / variance_next_order - 1``: near zero under white
         noise; positive where the signal leaks into the differences (too coarse sampling);
         either sign under coloured noise. ``discrepancy_error`` is its standard error.
+    lag_correlation : ndarray (nx,), the lag-1 autocorrelation of the residual differences:
+        ``lag_correlation_white = -k / (k + 1)`` under white noise, standard error
+        ``lag_correlation_error``; coloured noise or a leaking signal moves it.
     white : ndarray of bool (nx,), False where the diagnostic rejects white noise (and
         :class:`WhiteNoiseWarning` was issued).
     order, shape, n_differences, n_trajectories, n_short (trajectories too short, skipped).
@@ -69,6 +73,9 @@ class EstimatedNoise:
     variance_next_order: np.ndarray
     discrepancy: np.ndarray
     discrepancy_error: float
+    lag_correlation: np.ndarray
+    lag_correlation_white: float
+    lag_correlation_error: float
     white: np.ndarray
     order: int
     shape: str
@@ -97,6 +104,9 @@ class EstimatedNoise:
             variance_next_order=e.variance_next_order,
             discrepancy=e.discrepancy,
             discrepancy_error=float(e.discrepancy_error),
+            lag_correlation=e.lag_correlation,
+            lag_correlation_white=float(e.lag_correlation_white),
+            lag_correlation_error=float(e.lag_correlation_error),
             white=white,
             order=int(e.order),
             shape=e.shape,
@@ -105,14 +115,18 @@ class EstimatedNoise:
             n_short=int(e.n_short),
         )
         if warn and suspect:
-            se = 100 * e.discrepancy_error
+            se, lag = 100 * e.discrepancy_error, e.lag_correlation
             parts = ", ".join(
-                f"column {i}: {100 * e.discrepancy[i]:+.1f} % (+- {se:.1f} %)" for i in suspect
+                f"column {i}: orders {e.order} and {e.order + 1} differ by "
+                f"{100 * e.discrepancy[i]:+.1f} % (+- {se:.1f} %), lag-1 autocorrelation "
+                f"{lag[i]:.3f} (white: {e.lag_correlation_white:.3f} +- "
+                f"{e.lag_correlation_error:.3f})"
+                for i in suspect
             )
             warnings.warn(
-                f"the noise estimates of difference orders {e.order} and {e.order + 1} disagree "
-                f"({parts}): the noise is not white from snapshot to snapshot, or the sampling "
-                "is too coarse for the signal; the estimated variance is biased",
+                f"the noise does not look white ({parts}): the noise is correlated from "
+                "snapshot to snapshot, or the sampling is too coarse for the signal; the "
+                "estimated variance is biased",
                 WhiteNoiseWarning,
                 stacklevel=3,
             )

@@ -42,3 +42,35 @@ def relative_variance_error(n: int, k: int, excess_kurtosis: float) -> float:
     fourth = np.correlate(c**2, c**2, mode="full")
     long_run = np.sum(2 * gamma**2 + excess_kurtosis * fourth)
     return float(np.sqrt(long_run / n) / np.sum(c**2))
+
+
+def residual_lag_correlation(xs, us, k: int) -> np.ndarray:
+    """Lag-1 autocorrelation of the order-``k`` residuals (pooled least squares over every
+    window), over the windows whose successor is in the same trajectory (nx,)."""
+    d, r = differences_and_regressors(xs, us, k)
+    beta = np.linalg.lstsq(r, d, rcond=None)[0]
+    num = np.zeros(d.shape[1])
+    den = np.zeros(d.shape[1])
+    for x, u in zip(xs, us, strict=True):
+        if x.shape[0] < k + 2:
+            continue
+        dt, rt = differences_and_regressors([x], [u], k)
+        e = dt - rt @ beta
+        num += (e[:-1] * e[1:]).sum(axis=0)
+        den += (e[:-1] ** 2).sum(axis=0)
+    return num / den
+
+
+def white_lag_correlation(k: int, n: int) -> tuple[float, float]:
+    """``rho(1)`` of the order-``k`` differenced white noise and Bartlett's standard error of its
+    estimate from ``n`` values."""
+    c = np.array([(-1) ** (k - j) * comb(k, j) for j in range(k + 1)], dtype=float)
+    g = np.correlate(c, c, mode="full")
+    rho = np.concatenate([np.zeros(3), g / g[k], np.zeros(3)])  # rho(h), h = -k-3 .. k+3
+    mid = k + 3
+    r1 = rho[mid + 1]
+    w = sum(
+        (rho[mid + h + 1] + rho[mid + h - 1] - 2 * r1 * rho[mid + h]) ** 2
+        for h in range(-(k + 2), k + 3)
+    )
+    return float(r1), float(np.sqrt(w / n))

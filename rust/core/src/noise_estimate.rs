@@ -159,6 +159,9 @@ struct TrajectorySums {
     /// p x 2nx: columns `0..nx` the order-`k` differences, `nx..2nx` order `k + 1`.
     rtd: Vec<f64>,
     dtd: Vec<f64>,
+    /// `sum d^k_t d^(k+1)_t` (nx): with `dtd` and `rtd`, the lag-1 products of order `k`
+    /// (`d^k_(t+1) = d^k_t + d^(k+1)_t`).
+    cross: Vec<f64>,
     /// The order-`k` window `t = len - k - 1`: its regressors (p0) and differences (nx); empty
     /// for a span that does not end its trajectory.
     last_r: Vec<f64>,
@@ -187,6 +190,7 @@ impl TrajectorySums {
             rtr: vec![0.0; p * p],
             rtd: vec![0.0; p * w],
             dtd: vec![0.0; w],
+            cross: vec![0.0; nx],
             last_r: Vec::new(),
             last_d: Vec::new(),
         };
@@ -233,6 +237,9 @@ impl TrajectorySums {
         for (i, col) in cols.iter().enumerate() {
             s.dtd[i] = dot(col, col);
         }
+        for i in 0..nx {
+            s.cross[i] = dot(cols[i], cols[nx + i]);
+        }
         if t1 == len - k - 1 {
             s.last_r = vec![1.0; p - nu];
             s.last_r[1..].copy_from_slice(&u[t1 * nu..(t1 + k) * nu]);
@@ -242,9 +249,18 @@ impl TrajectorySums {
     }
 
     /// Adds these sums to the order-`k` (`sums[0]`) and order-`k + 1` (`sums[1]`) sums.
-    fn add_to(&self, sums: &mut [OrderSums; 2], nx: usize) {
+    fn add_to(&self, sums: &mut [OrderSums; 2], lag: &mut LagSums, nx: usize) {
         let (p, w) = (self.p, 2 * nx);
         let p0 = self.p0;
+        for a in 0..p {
+            for i in 0..nx {
+                lag.rtd[a * nx + i] += self.rtd[a * w + i];
+            }
+        }
+        for i in 0..nx {
+            lag.dtd[i] += self.dtd[i];
+            lag.cross[i] += self.cross[i];
+        }
         for (o, (sz, col)) in [(p0, 0), (p, nx)].into_iter().enumerate() {
             let t = &mut sums[o];
             t.n += self.n;
@@ -280,6 +296,36 @@ impl TrajectorySums {
     }
 }
 
+/// Sums over the windows both orders share for the lag-1 autocorrelation of the order-`k`
+/// residuals: `sum r^(k+1)_t d^k_t` (p x nx), `sum (d^k_t)^2` and `sum d^k_t d^(k+1)_t` (nx).
+#[derive(Clone, Debug, PartialEq)]
+struct LagSums {
+    rtd: Vec<f64>,
+    dtd: Vec<f64>,
+    cross: Vec<f64>,
+}
+
+impl LagSums {
+    fn new(p: usize, nx: usize) -> Self {
+        LagSums {
+            rtd: vec![0.0; p * nx],
+            dtd: vec![0.0; nx],
+            cross: vec![0.0; nx],
+        }
+    }
+    fn merge(&mut self, o: &LagSums) {
+        for (a, b) in self
+            .rtd
+            .iter_mut()
+            .chain(self.dtd.iter_mut())
+            .chain(self.cross.iter_mut())
+            .zip(o.rtd.iter().chain(&o.dtd).chain(&o.cross))
+        {
+            *a += b;
+        }
+    }
+}
+
 /// Mergeable sums of the noise estimator (one streaming pass; chunks are whole trajectories).
 #[derive(Clone, Debug, PartialEq)]
 pub struct NoiseEstimateAccumulator {
@@ -288,6 +334,7 @@ pub struct NoiseEstimateAccumulator {
     order: usize,
     /// Orders `order` and `order + 1`.
     sums: [OrderSums; 2],
+    lag: LagSums,
     /// Trajectories too short for the differences (skipped).
     n_short: usize,
     n_trajectories: usize,
@@ -316,6 +363,7 @@ impl NoiseEstimateAccumulator {
                 OrderSums::new(p(order), nx),
                 OrderSums::new(p(order + 1), nx),
             ],
+            lag: LagSums::new(p(order + 1), nx),
             n_short: 0,
             n_trajectories: 0,
         })
@@ -375,7 +423,7 @@ impl NoiseEstimateAccumulator {
             .collect();
         // Added in a fixed order: the result does not depend on the thread count.
         for p in &parts {
-            p.add_to(&mut self.sums, nx);
+            p.add_to(&mut self.sums, &mut self.lag, nx);
         }
         Ok(())
     }
@@ -391,6 +439,7 @@ impl NoiseEstimateAccumulator {
         for (a, b) in self.sums.iter_mut().zip(&other.sums) {
             a.merge(b);
         }
+        self.lag.merge(&other.lag);
         self.n_short += other.n_short;
         self.n_trajectories += other.n_trajectories;
         Ok(())
@@ -417,6 +466,9 @@ impl NoiseEstimateAccumulator {
             s.extend_from_slice(&o.rtd);
             s.extend_from_slice(&o.dtd);
         }
+        s.extend_from_slice(&self.lag.rtd);
+        s.extend_from_slice(&self.lag.dtd);
+        s.extend_from_slice(&self.lag.cross);
         s
     }
 
@@ -441,6 +493,7 @@ impl NoiseEstimateAccumulator {
         for k in [acc.order, acc.order + 1] {
             want += OrderSums::len(1 + k * acc.nu, nx);
         }
+        want += (1 + (acc.order + 1) * acc.nu) * nx + 2 * nx;
         if state.len() != want {
             return Err(bad(&format!("{} values, expected {want}", state.len())));
         }
@@ -458,11 +511,15 @@ impl NoiseEstimateAccumulator {
             acc.sums[o].rtd = take(p * nx);
             acc.sums[o].dtd = take(nx);
         }
+        acc.lag.rtd = take((1 + (acc.order + 1) * acc.nu) * nx);
+        acc.lag.dtd = take(nx);
+        acc.lag.cross = take(nx);
         Ok(acc)
     }
 
-    /// Residual sum of squares per coordinate and the regression's rank, for sums `o`.
-    fn residuals(&self, o: usize) -> Result<(Vec<f64>, usize)> {
+    /// Residual sum of squares per coordinate, the regression's rank and its coefficients
+    /// (p x nx, row-major), for sums `o`.
+    fn residuals(&self, o: usize) -> Result<(Vec<f64>, usize, Vec<f64>)> {
         let (nx, k) = (self.nx, self.order + o);
         let p = 1 + k * self.nu;
         let s = &self.sums[o];
@@ -477,6 +534,7 @@ impl NoiseEstimateAccumulator {
         let cut = top * 1e-12 * p as f64;
         let mut rank = 0;
         let mut rss = s.dtd.clone();
+        let mut beta = vec![0.0; p * nx];
         for j in 0..p {
             if ev[j] <= cut {
                 continue;
@@ -486,13 +544,48 @@ impl NoiseEstimateAccumulator {
                 // (v_j^T R^T d_i)^2 / lambda_j: the explained sum of squares along v_j.
                 let proj: f64 = (0..p).map(|a| v[(a, j)] * s.rtd[a * nx + i]).sum();
                 rss[i] -= proj * proj / ev[j];
+                for a in 0..p {
+                    beta[a * nx + i] += v[(a, j)] * proj / ev[j];
+                }
             }
         }
         for r in rss.iter_mut() {
             // Rounding may leave a tiny negative residual for a noise-free coordinate.
             *r = r.max(0.0);
         }
-        Ok((rss, rank))
+        Ok((rss, rank, beta))
+    }
+
+    /// The lag-1 autocorrelation of the order-`k` residuals per coordinate (nx), over the
+    /// windows both orders share.
+    fn lag_correlation(&self, beta: &[f64]) -> Vec<f64> {
+        let (nx, nu) = (self.nx, self.nu);
+        let p = 1 + (self.order + 1) * nu;
+        let p0 = p - nu;
+        let (rtr, rtd1, lag) = (&self.sums[1].rtr, &self.sums[1].rtd, &self.lag);
+        let g = |a: usize, b: usize| rtr[a.min(b) * p + a.max(b)];
+        // r_(t+1) of order k is r^(k+1)_t without the inputs u_t.
+        let next = |a: usize| if a == 0 { 0 } else { a + nu };
+        (0..nx)
+            .map(|i| {
+                let b = |a: usize| beta[a * nx + i];
+                let (mut s0, mut s1) = (lag.dtd[i], lag.dtd[i] + lag.cross[i]);
+                for a in 0..p0 {
+                    s0 -= 2.0 * b(a) * lag.rtd[a * nx + i];
+                    s1 -= b(a) * (lag.rtd[a * nx + i] + rtd1[a * nx + i]);
+                    s1 -= b(a) * lag.rtd[next(a) * nx + i];
+                    for c in 0..p0 {
+                        s0 += b(a) * b(c) * g(a, c);
+                        s1 += b(a) * b(c) * g(a, next(c));
+                    }
+                }
+                if s0 > 0.0 {
+                    s1 / s0
+                } else {
+                    0.0
+                }
+            })
+            .collect()
     }
 
     /// The estimate, with the noise mean `mean` (nx) and assumed `shape`.
@@ -536,8 +629,12 @@ impl NoiseEstimateAccumulator {
         let coefs: Vec<Vec<f64>> = (0..2)
             .map(|o| difference_coefficients(self.order + o))
             .collect();
+        let mut lag_corr = Vec::new();
         for o in 0..2 {
-            let (rss, rank) = self.residuals(o)?;
+            let (rss, rank, beta) = self.residuals(o)?;
+            if o == 0 {
+                lag_corr = self.lag_correlation(&beta);
+            }
             dof[o] = self.sums[o].n - rank as f64;
             let c2: f64 = coefs[o].iter().map(|c| c * c).sum();
             for i in 0..nx {
@@ -559,6 +656,7 @@ impl NoiseEstimateAccumulator {
             .max(0.0)
             .sqrt();
         let std: Vec<f64> = var[0].iter().map(|v| v.sqrt()).collect();
+        let (white_lag, lag_se) = lag_correlation_under_white_noise(a, dof[0]);
         let discrepancy: Vec<f64> = (0..nx)
             .map(|i| {
                 if var[1][i] > 0.0 {
@@ -592,6 +690,9 @@ impl NoiseEstimateAccumulator {
             relative_std_error: rel_std_se,
             discrepancy,
             discrepancy_error: ratio_se,
+            lag_correlation: lag_corr,
+            lag_correlation_white: white_lag,
+            lag_correlation_error: lag_se,
             n_differences: self.sums[0].n as usize,
             n_trajectories: self.n_trajectories,
             n_short: self.n_short,
@@ -621,6 +722,12 @@ pub struct NoiseEstimate {
     pub discrepancy: Vec<f64>,
     /// Standard error of the discrepancy under white noise.
     pub discrepancy_error: f64,
+    /// The lag-1 autocorrelation of the order-`k` residuals (nx): `lag_correlation_white`
+    /// (`-k / (k + 1)`) under white noise, with standard error `lag_correlation_error`
+    /// (Bartlett's formula); coloured noise or a leaking signal moves it.
+    pub lag_correlation: Vec<f64>,
+    pub lag_correlation_white: f64,
+    pub lag_correlation_error: f64,
     pub n_differences: usize,
     pub n_trajectories: usize,
     pub n_short: usize,
@@ -635,18 +742,40 @@ impl NoiseEstimate {
             .collect()
     }
 
-    /// Coordinates whose diagnostic rejects white noise: a discrepancy beyond `z` standard
-    /// errors and beyond `rel` (relative), on a coordinate whose noise is resolved (std above
-    /// `floor` times the largest std).
+    /// Coordinates whose diagnostic rejects white noise: a discrepancy, or a lag-1 residual
+    /// autocorrelation off its white-noise value, beyond `z` standard errors and beyond `rel`,
+    /// on a coordinate whose noise is resolved (std above `floor` times the largest std).
     pub fn suspect(&self, z: f64, rel: f64, floor: f64) -> Vec<usize> {
         let top = self.std.iter().fold(0.0f64, |m, &s| m.max(s));
         (0..self.std.len())
             .filter(|&i| {
                 let d = self.discrepancy[i].abs();
-                self.std[i] > floor * top && d > z * self.discrepancy_error && d > rel
+                let l = (self.lag_correlation[i] - self.lag_correlation_white).abs();
+                let ratio_off = d > z * self.discrepancy_error && d > rel;
+                let lag_off = l > z * self.lag_correlation_error && l > rel;
+                self.std[i] > floor * top && (ratio_off || lag_off)
             })
             .collect()
     }
+}
+
+/// The lag-1 autocorrelation of the `c`-filtered white noise and the standard error of its
+/// estimate from `n` values (Bartlett: `sum_h (rho(h+1) + rho(h-1) - 2 rho(1) rho(h))^2 / n`).
+pub fn lag_correlation_under_white_noise(c: &[f64], n: f64) -> (f64, f64) {
+    let m = c.len() as isize;
+    let gamma = |h: isize| -> f64 {
+        (0..m)
+            .filter(|&j| j + h >= 0 && j + h < m)
+            .map(|j| c[j as usize] * c[(j + h) as usize])
+            .sum()
+    };
+    let g0 = gamma(0);
+    let rho = |h: isize| gamma(h) / g0;
+    let r1 = rho(1);
+    let w: f64 = (-(m + 2)..=(m + 2))
+        .map(|h| (rho(h + 1) + rho(h - 1) - 2.0 * r1 * rho(h)).powi(2))
+        .sum();
+    (r1, (w / n).sqrt())
 }
 
 /// The estimate from `data` in one pass.
@@ -742,6 +871,11 @@ mod tests {
         // Uniform on [-0.5, 0.5]: variance 1/12.
         for v in &e.variance {
             assert!((v * 12.0 - 1.0).abs() < 0.02, "{v}");
+        }
+        // White noise: the residuals' lag-1 autocorrelation is -3/4 within a few errors.
+        assert_eq!(e.lag_correlation_white, -0.75);
+        for r in &e.lag_correlation {
+            assert!((r + 0.75).abs() < 5.0 * e.lag_correlation_error, "{r}");
         }
     }
 }

@@ -64,6 +64,18 @@ impl PyNoiseEstimate {
         self.inner.discrepancy_error
     }
     #[getter]
+    fn lag_correlation<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        np1(py, self.inner.lag_correlation.clone())
+    }
+    #[getter]
+    fn lag_correlation_white(&self) -> f64 {
+        self.inner.lag_correlation_white
+    }
+    #[getter]
+    fn lag_correlation_error(&self) -> f64 {
+        self.inner.lag_correlation_error
+    }
+    #[getter]
     fn n_differences(&self) -> usize {
         self.inner.n_differences
     }
