@@ -67,15 +67,12 @@ def test_corrections_use_the_estimated_error(data, model):
     noise = kf.paper_uniform(0.5, [1.0, 2.0, 0.0])
     noisy = kf.EDMDc(UNICYCLE).fit(kf.add_noise(X, noise, rng=0), U)
     sens = kf.NoiseSensitivity(noisy, noise, estimator="second_order", n_samples=0)
-    corrected = KoopmanController(noisy, sens)
-    sel = noisy.selection_[:3]
-    np.testing.assert_allclose(
-        corrected.F_, noisy.koopman_operator_[:, sel] - sens.delta_koopman_[:, sel]
-    )
+    with pytest.raises(kf.KoopfastError, match="needs the correction's band"):
+        KoopmanController(noisy, sens)  # n_samples=0: no band for the trust layer
     # The exact correction equals refining on the model with K - dK, for every horizon.
     x, u_o = np.array([0.2, 0.4, 0.3]), np.array([0.3, 0.2])
     for horizon in (1, 3):
-        corrected = KoopmanController(noisy, sens, horizon=horizon)
+        corrected = KoopmanController(noisy, sens, horizon=horizon, trust=None)
         clean_est = KoopmanController(sens.corrected_model(), horizon=horizon)
         t = np.array([0.2 + 0.03 * horizon, 0.4 + 0.01 * horizon, 0.32])
         np.testing.assert_allclose(
@@ -92,5 +89,7 @@ def test_corrections_use_the_estimated_error(data, model):
         KoopmanController(noisy, correction="yes")
     with pytest.raises(kf.KoopfastError):
         KoopmanController(noisy, horizon=0)
+    with pytest.raises(kf.KoopfastError):
+        KoopmanController(noisy, horizon=-1)
     with pytest.raises(kf.ShapeError):
         KoopmanController(noisy, weights=(1, 1, 0, 0))

@@ -50,7 +50,8 @@ def test_quick_study_writes_its_outputs(tmp_path, quick):
         du = list(csv.DictReader(fh))
     assert {"c", "input", "explained", "estimator", "plant"} <= set(du[0])
     cfg = quick["config"]
-    n_ctrl = 4 + len(quick["estimators"])  # Kanayama, Ideal, Nominal, Noisy, Proposed per est.
+    # Kanayama, Ideal, Nominal, Noisy; Proposed and Proposed (plain) per estimator
+    n_ctrl = 4 + 2 * len(quick["estimators"])
     assert len(summary["trajectory"]) == len(cfg.noise_levels) * n_ctrl
     assert all(math.isfinite(r["mse_xy"]) and r["mse_xy"] >= 0 for r in summary["trajectory"])
     assert len(summary["input_error"]) == 2 * len(cfg.noise_levels) * len(quick["estimators"])
@@ -85,6 +86,23 @@ def test_tables_are_the_means_of_the_stored_numbers(quick):
         if r["c"] == c and r["input"] == "v" and r["estimator"] == est
     )
     np.testing.assert_allclose(row["explained"], np.mean(expl))
+    # Relative to Kanayama: per draw, mean and worst; the decisions are shares of the steps.
+    kan = np.mean([t.mse().sum() for t in quick["base"]["Kanayama"]])
+    rel = next(
+        r
+        for r in summary["relative"]
+        if r["c"] == c and r["controller"] == robot.PROPOSED and r["estimator"] == est
+    )
+    ratios = [np.mean(np.sum(d["trajectory_mse"][est], axis=1)) / kan for d in lv]
+    np.testing.assert_allclose(rel["mean_vs_kanayama"], np.mean(ratios))
+    np.testing.assert_allclose(rel["worst_vs_kanayama"], np.max(ratios))
+    np.testing.assert_allclose(sum(rel[k] for k in robot.DECISIONS), 1.0)
+    plain = next(
+        r
+        for r in summary["relative"]
+        if r["c"] == c and r["controller"] == robot.PLAIN and r["estimator"] == est
+    )
+    assert plain["trusted"] == 1.0  # the plain layer never gates
     dec = robot.decompose(np.stack([d["true"] for d in lv]))
     drow = next(r for r in summary["decomposition"] if r["c"] == c and r["input"] == "v")
     np.testing.assert_allclose(drow["ceiling"], dec["ceiling"][0])

@@ -12,9 +12,16 @@ Two layers, one command per hold (0.1 s):
                                        + sum_j rho_j (u_j - u_o,j)^2
        x^(0) = x_t,   x^(k+1) = Psi([x^(k), u]) F
 
-   with ``F`` the state columns of ``K B``. Solved in Rust (:class:`koopfast._core.KoopmanRefiner`,
-   projected Gauss-Newton with the Jacobian propagated through the rollout), one call per step;
-   only the first hold of ``u_hat`` is applied, the next step solves again.
+   with ``F`` the state columns of ``K B``. Built and solved in Rust from the fitted model and its
+   correction (:class:`koopfast._core.KoopmanLayer`; projected Newton with the dictionary's
+   second derivatives propagated through the rollout), one call per step; only the first hold
+   of ``u_hat`` is applied, the next step solves again.
+3. the trust layer (``trust="band"``, the default with a ``NoiseSensitivity``) decides how much
+   of the refinement to apply: per input, the refinement ``u_hat - u_o`` is soft-thresholded at
+   two standard deviations of the band members' own refinements; the layer falls back to
+   ``u_o`` where the rollout leaves the training data's feature range, or for a deconvolved
+   estimate whose Gram matrix lost directions. Each step reports what it applied and why
+   (:class:`koopfast._core.LayerStep`; :class:`Trajectory` records it).
 
 Defaults, and why: position-only weights ``(1, 1, 0)``, because a heading term competes with the
 nominal law's cross-track steering (the law turns the robot towards the path, away from the path's
@@ -38,6 +45,7 @@ prediction is what relates the input to the robot's motion, which is what the re
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,7 +54,7 @@ from .. import _core
 from ..edmd import EDMDc
 from ..sensitivity import NoiseSensitivity, OnlineEstimator
 from ..systems.rosbot import Rosbot
-from .reference import Reference, as_reference
+from .reference import Reference, _check_dt, as_reference
 from .tracking import NominalController
 
 __all__ = ["KoopmanController", "Trajectory", "track"]
@@ -58,7 +66,8 @@ def _unwrap_near(angle: float, ref: float) -> float:
 
 
 class KoopmanController:
-    """Nominal law refined by a Koopman model, optionally corrected by an estimated error.
+    """Nominal law refined by a Koopman model, optionally corrected by an estimated error, with
+    the trust layer by default.
 
     Parameters
     ----------
@@ -66,8 +75,9 @@ class KoopmanController:
         Fitted model on ``z = [x, y, theta, v, omega]`` with a built-in dictionary.
     correction : NoiseSensitivity or OnlineEstimator or None
         ``None``: the model as fitted. ``NoiseSensitivity``: the rollout uses ``F - D``,
-        ``D = error_matrix()``. ``OnlineEstimator`` (only with ``horizon=1``): prediction minus
-        the estimated error at ``(x_t, u_o)`` (a per-step offset).
+        ``D`` the state columns of ``dK B`` (the layer is built in the core from the model and
+        the correction). ``OnlineEstimator`` (only with ``horizon=1``, ``trust=None``):
+        prediction minus the estimated error at ``(x_t, u_o)`` (a per-step offset).
     nominal : NominalController, optional
         The lower layer (default Kanayama with its default gains).
     weights : sequence of float, default (1, 1, 0)
@@ -81,11 +91,26 @@ class KoopmanController:
         Holds ``H`` the candidate input is held for; the target is the reference ``H`` holds
         ahead. ``horizon=1`` is the one-step layer.
     iters : int, default 20
-        Maximal Gauss-Newton iterations per step.
+        Maximal Newton iterations per step.
     hold : float, default 0.1
         Command hold [s] (the sampling period of the references the controller accepts).
+    trust : "band" or None, default "band"
+        With a ``NoiseSensitivity`` correction: ``"band"`` applies the refinement only as far as
+        the correction's uncertainty allows (soft threshold at two standard deviations of the
+        band members' refinements; fallback to ``u_o`` where the rollout leaves the training
+        data's feature range or where the deconvolved Gram matrix lost directions; see
+        :mod:`koopfast` ``trust`` in the core); ``None`` is the paper's plain correction. Without
+        a correction (or with an ``OnlineEstimator``) there is nothing to gate: the plain layer.
     name : str, optional
         Label in reports.
+
+    Attributes
+    ----------
+    layer : koopfast._core.KoopmanLayer
+        The core's layer (one call per step).
+    last_step : koopfast._core.LayerStep or None
+        The last step's report: ``u``, ``refined``, ``std``, ``status`` ('trusted', 'shrunk',
+        'fallback'), ``reason``, ``iterations``, ``converged``.
     """
 
     def __init__(
@@ -99,27 +124,18 @@ class KoopmanController:
         horizon: int = 3,
         iters: int = 20,
         hold: float = 0.1,
+        trust: str | None = "band",
         name: str | None = None,
     ):
         model._check_fitted()
         if model._custom:
             raise _core.KoopfastError("the Koopman controller needs a built-in (Rust) dictionary")
-        nx = model.nx_
-        w = np.asarray(weights, dtype=np.float64)
-        if w.ndim != 1 or not 1 <= w.size <= nx:
-            raise _core.ShapeError(f"weights must have 1..{nx} entries, got shape {w.shape}")
-        if int(horizon) != horizon or horizon < 1:
-            raise _core.KoopfastError(f"horizon must be a positive integer, got {horizon!r}")
-        self.model, self.correction = model, correction
-        self.horizon, self.hold = int(horizon), float(hold)
-        self.nominal_law = nominal if nominal is not None else NominalController()
-        self.name = name or ("Koopman" if correction is None else "Koopman (corrected)")
-        f = model.koopman_operator_[:, model.selection_[:nx]]
+        core_correction = None
         self._offset = None
         if isinstance(correction, NoiseSensitivity):
-            f = f - correction.error_matrix()[:, :nx]
+            core_correction = correction.core_
         elif isinstance(correction, OnlineEstimator):
-            if self.horizon != 1:
+            if operator.index(horizon) != 1:
                 raise _core.KoopfastError(
                     "an OnlineEstimator correction is a one-step offset: it needs horizon=1 "
                     "(pass the NoiseSensitivity for a corrected multi-hold rollout)"
@@ -130,19 +146,24 @@ class KoopmanController:
                 "correction must be None, a NoiseSensitivity or an OnlineEstimator, "
                 f"got {type(correction).__name__}"
             )
-        self.F_ = np.ascontiguousarray(f)
-        self.weights_ = np.zeros(nx)
-        self.weights_[: w.size] = w
-        self.refiner = _core.KoopmanRefiner(
-            model.dictionary_,
-            self.F_,
-            nx,
-            self.weights_,
-            np.ascontiguousarray(rho, dtype=np.float64),
+        self.model, self.correction = model, correction
+        self.hold = _check_dt(hold, "hold")
+        self.nominal_law = nominal if nominal is not None else NominalController()
+        self.layer = _core.KoopmanLayer(
+            model._m(),
+            core_correction,
+            np.ascontiguousarray(weights, dtype=np.float64).reshape(-1),
+            np.ascontiguousarray(rho, dtype=np.float64).reshape(-1),
             np.ascontiguousarray(bounds, dtype=np.float64),
-            self.horizon,
-            int(iters),
+            operator.index(horizon),
+            operator.index(iters),
+            trust,
         )
+        self.horizon, self.trust = self.layer.horizon, self.layer.trust
+        if name is None:
+            name = "Koopman" if correction is None else "Koopman (corrected)"
+        self.name = name
+        self.last_step: _core.LayerStep | None = None
 
     def target(self, k: int, pose: np.ndarray, reference: Reference) -> np.ndarray:
         """The target (nx,): the reference pose ``H`` holds after step ``k`` (continued past the
@@ -151,27 +172,33 @@ class KoopmanController:
         t[2] = _unwrap_near(t[2], float(pose[2]))
         return t
 
-    def refine(self, pose: np.ndarray, u_o: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """``u_hat`` (2,) for the given nominal input and target."""
+    def layer_step(self, pose: np.ndarray, u_o: np.ndarray, target: np.ndarray) -> _core.LayerStep:
+        """The layer's :class:`~koopfast._core.LayerStep` for the given nominal input and target
+        (one core call)."""
         x = np.ascontiguousarray(pose, dtype=np.float64)
         uo = np.ascontiguousarray(u_o, dtype=np.float64)
         tg = np.ascontiguousarray(target, dtype=np.float64)
         if self._offset is not None:
             _, err, _ = self._offset.step(x, uo)
             tg = tg + err[: self.model.nx_]
-        return self.refiner.refine(x, uo, tg)
+        return self.layer.step(x, uo, tg)
+
+    def refine(self, pose: np.ndarray, u_o: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The applied input (2,) for the given nominal input and target."""
+        return self.layer_step(pose, u_o, target).u
 
     def step(self, k: int, pose: np.ndarray, reference: Reference) -> np.ndarray:
         """The command (2,) to hold over ``[t_k, t_k+1)``.
 
-        Records ``last_nominal`` (``u_o``) and ``last_target``.
+        Records ``last_nominal`` (``u_o``), ``last_target`` and ``last_step``.
         """
         reference = as_reference(reference, self.hold)
         pose = np.ascontiguousarray(pose, dtype=np.float64)
         u_o = self.nominal_law.nominal(k, pose, reference)
         tg = self.target(k, pose, reference)
         self.last_nominal, self.last_target = u_o, tg
-        return self.refine(pose, u_o, tg)
+        self.last_step = self.layer_step(pose, u_o, tg)
+        return self.last_step.u
 
 
 @dataclass(frozen=True, eq=False)
@@ -191,6 +218,18 @@ class Trajectory:
     targets : ndarray, shape (n - 1, nx) or None
         The Koopman layer's targets (None for the nominal law alone).
     reference : Reference
+    status : ndarray of str, shape (n - 1,), or None
+        What the Koopman layer applied at each step: ``"trusted"`` (its refinement),
+        ``"shrunk"`` (the refinement moved towards ``u_o`` by its band) or ``"fallback"``
+        (``u_o``); None for the nominal law alone.
+    reason : ndarray of str, shape (n - 1,), or None
+        Why: ``""`` (trusted), ``"band"``, ``"support"``, ``"model"`` or ``"numerical"``.
+    refined : ndarray, shape (n - 1, 2), or None
+        The refinement ``u*`` of the (corrected) model before the trust decision.
+    iterations : ndarray of int, shape (n - 1,), or None
+        Newton iterations of each step's refinement.
+    converged : ndarray of bool, shape (n - 1,), or None
+        Whether each step's refinement converged.
     """
 
     t: np.ndarray
@@ -199,6 +238,11 @@ class Trajectory:
     nominal: np.ndarray
     targets: np.ndarray | None
     reference: Reference
+    status: np.ndarray | None = None
+    reason: np.ndarray | None = None
+    refined: np.ndarray | None = None
+    iterations: np.ndarray | None = None
+    converged: np.ndarray | None = None
 
     def mse(self) -> np.ndarray:
         """Mean squared position error ``[MSE_x, MSE_y]`` against the reference, shape (2,)."""
@@ -239,6 +283,7 @@ def track(
     cmds = np.empty((n - 1, 2))
     nom = np.empty((n - 1, 2))
     targets = None
+    steps: list = []
     poses[0] = plant.pose
     for k in range(n - 1):
         u = controller.step(k, poses[k], reference)
@@ -248,5 +293,17 @@ def track(
             if targets is None:
                 targets = np.empty((n - 1, len(controller.last_target)))
             targets[k] = controller.last_target
+        step = getattr(controller, "last_step", None)
+        if step is not None:
+            steps.append(step)
         poses[k + 1] = plant.step(u)
-    return Trajectory(reference.t.copy(), poses, cmds, nom, targets, reference)
+    record: dict = {}
+    if steps and len(steps) == n - 1:
+        record = {
+            "status": np.array([s.status for s in steps]),
+            "reason": np.array([s.reason or "" for s in steps]),
+            "refined": np.array([s.refined for s in steps]),
+            "iterations": np.array([s.iterations for s in steps]),
+            "converged": np.array([s.converged for s in steps]),
+        }
+    return Trajectory(reference.t.copy(), poses, cmds, nom, targets, reference, **record)

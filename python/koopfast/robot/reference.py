@@ -20,6 +20,7 @@ into one. Built-ins: :func:`semicircle` (the paper's test path), :func:`figure_e
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -113,11 +114,22 @@ class Reference:
         """``(x, y, theta)`` at ``t[0]``, shape (3,)."""
         return self.poses[0]
 
+    def step_index(self, k) -> int:
+        """``k`` as a control step of this reference: an integer in ``0 .. n - 1`` (a negative
+        step would silently index from the end)."""
+        i = operator.index(k)
+        if not 0 <= i < len(self):
+            raise _core.KoopfastError(
+                f"step k must be in 0..{len(self) - 1} (the reference has {len(self)} samples), "
+                f"got {k!r}"
+            )
+        return i
+
     def pose_ahead(self, k: int, holds: int) -> np.ndarray:
         """The reference pose (3,) ``holds`` holds after sample ``k``. Past the last sample the
         path continues along the arc of its last feedforward ``(v, omega)`` (a target beyond
         the end then still asks for the path's own motion, not for a stop)."""
-        j = int(k) + int(holds)
+        j = self.step_index(k) + operator.index(holds)
         n = len(self)
         if j < n:
             return np.array([self.xy[j, 0], self.xy[j, 1], self.theta[j]])
@@ -188,7 +200,10 @@ class Reference:
                 raise _core.ShapeError(f"velocities must have shape ({t.size}, 2), got {vel.shape}")
             v, omega = vel[:, 0], vel[:, 1]
         step = float(np.mean(np.diff(t))) if dt is None else _check_dt(dt)
-        n = int(math.floor((t[-1] - t[0]) / step + 1e-9)) + 1
+        n = _check_samples(
+            int(math.floor((t[-1] - t[0]) / step + 1e-9)) + 1,
+            f"span / dt = {t[-1] - t[0]:g} / {step:g}",
+        )
         grid = t[0] + step * np.arange(n)
         if n == t.size and np.allclose(grid, t, rtol=0, atol=1e-9 * max(1.0, abs(t[-1]))):
             return cls(grid, p[:, :2], theta, v, omega, name)
@@ -216,7 +231,9 @@ class Reference:
         step = _check_dt(dt)
         if not (math.isfinite(duration) and duration >= step):
             raise _core.KoopfastError(f"duration must be >= dt = {step}, got {duration!r}")
-        n = int(math.floor(duration / step + 1e-9)) + 1
+        n = _check_samples(
+            int(math.floor(duration / step + 1e-9)) + 1, f"duration / dt = {duration:g} / {step:g}"
+        )
         t = t0 + step * np.arange(n)
         h = 1e-4 * step
 
@@ -251,11 +268,31 @@ class Reference:
         return cls(t, p0[:, :2], theta, v, omega, name)
 
 
-def _check_dt(dt: float) -> float:
+def _check_dt(dt: float, name: str = "dt") -> float:
     dt = float(dt)
     if not (math.isfinite(dt) and dt > 0):
-        raise _core.KoopfastError(f"dt must be a positive number, got {dt!r}")
+        raise _core.KoopfastError(f"{name} must be a positive number, got {dt!r}")
     return dt
+
+
+#: Bytes per reference sample budgeted against the core's memory limit: the reference's own
+#: arrays and the temporaries of its construction (about 30 float64 per sample).
+_BYTES_PER_SAMPLE = 256
+
+
+def _check_samples(n: int, cause: str) -> int:
+    """Refuses a reference of ``n`` samples whose construction would exceed the core's memory
+    limit (``koopfast.set_memory_limit``), naming the size and what causes it."""
+    need = n * _BYTES_PER_SAMPLE
+    limit = _core.memory_limit()
+    if need > limit:
+        raise _core.ResourceLimitError(
+            f"the reference would need {need / 2**30:.2f} GiB at {n:,} samples ({cause}), above "
+            f"the memory limit of {limit / 2**30:.2f} GiB: shorten the path or lengthen the "
+            "sampling period, or raise the limit (set_memory_limit, or the KOOPFAST_MEMORY_LIMIT "
+            "environment variable)"
+        )
+    return n
 
 
 def _heading(d: np.ndarray) -> np.ndarray:
@@ -310,7 +347,10 @@ def semicircle(period: float = 20.0, dt: float = 0.1) -> Reference:
     step = _check_dt(dt)
     if step > period / 2:
         raise _core.KoopfastError(f"dt must be in (0, period/2], got {dt!r}")
-    n = int(math.floor(0.5 * period / step + 1e-9)) + 1
+    n = _check_samples(
+        int(math.floor(0.5 * period / step + 1e-9)) + 1,
+        f"period / 2 / dt = {period:g} / 2 / {step:g}",
+    )
     t = np.arange(n) * step
     w = 2.0 * np.pi / period
     xy = np.column_stack([np.sin(w * t), 1.0 - np.cos(w * t)])
@@ -328,7 +368,9 @@ def figure_eight(period: float = 30.0, size: float = 1.0, dt: float = 0.1) -> Re
     if not (math.isfinite(period) and period > 0 and math.isfinite(a) and a > 0):
         raise _core.KoopfastError(f"period and size must be > 0, got {period!r}, {size!r}")
     step = _check_dt(dt)
-    n = int(math.floor(period / step + 1e-9)) + 1
+    n = _check_samples(
+        int(math.floor(period / step + 1e-9)) + 1, f"period / dt = {period:g} / {step:g}"
+    )
     t = np.arange(n) * step
     w = 2.0 * np.pi / period
     s1, c1, s2, c2 = np.sin(w * t), np.cos(w * t), np.sin(2 * w * t), np.cos(2 * w * t)
@@ -366,7 +408,10 @@ def line_with_turn(
     sgn = math.copysign(1.0, angle)
     arc = radius * abs(angle)
     total = first + arc + second
-    n = int(math.floor(total / speed / step + 1e-9)) + 1
+    n = _check_samples(
+        int(math.floor(total / speed / step + 1e-9)) + 1,
+        f"length / speed / dt = {total:g} / {speed:g} / {step:g}",
+    )
     t = np.arange(n) * step
     s = speed * t  # arc length travelled
     x, y, th, om = np.empty(n), np.empty(n), np.empty(n), np.zeros(n)

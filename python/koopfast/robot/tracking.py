@@ -84,6 +84,7 @@ class NominalController:
 
     def nominal(self, k: int, pose: np.ndarray, reference: Reference) -> np.ndarray:
         """``u_o`` (2,) at step ``k`` for ``pose`` (3,) on ``reference`` (sampled every hold)."""
+        k = reference.step_index(k)
         r = (reference.xy[k, 0], reference.xy[k, 1], reference.theta[k])
         v, w = kanayama(pose, r, reference.v[k], reference.omega[k], self.kx, self.ky, self.ktheta)
         return np.array([v, w])

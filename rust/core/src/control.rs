@@ -11,19 +11,29 @@
 //! `H = 1` is the one-step layer. Holding the input over several holds makes the layer aim at
 //! where the robot can be, not where a single 0.1 s hold can take it.
 //!
-//! Solved by projected Gauss-Newton. The Jacobian of the rollout follows the chain rule through
-//! the holds, `S_0 = 0`, `S_k+1 = F^T (J_x(z_k) S_k + J_u(z_k))` with `S_k = dx^(k)/du` (nx x nu)
-//! and `J` the dictionary's analytic Jacobian at `z_k = [x^(k), u]`. Each iteration solves the
-//! `nu x nu` normal equations on the variables not held at a bound (nalgebra's Cholesky, a
-//! singular pivot substituted), projects the step onto the box and backtracks (Armijo) until the
-//! cost decreases. Every buffer lives in the struct: a call allocates nothing.
-
-use nalgebra::{Cholesky, DMatrix, DVector};
+//! Solved by projected Newton with the dictionary's second derivatives. The rollout's first and
+//! second derivatives follow the chain rule through the holds: with `P_k = [S_k; I]`
+//! (`dz_k / du`, nz x nu), `S_0 = 0`, `T_0 = 0`,
+//!
+//! ```text
+//! S_k+1 = F^T (J(z_k) P_k)                                   (nx x nu)
+//! T_k+1 = F^T (P_k^T H(z_k) P_k + J_x(z_k) T_k)              (nx x nu x nu)
+//! ```
+//!
+//! with `J`, `H` the dictionary's analytic Jacobian and Hessians at `z_k = [x^(k), u]`. The cost's
+//! Hessian is `S^T W S + sum_i w_i (x^(H)_i - r_i) T_i + diag(rho)`: the Gauss-Newton matrix plus
+//! the residual term, which Gauss-Newton drops and which decides its convergence when the target
+//! is out of reach (the residual then stays large and Gauss-Newton converges only linearly). Each
+//! iteration solves the `nu x nu` Newton system on the variables not held at a bound (a Cholesky
+//! factorization); where the full Hessian is not positive definite (far from a minimum) the
+//! Gauss-Newton matrix replaces it (a singular pivot substituted). The step is projected onto the
+//! box and backtracked (Armijo) until the cost decreases. Every buffer lives in the struct: a call
+//! allocates nothing.
 
 use crate::dictionary::{AnyDictionary, Dictionary};
 use crate::error::{check_finite, KoopError, Result};
 
-/// The iteration stops once the Gauss-Newton step moves no input by more than this, relative to
+/// The iteration stops once the Newton step moves no input by more than this, relative to
 /// `1 + |u_j|` (the remaining error is then of that order, far below any actuator's resolution).
 const STEP_TOL: f64 = 1e-10;
 /// ... or once the decrease of the cost it predicts is below this fraction of the cost (the
@@ -33,20 +43,247 @@ const DECREASE_TOL: f64 = 1e-13;
 /// Outcome of one refinement.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RefineInfo {
-    /// Gauss-Newton iterations taken (accepted steps).
+    /// Newton iterations taken (accepted steps).
     pub iterations: usize,
     /// Cost at the returned input.
     pub cost: f64,
+    /// Whether the iteration stopped at a stationary point of the box-constrained problem (its
+    /// step or predicted decrease below the tolerances), not at the iteration cap or at a failed
+    /// line search.
+    pub converged: bool,
+}
+
+/// How far [`Rollout::run`] differentiates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub(crate) enum Order {
+    Value,
+    Jacobian,
+    Hessian,
+}
+
+/// Whether a rollout reuses the first hold of the previous one: every band member's rollout
+/// starts at the same `z_0 = [x, u]`, where the features and the chain rule do not depend on `F`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum FirstHold {
+    /// Evaluate it.
+    Compute,
+    /// Evaluate it and keep it for the next rollouts.
+    Store,
+    /// Use the kept one (the caller guarantees the same dictionary, `x`, `u` and order).
+    Reuse,
+}
+
+/// The buffers of the `H`-hold rollout of one dictionary: `x^(H)` (`state`), `S_H = dx^(H)/du`
+/// (`sens`, row-major nx x nu) and `T_H = d2 x^(H) / du2` (`sens2`, `[(i * nu + a) * nu + b]`).
+#[derive(Clone, Debug)]
+pub(crate) struct Rollout {
+    pub(crate) q: usize,
+    pub(crate) nx: usize,
+    pub(crate) nu: usize,
+    pub(crate) horizon: usize,
+    z: Vec<f64>,
+    pub(crate) psi: Vec<f64>,
+    /// Row-major `Q x nz` dictionary Jacobian at `z_k`.
+    jac: Vec<f64>,
+    /// `Q x nz x nz` dictionary Hessians at `z_k`.
+    hess: Vec<f64>,
+    /// Row-major `Q x nu`: `J(z_k) P_k`.
+    chain: Vec<f64>,
+    /// `Q x nu x nu`: `P_k^T H(z_k) P_k + J_x(z_k) T_k`.
+    chain2: Vec<f64>,
+    /// `H(z_k) P_k` of one feature (nz x nu).
+    hp: Vec<f64>,
+    pub(crate) state: Vec<f64>,
+    next: Vec<f64>,
+    pub(crate) sens: Vec<f64>,
+    pub(crate) sens2: Vec<f64>,
+    /// The kept first hold: features, chain and second-order chain at `z_0`.
+    first_psi: Vec<f64>,
+    first_chain: Vec<f64>,
+    first_chain2: Vec<f64>,
+}
+
+impl Rollout {
+    pub(crate) fn new(q: usize, nx: usize, nu: usize, horizon: usize) -> Self {
+        let nz = nx + nu;
+        Rollout {
+            q,
+            nx,
+            nu,
+            horizon,
+            z: vec![0.0; nz],
+            psi: vec![0.0; q],
+            jac: vec![0.0; q * nz],
+            hess: vec![0.0; q * nz * nz],
+            chain: vec![0.0; q * nu],
+            chain2: vec![0.0; q * nu * nu],
+            hp: vec![0.0; nz * nu],
+            state: vec![0.0; nx],
+            next: vec![0.0; nx],
+            sens: vec![0.0; nx * nu],
+            sens2: vec![0.0; nx * nu * nu],
+            first_psi: vec![0.0; q],
+            first_chain: vec![0.0; q * nu],
+            first_chain2: vec![0.0; q * nu * nu],
+        }
+    }
+
+    /// The rollout of `x^(k+1) = Psi([x^(k), u]) F` (`f` row-major Q x nx) from `x` under `u`,
+    /// differentiated to `order`. `visit(k, psi)` sees the features at every `z_k`,
+    /// `k = 0 .. H-1`, and may stop the rollout by returning false (then `run` returns false).
+    pub(crate) fn run(
+        &mut self,
+        dict: &AnyDictionary,
+        f: &[f64],
+        x: &[f64],
+        u: &[f64],
+        order: Order,
+        visit: impl FnMut(usize, &[f64]) -> bool,
+    ) -> bool {
+        self.run_with(dict, f, x, u, order, FirstHold::Compute, visit)
+    }
+
+    /// [`run`](Self::run), with the first hold kept or reused.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn run_with(
+        &mut self,
+        dict: &AnyDictionary,
+        f: &[f64],
+        x: &[f64],
+        u: &[f64],
+        order: Order,
+        first: FirstHold,
+        mut visit: impl FnMut(usize, &[f64]) -> bool,
+    ) -> bool {
+        let (q, nx, nu) = (self.q, self.nx, self.nu);
+        self.state.copy_from_slice(x);
+        self.z[nx..].copy_from_slice(u);
+        self.sens.fill(0.0);
+        self.sens2.fill(0.0);
+        for k in 0..self.horizon {
+            let reuse = k == 0 && first == FirstHold::Reuse;
+            if reuse {
+                self.psi.copy_from_slice(&self.first_psi);
+            } else {
+                self.z[..nx].copy_from_slice(&self.state);
+                let jac = (order >= Order::Jacobian).then_some(&mut self.jac[..]);
+                let hess = (order >= Order::Hessian).then_some(&mut self.hess[..]);
+                dict.eval(&self.z, &mut self.psi, jac, hess);
+            }
+            if !visit(k, &self.psi) {
+                return false;
+            }
+            self.next.fill(0.0);
+            for r in 0..q {
+                let p = self.psi[r];
+                let row = &f[r * nx..(r + 1) * nx];
+                for (o, c) in self.next.iter_mut().zip(row) {
+                    *o += p * c;
+                }
+            }
+            if order >= Order::Jacobian {
+                if reuse {
+                    self.chain.copy_from_slice(&self.first_chain);
+                    self.chain2.copy_from_slice(&self.first_chain2);
+                } else {
+                    self.chain_rule(k, order == Order::Hessian);
+                    if k == 0 && first == FirstHold::Store {
+                        self.first_psi.copy_from_slice(&self.psi);
+                        self.first_chain.copy_from_slice(&self.chain);
+                        self.first_chain2.copy_from_slice(&self.chain2);
+                    }
+                }
+                // S_k+1 = F^T chain, T_k+1 = F^T chain2 (S_k, T_k are read by chain_rule only).
+                self.sens.fill(0.0);
+                if order == Order::Hessian {
+                    self.sens2.fill(0.0);
+                }
+                let nn = nu * nu;
+                for r in 0..q {
+                    let frow = &f[r * nx..(r + 1) * nx];
+                    let crow = &self.chain[r * nu..(r + 1) * nu];
+                    let c2 = &self.chain2[r * nn..(r + 1) * nn];
+                    for (i, &fi) in frow.iter().enumerate() {
+                        if fi == 0.0 {
+                            continue;
+                        }
+                        for (s, c) in self.sens[i * nu..(i + 1) * nu].iter_mut().zip(crow) {
+                            *s += fi * c;
+                        }
+                        if order == Order::Hessian {
+                            for (s, c) in self.sens2[i * nn..(i + 1) * nn].iter_mut().zip(c2) {
+                                *s += fi * c;
+                            }
+                        }
+                    }
+                }
+            }
+            std::mem::swap(&mut self.state, &mut self.next);
+        }
+        true
+    }
+
+    /// `chain = J P_k` and (with `second`) `chain2 = P_k^T H P_k + J_x T_k` at hold `k`.
+    fn chain_rule(&mut self, k: usize, second: bool) {
+        let (q, nx, nu) = (self.q, self.nx, self.nu);
+        let nz = nx + nu;
+        let nn = nu * nu;
+        for r in 0..q {
+            let jrow = &self.jac[r * nz..(r + 1) * nz];
+            let crow = &mut self.chain[r * nu..(r + 1) * nu];
+            crow.copy_from_slice(&jrow[nx..]);
+            if k > 0 {
+                for (i, &ji) in jrow[..nx].iter().enumerate() {
+                    if ji != 0.0 {
+                        for (c, s) in crow.iter_mut().zip(&self.sens[i * nu..(i + 1) * nu]) {
+                            *c += ji * s;
+                        }
+                    }
+                }
+            }
+            if !second {
+                continue;
+            }
+            // hp = H_r P_k, P_k = [S_k; I] (S_0 = 0).
+            let h = &self.hess[r * nz * nz..(r + 1) * nz * nz];
+            for c in 0..nz {
+                let hrow = &h[c * nz..(c + 1) * nz];
+                for a in 0..nu {
+                    let mut v = hrow[nx + a];
+                    if k > 0 {
+                        for i in 0..nx {
+                            v += hrow[i] * self.sens[i * nu + a];
+                        }
+                    }
+                    self.hp[c * nu + a] = v;
+                }
+            }
+            let c2 = &mut self.chain2[r * nn..(r + 1) * nn];
+            for a in 0..nu {
+                for b in 0..nu {
+                    // (P^T hp)[a, b] = sum_c P[c, a] hp[c, b]
+                    let mut v = self.hp[(nx + a) * nu + b];
+                    if k > 0 {
+                        for i in 0..nx {
+                            v += self.sens[i * nu + a] * self.hp[i * nu + b];
+                            if jrow[i] != 0.0 {
+                                v += jrow[i] * self.sens2[(i * nu + a) * nu + b];
+                            }
+                        }
+                    }
+                    c2[a * nu + b] = v;
+                }
+            }
+        }
+    }
 }
 
 /// The refinement problem of one model; reusable across control steps.
 #[derive(Clone, Debug)]
 pub struct KoopmanRefiner {
     dict: AnyDictionary,
-    q: usize,
     nx: usize,
     nu: usize,
-    horizon: usize,
     /// Row-major `Q x nx`: `x^(k+1) = Psi(z_k) F`.
     f: Vec<f64>,
     weights: Vec<f64>,
@@ -55,25 +292,19 @@ pub struct KoopmanRefiner {
     hi: Vec<f64>,
     iters: usize,
     // scratch
-    z: Vec<f64>,
-    psi: Vec<f64>,
-    /// Row-major `Q x nz` dictionary Jacobian at `z_k`.
-    jac: Vec<f64>,
-    /// Row-major `Q x nu`: `J_x S_k + J_u`.
-    chain: Vec<f64>,
-    /// `x^(k)` during the rollout, then `x^(H)`.
-    state: Vec<f64>,
-    next: Vec<f64>,
-    /// Row-major `nx x nu`: `S_k = d x^(k) / d u` during the rollout, then `S_H`.
-    sens: Vec<f64>,
+    ro: Rollout,
     grad: Vec<f64>,
+    /// Half the cost's Hessian (row-major nu x nu), and its Gauss-Newton part.
     hess: Vec<f64>,
-    /// The `nu x nu` normal-equation matrix, factorized in place.
-    normal: DMatrix<f64>,
-    rhs: DVector<f64>,
+    gauss_newton: Vec<f64>,
+    /// Cholesky factor of the `nu x nu` Newton matrix (row-major lower triangle), and whether
+    /// the last factorization succeeded.
+    factor: Vec<f64>,
+    factored: bool,
+    rhs: Vec<f64>,
     step: Vec<f64>,
     trial: Vec<f64>,
-    free: Vec<usize>,
+    free: Vec<bool>,
 }
 
 impl KoopmanRefiner {
@@ -82,7 +313,7 @@ impl KoopmanRefiner {
     /// - `horizon >= 1`: holds `H` the input is held for; the target is `x^(H)`.
     /// - `weights` (`nx`), `rho` (`nu`): finite, `>= 0`.
     /// - `lo`, `hi` (`nu`): bounds on `u`, `lo <= hi`, not NaN (infinite = unbounded).
-    /// - `iters >= 1`: maximal Gauss-Newton iterations.
+    /// - `iters >= 1`: maximal Newton iterations.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         dict: AnyDictionary,
@@ -115,6 +346,12 @@ impl KoopmanRefiner {
                 "horizon must be >= 1 (holds the input is held for)".into(),
             ));
         }
+        crate::guard::check(
+            "the refiner's rollout buffers",
+            crate::guard::f64_bytes(&[q, nz, nz]) + crate::guard::f64_bytes(&[q, nx]),
+            &format!("Q = {q}, nz = {nz}"),
+            "",
+        )?;
         if weights.len() != nx {
             return Err(KoopError::Shape(format!(
                 "weights must have nx = {nx} entries (one per state), got {}",
@@ -152,30 +389,24 @@ impl KoopmanRefiner {
         }
         Ok(KoopmanRefiner {
             dict,
-            q,
             nx,
             nu,
-            horizon,
             f: f.to_vec(),
             weights: weights.to_vec(),
             rho: rho.to_vec(),
             lo: lo.to_vec(),
             hi: hi.to_vec(),
             iters,
-            z: vec![0.0; nz],
-            psi: vec![0.0; q],
-            jac: vec![0.0; q * nz],
-            chain: vec![0.0; q * nu],
-            state: vec![0.0; nx],
-            next: vec![0.0; nx],
-            sens: vec![0.0; nx * nu],
+            ro: Rollout::new(q, nx, nu, horizon),
             grad: vec![0.0; nu],
             hess: vec![0.0; nu * nu],
-            normal: DMatrix::zeros(nu, nu),
-            rhs: DVector::zeros(nu),
+            gauss_newton: vec![0.0; nu * nu],
+            factor: vec![0.0; nu * nu],
+            factored: false,
+            rhs: vec![0.0; nu],
             step: vec![0.0; nu],
             trial: vec![0.0; nu],
-            free: Vec::with_capacity(nu),
+            free: vec![true; nu],
         })
     }
 
@@ -186,75 +417,26 @@ impl KoopmanRefiner {
         self.nu
     }
     pub fn horizon(&self) -> usize {
-        self.horizon
+        self.ro.horizon
+    }
+    pub(crate) fn dictionary(&self) -> &AnyDictionary {
+        &self.dict
+    }
+    pub(crate) fn coefficients(&self) -> &[f64] {
+        &self.f
+    }
+    pub(crate) fn bounds(&self) -> (&[f64], &[f64]) {
+        (&self.lo, &self.hi)
     }
 
-    /// The rollout `x^(H)` into `self.state`, and `S_H = dx^(H)/du` into `self.sens` if
-    /// `with_jac`.
-    fn evaluate(&mut self, x: &[f64], u: &[f64], with_jac: bool) {
-        let (q, nx, nu) = (self.q, self.nx, self.nu);
-        let nz = nx + nu;
-        self.state.copy_from_slice(x);
-        self.z[nx..].copy_from_slice(u);
-        if with_jac {
-            self.sens.fill(0.0);
-        }
-        for k in 0..self.horizon {
-            self.z[..nx].copy_from_slice(&self.state);
-            let jac = if with_jac {
-                Some(&mut self.jac[..])
-            } else {
-                None
-            };
-            self.dict.eval(&self.z, &mut self.psi, jac, None);
-            self.next.fill(0.0);
-            for r in 0..q {
-                let p = self.psi[r];
-                let row = &self.f[r * nx..(r + 1) * nx];
-                for (o, c) in self.next.iter_mut().zip(row) {
-                    *o += p * c;
-                }
-            }
-            if with_jac {
-                // chain = J_x S_k + J_u (S_0 = 0), then S_k+1 = F^T chain.
-                for r in 0..q {
-                    let jrow = &self.jac[r * nz..(r + 1) * nz];
-                    let crow = &mut self.chain[r * nu..(r + 1) * nu];
-                    crow.copy_from_slice(&jrow[nx..]);
-                    if k > 0 {
-                        for (i, &ji) in jrow[..nx].iter().enumerate() {
-                            if ji != 0.0 {
-                                let srow = &self.sens[i * nu..(i + 1) * nu];
-                                for (c, s) in crow.iter_mut().zip(srow) {
-                                    *c += ji * s;
-                                }
-                            }
-                        }
-                    }
-                }
-                self.sens.fill(0.0);
-                for r in 0..q {
-                    let crow = &self.chain[r * nu..(r + 1) * nu];
-                    if crow.iter().all(|&v| v == 0.0) {
-                        continue;
-                    }
-                    let frow = &self.f[r * nx..(r + 1) * nx];
-                    for (i, &fi) in frow.iter().enumerate() {
-                        let srow = &mut self.sens[i * nu..(i + 1) * nu];
-                        for (s, c) in srow.iter_mut().zip(crow) {
-                            *s += fi * c;
-                        }
-                    }
-                }
-            }
-            std::mem::swap(&mut self.state, &mut self.next);
-        }
+    fn evaluate(&mut self, x: &[f64], u: &[f64], order: Order) {
+        self.ro.run(&self.dict, &self.f, x, u, order, |_, _| true);
     }
 
-    fn cost_at(&self, u: &[f64], u_o: &[f64], target: &[f64]) -> f64 {
+    fn cost_at(&self, state: &[f64], u: &[f64], u_o: &[f64], target: &[f64]) -> f64 {
         let mut c = 0.0;
         for i in 0..self.nx {
-            let r = self.state[i] - target[i];
+            let r = state[i] - target[i];
             c += self.weights[i] * r * r;
         }
         for j in 0..self.nu {
@@ -262,6 +444,78 @@ impl KoopmanRefiner {
             c += self.rho[j] * d * d;
         }
         c
+    }
+
+    /// Half the gradient of the cost at a rollout `(state, sens)` of `u`, into `out`.
+    pub(crate) fn gradient_of(
+        &self,
+        state: &[f64],
+        sens: &[f64],
+        u: &[f64],
+        u_o: &[f64],
+        target: &[f64],
+        out: &mut [f64],
+    ) {
+        let (nx, nu) = (self.nx, self.nu);
+        for j in 0..nu {
+            let mut g = self.rho[j] * (u[j] - u_o[j]);
+            for i in 0..nx {
+                g += self.weights[i] * sens[i * nu + j] * (state[i] - target[i]);
+            }
+            out[j] = g;
+        }
+    }
+
+    /// Gradient, Gauss-Newton matrix and full Hessian (halves) at the last `Order::Hessian`
+    /// evaluation.
+    fn derivatives(&mut self, u: &[f64], u_o: &[f64], target: &[f64]) {
+        let ro = std::mem::replace(&mut self.ro, Rollout::new(0, 0, 0, 0));
+        self.derivatives_of(&ro, u, u_o, target);
+        self.ro = ro;
+    }
+
+    /// The same at the `Order::Hessian` rollout `ro` of another model (a band member).
+    fn derivatives_of(&mut self, ro: &Rollout, u: &[f64], u_o: &[f64], target: &[f64]) {
+        let (nx, nu) = (self.nx, self.nu);
+        let mut grad = std::mem::take(&mut self.grad);
+        self.gradient_of(&ro.state, &ro.sens, u, u_o, target, &mut grad);
+        self.grad = grad;
+        let s = &ro.sens;
+        for j in 0..nu {
+            for k in 0..nu {
+                let mut gn = if j == k { self.rho[j] } else { 0.0 };
+                let mut second = 0.0;
+                for i in 0..nx {
+                    gn += self.weights[i] * s[i * nu + j] * s[i * nu + k];
+                    second += self.weights[i]
+                        * (ro.state[i] - target[i])
+                        * ro.sens2[(i * nu + j) * nu + k];
+                }
+                self.gauss_newton[j * nu + k] = gn;
+                self.hess[j * nu + k] = gn + second;
+            }
+        }
+    }
+
+    /// One Newton step of the refinement on another model from `u` (its rollout `ro` at `u`,
+    /// differentiated to `Order::Hessian`), on every variable (the box is applied by the
+    /// caller), into `step`. Leaves the refiner's own derivatives overwritten.
+    pub(crate) fn newton_step_of(
+        &mut self,
+        ro: &Rollout,
+        u: &[f64],
+        u_o: &[f64],
+        target: &[f64],
+        step: &mut [f64],
+    ) {
+        self.derivatives_of(ro, u, u_o, target);
+        self.free.fill(true);
+        self.factorize();
+        for j in 0..self.nu {
+            self.rhs[j] = -self.grad[j];
+        }
+        self.solve_rhs();
+        step.copy_from_slice(&self.step);
     }
 
     fn check(&self, x: &[f64], u: &[f64], what_u: &str) -> Result<()> {
@@ -309,23 +563,37 @@ impl KoopmanRefiner {
                 )));
             }
         }
-        self.evaluate(x, u, jac.is_some());
-        out.copy_from_slice(&self.state);
+        let order = if jac.is_some() {
+            Order::Jacobian
+        } else {
+            Order::Value
+        };
+        self.evaluate(x, u, order);
+        out.copy_from_slice(&self.ro.state);
         if let Some(j) = jac {
-            j.copy_from_slice(&self.sens);
+            j.copy_from_slice(&self.ro.sens);
         }
         Ok(())
     }
 
-    /// The refined input for state `x` (nx), nominal input `u_o` (nu) and target (nx), into
-    /// `u` (nu). Starts from `u_o` clipped to the bounds.
-    pub fn refine(
-        &mut self,
-        x: &[f64],
-        u_o: &[f64],
-        target: &[f64],
-        u: &mut [f64],
-    ) -> Result<RefineInfo> {
+    /// The second derivatives `d2 x^(H)_i / du_a du_b` (len `nx * nu * nu`,
+    /// `[(i * nu + a) * nu + b]`) of the rollout, into `out`.
+    pub fn rollout_hessian(&mut self, x: &[f64], u: &[f64], out: &mut [f64]) -> Result<()> {
+        self.check(x, u, "u")?;
+        let n = self.nx * self.nu * self.nu;
+        if out.len() != n {
+            return Err(KoopError::Shape(format!(
+                "out must have nx * nu * nu = {n} entries, got {}",
+                out.len()
+            )));
+        }
+        self.evaluate(x, u, Order::Hessian);
+        out.copy_from_slice(&self.ro.sens2);
+        Ok(())
+    }
+
+    /// Validates the arguments of [`refine`](Self::refine).
+    fn check_refine(&self, x: &[f64], u_o: &[f64], target: &[f64], u: &[f64]) -> Result<()> {
         self.check(x, u_o, "u_o")?;
         if target.len() != self.nx {
             return Err(KoopError::Shape(format!(
@@ -341,46 +609,44 @@ impl KoopmanRefiner {
                 self.nu
             )));
         }
-        let (nx, nu) = (self.nx, self.nu);
+        Ok(())
+    }
+
+    /// The refined input for state `x` (nx), nominal input `u_o` (nu) and target (nx), into
+    /// `u` (nu). Starts from `u_o` clipped to the bounds. On return the rollout buffers hold the
+    /// rollout of `u` with its derivatives, and `grad`/`hess` the cost's at `u`.
+    pub fn refine(
+        &mut self,
+        x: &[f64],
+        u_o: &[f64],
+        target: &[f64],
+        u: &mut [f64],
+    ) -> Result<RefineInfo> {
+        self.check_refine(x, u_o, target, u)?;
+        let nu = self.nu;
         for j in 0..nu {
             u[j] = u_o[j].clamp(self.lo[j], self.hi[j]);
         }
-        self.evaluate(x, u, true);
-        let mut cost = self.cost_at(u, u_o, target);
+        self.evaluate(x, u, Order::Hessian);
+        let mut cost = self.cost_at(&self.ro.state, u, u_o, target);
         let mut iterations = 0;
+        let mut converged = false;
         for _ in 0..self.iters {
-            // Gradient (half of it) and Gauss-Newton Hessian of the cost.
-            for j in 0..nu {
-                let mut g = self.rho[j] * (u[j] - u_o[j]);
-                for i in 0..nx {
-                    g += self.weights[i] * self.sens[i * nu + j] * (self.state[i] - target[i]);
-                }
-                self.grad[j] = g;
-                for k in 0..nu {
-                    let mut h = if j == k { self.rho[j] } else { 0.0 };
-                    for i in 0..nx {
-                        h += self.weights[i] * self.sens[i * nu + j] * self.sens[i * nu + k];
-                    }
-                    self.hess[j * nu + k] = h;
-                }
-            }
+            self.derivatives(u, u_o, target);
             // Variables held at a bound by a gradient pointing outwards stay fixed.
-            self.free.clear();
             for j in 0..nu {
                 let at_lo = u[j] <= self.lo[j] && self.grad[j] > 0.0;
                 let at_hi = u[j] >= self.hi[j] && self.grad[j] < 0.0;
-                if !(at_lo || at_hi) {
-                    self.free.push(j);
-                }
+                self.free[j] = !(at_lo || at_hi);
             }
-            if self.free.is_empty() || self.free.iter().all(|&j| self.grad[j] == 0.0) {
+            if (0..nu).all(|j| !self.free[j] || self.grad[j] == 0.0) || !cost.is_finite() {
+                converged = cost.is_finite();
                 break;
             }
             self.solve_free();
-            // Converged once the Gauss-Newton correction is negligible, in the inputs or in the
-            // decrease it predicts (`-grad . step`, the model's decrease of the cost): further
-            // iterations would only chase rounding errors, and their line search would fail
-            // after many halvings.
+            // Converged once the Newton correction is negligible, in the inputs or in the
+            // decrease it predicts (`-grad . step`): further iterations would only chase
+            // rounding errors, and their line search would fail after many halvings.
             let mut largest = 0.0f64;
             let mut predicted = 0.0;
             for j in 0..nu {
@@ -388,6 +654,7 @@ impl KoopmanRefiner {
                 predicted -= self.grad[j] * self.step[j];
             }
             if largest <= STEP_TOL || predicted <= DECREASE_TOL * cost {
+                converged = true;
                 break;
             }
             // Projected backtracking line search, down to steps of STEP_TOL.
@@ -400,8 +667,8 @@ impl KoopmanRefiner {
                     dec += self.grad[j] * (self.trial[j] - u[j]);
                 }
                 let trial = std::mem::take(&mut self.trial);
-                self.evaluate(x, &trial, false);
-                let c = self.cost_at(&trial, u_o, target);
+                self.evaluate(x, &trial, Order::Value);
+                let c = self.cost_at(&self.ro.state, &trial, u_o, target);
                 self.trial = trial;
                 // `dec` is half the directional derivative (grad is half the gradient).
                 if c <= cost + 2e-4 * dec && c.is_finite() {
@@ -416,54 +683,119 @@ impl KoopmanRefiner {
             }
             u.copy_from_slice(&self.trial);
             iterations += 1;
-            self.evaluate(x, u, true);
+            self.evaluate(x, u, Order::Hessian);
+        }
+        if iterations == self.iters {
+            // The cap was reached after an accepted step: the derivatives at `u` are still due.
+            self.derivatives(u, u_o, target);
         }
         if !u.iter().all(|v| v.is_finite()) || !cost.is_finite() {
             return Err(KoopError::Numerical(format!(
                 "the refinement produced a non-finite input or cost (the model's {}-hold rollout \
                  diverges from this state)",
-                self.horizon
+                self.ro.horizon
             )));
         }
-        Ok(RefineInfo { iterations, cost })
+        Ok(RefineInfo {
+            iterations,
+            cost,
+            converged,
+        })
     }
 
-    /// Solves `H_ff step_f = -grad_f` on the free variables, step 0 on the others: the fixed
+    /// Solves `M_ff step_f = -grad_f` on the free variables, step 0 on the others: the fixed
     /// variables' rows and columns are replaced by the identity (and their gradient by 0), so the
-    /// system keeps its `nu x nu` size and nalgebra's Cholesky runs on the struct's own buffer.
-    /// A zero or negative pivot (a singular Gauss-Newton matrix with `rho = 0`) is replaced by a
-    /// tiny positive one; the projected line search then guards the step.
+    /// system keeps its `nu x nu` size and the factorization runs on the struct's own buffer.
     fn solve_free(&mut self) {
+        self.factorize();
+        for j in 0..self.nu {
+            self.rhs[j] = if self.free[j] { -self.grad[j] } else { 0.0 };
+        }
+        self.solve_rhs();
+    }
+
+    /// `M` = the full Hessian on the free variables if positive definite, else the Gauss-Newton
+    /// matrix with a zero or negative pivot (singular with `rho = 0`) replaced by a tiny positive
+    /// one; the projected line search then guards the step.
+    fn factorize(&mut self) {
+        let hess = std::mem::take(&mut self.hess);
+        let ok = self.cholesky(&hess, false);
+        self.hess = hess;
+        if !ok {
+            let gn = std::mem::take(&mut self.gauss_newton);
+            self.cholesky(&gn, true);
+            self.gauss_newton = gn;
+        }
+    }
+
+    /// Cholesky factor `L` (row-major, lower triangle) of `src` restricted to the free variables
+    /// (identity on the fixed ones) into `factor`. Without `substitute`, false if `src` is not
+    /// positive definite; with it, non-positive pivots become `1e-14` of the largest diagonal
+    /// entry.
+    fn cholesky(&mut self, src: &[f64], substitute: bool) -> bool {
         let nu = self.nu;
-        let mut h = std::mem::replace(&mut self.normal, DMatrix::zeros(0, 0));
+        let l = &mut self.factor;
         let mut scale = 0.0f64;
         for j in 0..nu {
-            let fj = self.free.contains(&j);
-            self.rhs[j] = if fj { -self.grad[j] } else { 0.0 };
             for k in 0..nu {
-                let fk = self.free.contains(&k);
-                h[(j, k)] = match (fj && fk, j == k) {
-                    (true, _) => self.hess[j * nu + k],
+                l[j * nu + k] = match (self.free[j] && self.free[k], j == k) {
+                    (true, _) => src[j * nu + k],
                     (false, true) => 1.0,
                     (false, false) => 0.0,
                 };
             }
-            scale = scale.max(h[(j, j)].abs());
+            scale = scale.max(l[j * nu + j].abs());
         }
         let tiny = 1e-14 * scale.max(f64::MIN_POSITIVE);
-        match Cholesky::new_with_substitute(h, tiny) {
-            Some(chol) => {
-                chol.solve_mut(&mut self.rhs);
-                self.normal = chol.unpack_dirty();
-                for j in 0..nu {
-                    self.step[j] = self.rhs[j];
+        for j in 0..nu {
+            let mut d = l[j * nu + j];
+            for k in 0..j {
+                d -= l[j * nu + k] * l[j * nu + k];
+            }
+            if d.is_nan() || d <= 0.0 {
+                if !substitute || d.is_nan() {
+                    return false;
                 }
+                d = tiny;
             }
-            None => {
-                // Only NaN gets here (checked inputs make it unreachable); take no step.
-                self.normal = DMatrix::zeros(nu, nu);
-                self.step.fill(0.0);
+            let d = d.sqrt();
+            l[j * nu + j] = d;
+            for i in j + 1..nu {
+                let mut v = l[i * nu + j];
+                for k in 0..j {
+                    v -= l[i * nu + k] * l[j * nu + k];
+                }
+                l[i * nu + j] = v / d;
             }
+        }
+        self.factored = true;
+        true
+    }
+
+    /// `step = M^{-1} rhs` with the factor of the last factorization (no step without one).
+    fn solve_rhs(&mut self) {
+        let nu = self.nu;
+        let l = &self.factor;
+        if !self.factored || l.iter().any(|v| v.is_nan()) {
+            self.step.fill(0.0);
+            return;
+        }
+        for j in 0..nu {
+            let mut v = self.rhs[j];
+            for k in 0..j {
+                v -= l[j * nu + k] * self.rhs[k];
+            }
+            self.rhs[j] = v / l[j * nu + j];
+        }
+        for j in (0..nu).rev() {
+            let mut v = self.rhs[j];
+            for k in j + 1..nu {
+                v -= l[k * nu + j] * self.rhs[k];
+            }
+            self.rhs[j] = v / l[j * nu + j];
+        }
+        for j in 0..nu {
+            self.step[j] = if self.free[j] { self.rhs[j] } else { 0.0 };
         }
     }
 }
@@ -585,6 +917,85 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn rollout_hessian_matches_finite_differences_of_the_jacobian() {
+        let (d, f) = unicycle();
+        for h in [1, 2, 4] {
+            let mut r = KoopmanRefiner::new(
+                d.clone(),
+                &f,
+                3,
+                h,
+                &[1.0; 3],
+                &[0.0; 2],
+                &[-1.0; 2],
+                &[1.0; 2],
+                5,
+            )
+            .unwrap();
+            let (x, u) = ([0.3, -0.2, 0.7], [0.4, -0.9]);
+            let mut hess = [0.0; 12];
+            r.rollout_hessian(&x, &u, &mut hess).unwrap();
+            let e = 1e-5;
+            for b in 0..2 {
+                let (mut up, mut um) = (u, u);
+                up[b] += e;
+                um[b] -= e;
+                let (mut jp, mut jm, mut o) = ([0.0; 6], [0.0; 6], [0.0; 3]);
+                r.rollout(&x, &up, &mut o, Some(&mut jp)).unwrap();
+                r.rollout(&x, &um, &mut o, Some(&mut jm)).unwrap();
+                for i in 0..3 {
+                    for a in 0..2 {
+                        let fd = (jp[i * 2 + a] - jm[i * 2 + a]) / (2.0 * e);
+                        let an = hess[(i * 2 + a) * 2 + b];
+                        assert!(
+                            (an - fd).abs() <= 1e-7 * (1.0 + fd.abs()),
+                            "H = {h}: d2 x{i} / du{a} du{b}: {an} vs {fd}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn newton_converges_on_unreachable_targets() {
+        // Targets far beyond what H holds within the bounds can reach: the residual stays large,
+        // where Gauss-Newton converges only linearly. Newton stops at a stationary point well
+        // before the cap, and no input of a grid does better.
+        let (d, f) = unicycle();
+        let (w, rho) = ([1.0, 1.0, 0.0], [0.002, 0.002]);
+        let (lo, hi) = ([-1.0, -3.0], [1.0, 3.0]);
+        for h in [1, 3] {
+            let mut r = KoopmanRefiner::new(d.clone(), &f, 3, h, &w, &rho, &lo, &hi, 20).unwrap();
+            for (x, t) in [
+                ([0.0, 0.0, 0.3], [0.05, 0.6, 0.0]),
+                ([0.2, -0.1, 1.2], [-0.3, 0.5, 0.0]),
+                ([0.0, 0.0, 0.0], [0.0, -0.4, 0.0]),
+            ] {
+                let mut u = [0.0; 2];
+                let info = r.refine(&x, &[0.3, 0.3], &t, &mut u).unwrap();
+                assert!(info.converged && info.iterations < 20, "H = {h}: {info:?}");
+                let n = 400;
+                let mut best = f64::INFINITY;
+                for a in 0..=n {
+                    for b in 0..=n {
+                        let uu = [
+                            lo[0] + a as f64 * (hi[0] - lo[0]) / n as f64,
+                            lo[1] + b as f64 * (hi[1] - lo[1]) / n as f64,
+                        ];
+                        let p = naive_rollout(&d, &f, &x, &uu, h);
+                        let c = (0..3).map(|i| w[i] * (p[i] - t[i]).powi(2)).sum::<f64>()
+                            + (0..2).map(|j| rho[j] * (uu[j] - 0.3).powi(2)).sum::<f64>();
+                        best = best.min(c);
+                    }
+                }
+                assert!(info.cost <= best + 1e-9, "H = {h}: {info:?} vs grid {best}");
+                assert!(info.cost > 1e-3, "the target must be out of reach");
             }
         }
     }

@@ -24,5 +24,6 @@ pub mod noise_sensitivity;
 pub mod online;
 pub mod sensitivity;
 pub mod spectrum;
+pub mod trust;
 
 pub use error::{KoopError, Result};

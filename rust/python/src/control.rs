@@ -6,10 +6,13 @@
 use std::sync::{Mutex, MutexGuard};
 
 use koopfast::control::KoopmanRefiner;
+use koopfast::trust::{positive_count, KoopmanLayer, LayerOptions, LayerStep, Reason, Trust};
 use numpy::PyUntypedArrayMethods;
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 
+use crate::model::PyFittedModel;
+use crate::sensitivity::PyNoiseSensitivity;
 use crate::{run, slice2, PyDictionary};
 
 fn vec1<'a>(a: &'a PyReadonlyArray1<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
@@ -24,12 +27,14 @@ struct State {
     inner: KoopmanRefiner,
     iterations: usize,
     cost: f64,
+    converged: bool,
 }
 
 /// The Koopman layer of the hierarchical controller: the input `u`, held for `horizon` holds,
 /// that brings the model's state closest to `target`,
 /// `u_hat = argmin_{lo <= u <= hi} sum_i w_i (x^(H)_i(x, u) - target_i)^2 + sum_j rho_j (u_j - u_o_j)^2`
-/// with `x^(0) = x`, `x^(k+1) = Psi([x^(k), u]) F`, by projected Gauss-Newton.
+/// with `x^(0) = x`, `x^(k+1) = Psi([x^(k), u]) F`, by projected Newton (the dictionary's
+/// second derivatives).
 ///
 /// `F` (Q, nx), `weights` (nx,), `rho` (nu,), `bounds` (nu, 2) as `[lo, hi]` rows.
 #[pyclass(module = "koopfast._core", name = "KoopmanRefiner", frozen)]
@@ -98,6 +103,7 @@ impl PyRefiner {
                 inner,
                 iterations: 0,
                 cost: f64::NAN,
+                converged: false,
             }),
             nx,
             nu,
@@ -123,6 +129,7 @@ impl PyRefiner {
                 let info = st.inner.refine(xs, us, ts, u)?;
                 st.iterations = info.iterations;
                 st.cost = info.cost;
+                st.converged = info.converged;
                 Ok(())
             })?;
         }
@@ -165,7 +172,14 @@ impl PyRefiner {
         Ok((out, jac))
     }
 
-    /// Gauss-Newton iterations of the last `refine` (by any thread).
+    /// Whether the last `refine` (by any thread) converged (not stopped by the iteration cap or
+    /// a failed line search).
+    #[getter]
+    fn last_converged(&self) -> bool {
+        self.lock().converged
+    }
+
+    /// Newton iterations of the last `refine` (by any thread).
     #[getter]
     fn last_iterations(&self) -> usize {
         self.lock().iterations
@@ -193,7 +207,225 @@ impl PyRefiner {
     }
 }
 
+/// One step of the Koopman layer: what it applied and why.
+#[pyclass(module = "koopfast._core", name = "LayerStep", frozen)]
+pub(crate) struct PyLayerStep {
+    u: Vec<f64>,
+    refined: Vec<f64>,
+    std: Vec<f64>,
+    step: LayerStep,
+}
+
+#[pymethods]
+impl PyLayerStep {
+    /// The applied input (nu,).
+    #[getter]
+    fn u<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.u)
+    }
+    /// The refinement `u*` of the (corrected) model (nu,); `u_o` where it was not run.
+    #[getter]
+    fn refined<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.refined)
+    }
+    /// The band's standard deviation of `u*` (nu,); 0 without a band.
+    #[getter]
+    fn std<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.std)
+    }
+    /// 'trusted', 'shrunk' or 'fallback'.
+    #[getter]
+    fn status(&self) -> &'static str {
+        self.step.status.name()
+    }
+    /// Why it shrank or fell back: 'band', 'support', 'model', 'numerical'; None if trusted.
+    #[getter]
+    fn reason(&self) -> Option<&'static str> {
+        match self.step.reason {
+            Reason::None => None,
+            r => Some(r.name()),
+        }
+    }
+    /// Newton iterations of the refinement (0 where it was not run).
+    #[getter]
+    fn iterations(&self) -> usize {
+        self.step.iterations
+    }
+    /// Whether the refinement converged (False where it was not run).
+    #[getter]
+    fn converged(&self) -> bool {
+        self.step.converged
+    }
+    /// Cost at `u*` (NaN where the refinement was not run).
+    #[getter]
+    fn cost(&self) -> f64 {
+        self.step.cost
+    }
+    fn __repr__(&self) -> String {
+        format!(
+            "LayerStep(status={:?}, reason={:?}, u={:?}, refined={:?}, std={:?}, iterations={}, \
+             converged={})",
+            self.step.status.name(),
+            self.step.reason.name(),
+            self.u,
+            self.refined,
+            self.std,
+            self.step.iterations,
+            self.step.converged
+        )
+    }
+}
+
+/// The Koopman layer built in the core from a fitted model and, optionally, its correction
+/// (`F = (K - dK) B`), with the trust checks (`trust='band'`) or without (`None`).
+#[pyclass(module = "koopfast._core", name = "KoopmanLayer", frozen)]
+pub(crate) struct PyKoopmanLayer {
+    inner: Mutex<KoopmanLayer>,
+    nx: usize,
+    nu: usize,
+    horizon: usize,
+    trust: Trust,
+    n_members: usize,
+    model_fallback: Option<String>,
+    support: Option<(Vec<f64>, Vec<f64>)>,
+}
+
+#[pymethods]
+impl PyKoopmanLayer {
+    #[new]
+    #[pyo3(signature = (model, correction, weights, rho, bounds, horizon, iters, trust))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>,
+        model: PyRef<'_, PyFittedModel>,
+        correction: Option<PyRef<'_, PyNoiseSensitivity>>,
+        weights: PyReadonlyArray1<'_, f64>,
+        rho: PyReadonlyArray1<'_, f64>,
+        bounds: PyReadonlyArray2<'_, f64>,
+        horizon: i64,
+        iters: i64,
+        trust: Option<&str>,
+    ) -> PyResult<Self> {
+        let b = bounds.shape();
+        if b[1] != 2 {
+            return Err(crate::ShapeError::new_err(format!(
+                "bounds must be (nu, 2) rows [lo, hi], got shape {b:?}"
+            )));
+        }
+        let bs = slice2(&bounds, "bounds")?;
+        let lo: Vec<f64> = bs.iter().step_by(2).copied().collect();
+        let hi: Vec<f64> = bs.iter().skip(1).step_by(2).copied().collect();
+        let (w, r) = (vec1(&weights, "weights")?, vec1(&rho, "rho")?);
+        let m = model.inner.clone();
+        let corr = correction.as_ref().map(|c| c.core());
+        let layer = run(py, || {
+            let opts = LayerOptions {
+                weights: w,
+                rho: r,
+                lo: &lo,
+                hi: &hi,
+                horizon: positive_count("horizon", horizon)?,
+                iters: positive_count("iters", iters)?,
+                trust: Trust::parse(trust)?,
+            };
+            KoopmanLayer::new(&m, corr, &opts)
+        })?;
+        Ok(PyKoopmanLayer {
+            nx: layer.nx(),
+            nu: layer.nu(),
+            horizon: layer.horizon(),
+            trust: layer.trust(),
+            n_members: layer.n_members(),
+            model_fallback: layer.model_fallback().map(str::to_string),
+            support: layer.support().map(|(a, b)| (a.to_vec(), b.to_vec())),
+            inner: Mutex::new(layer),
+        })
+    }
+
+    /// One control step: the `LayerStep` at state `x` (nx,), nominal input `u_o` (nu,) and
+    /// target (nx,).
+    fn step(
+        &self,
+        py: Python<'_>,
+        x: PyReadonlyArray1<'_, f64>,
+        u_o: PyReadonlyArray1<'_, f64>,
+        target: PyReadonlyArray1<'_, f64>,
+    ) -> PyResult<PyLayerStep> {
+        let (xs, us, ts) = (vec1(&x, "x")?, vec1(&u_o, "u_o")?, vec1(&target, "target")?);
+        let nu = self.nu;
+        let (mut u, mut refined, mut std) = (vec![0.0; nu], vec![0.0; nu], vec![0.0; nu]);
+        let step = run(py, || {
+            let mut l = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+            l.step(xs, us, ts, &mut u, &mut refined, &mut std)
+        })?;
+        Ok(PyLayerStep {
+            u,
+            refined,
+            std,
+            step,
+        })
+    }
+
+    /// The (corrected) model's state after holding `u` (nu,) for `horizon` holds from `x`.
+    fn rollout<'py>(
+        &self,
+        py: Python<'py>,
+        x: PyReadonlyArray1<'py, f64>,
+        u: PyReadonlyArray1<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let (xs, us) = (vec1(&x, "x")?, vec1(&u, "u")?);
+        let mut out = vec![0.0; self.nx];
+        run(py, || {
+            let mut l = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+            l.refiner_mut().rollout(xs, us, &mut out, None)
+        })?;
+        Ok(PyArray1::from_vec(py, out))
+    }
+
+    /// 'band' or None.
+    #[getter]
+    fn trust(&self) -> Option<&'static str> {
+        match self.trust {
+            Trust::None => None,
+            Trust::Band => Some("band"),
+        }
+    }
+    /// Band members the trust checks use (0 for the plain layer).
+    #[getter]
+    fn n_members(&self) -> usize {
+        self.n_members
+    }
+    /// Why every step falls back to `u_o` (the model check), or None.
+    #[getter]
+    fn model_fallback(&self) -> Option<String> {
+        self.model_fallback.clone()
+    }
+    /// Per-feature `(lo, hi)` (Q,) of the training data's features, or None.
+    #[getter]
+    fn support<'py>(&self, py: Python<'py>) -> Option<Range<'py>> {
+        self.support
+            .as_ref()
+            .map(|(a, b)| (PyArray1::from_slice(py, a), PyArray1::from_slice(py, b)))
+    }
+    #[getter]
+    fn nx(&self) -> usize {
+        self.nx
+    }
+    #[getter]
+    fn nu(&self) -> usize {
+        self.nu
+    }
+    #[getter]
+    fn horizon(&self) -> usize {
+        self.horizon
+    }
+}
+
+type Range<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>);
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyRefiner>()?;
+    m.add_class::<PyKoopmanLayer>()?;
+    m.add_class::<PyLayerStep>()?;
     Ok(())
 }

@@ -23,6 +23,11 @@ impl PyNoiseSensitivity {
     pub fn new(model: Arc<FittedModel>, inner: NoiseSensitivity) -> Self {
         PyNoiseSensitivity { model, inner }
     }
+
+    /// The core estimate (for the Koopman layer built from it).
+    pub(crate) fn core(&self) -> &NoiseSensitivity {
+        &self.inner
+    }
 }
 
 fn method(m: &str, n_modes: Option<usize>) -> PyResult<ErrorMethod> {

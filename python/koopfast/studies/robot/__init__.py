@@ -15,8 +15,9 @@ A simulated ROSbot 2.0 (:mod:`koopfast.systems.rosbot`) stands in for the paper'
   (``Ideal``: its model is fitted to the same protocol run on the ideal unicycle, no robot data);
   ``Nominal`` (K from the clean data), ``Noisy`` (K from noisy data), ``Proposed`` (noisy K
   corrected by ``NoiseSensitivity``, once per estimator: the library's default and the paper's
-  second-order form). The layer holds the input for ``H = 3`` holds and aims at the reference
-  ``H`` holds ahead, with position-only weights.
+  second-order form), with the trust layer (``trust="band"``, the default); ``Proposed (plain)``
+  is the paper's plain correction (``trust=None``). The layer holds the input for ``H = 3`` holds
+  and aims at the reference ``H`` holds ahead, with position-only weights.
 * Test: a reference path (the paper's semicircle ``[sin(2 pi t / T), 1 - cos(2 pi t / T)]`` for
   ``T / 2``, ``T = 20 s``, by default), 10 trials (initial offset and process-noise seed per
   trial, the same for every controller and draw).
@@ -24,7 +25,9 @@ A simulated ROSbot 2.0 (:mod:`koopfast.systems.rosbot`) stands in for the paper'
   ``u(K_noisy) - u(K_noisy - dK)`` at the states, nominal inputs and targets of the Nominal runs
   (the same points for every draw, so the true error splits exactly into its mean over the noise
   draws, the systematic part, and the rest, the random part; paper Fig. 6), and the trajectory
-  MSE in x and y of every controller (paper Fig. 7), as mean and standard deviation over draws.
+  MSE in x and y of every controller (paper Fig. 7), as mean and standard deviation over draws,
+  and every noisy controller's per-draw MSE relative to Kanayama's (mean and worst draw) with the
+  trust layer's decisions (how often it shrank or fell back).
 
 Modules: :mod:`.config` (plants and settings), :mod:`.trials` (seeds, controllers, one noise
 draw), :mod:`.tables` (summaries, decomposition, checks), :mod:`.figures`, :mod:`.text` (the
@@ -60,8 +63,10 @@ from .figures import (
 from .tables import checks, decompose, explained, summarize
 from .text import report_markdown
 from .trials import (
+    DECISIONS,
     INPUTS,
     NOISE_FREE,
+    PLAIN,
     PROPOSED,
     DrawTask,
     controller,
@@ -75,8 +80,10 @@ from .trials import (
 )
 
 __all__ = [
+    "DECISIONS",
     "INPUTS",
     "NOISE_FREE",
+    "PLAIN",
     "PLANTS",
     "PROPOSED",
     "DrawTask",
@@ -181,7 +188,8 @@ def write_outputs(
     results: dict, out: str | Path, figures: bool = True, command: str | None = None
 ) -> dict:
     """Writes ``results.json``, ``input_error.csv``, ``trajectory.csv``, ``decomposition.csv``,
-    ``report.md`` and the PNG figures into ``out``; returns the summary."""
+    ``relative.csv`` (each noisy controller against Kanayama, per draw, and the trust layer's
+    decisions), ``report.md`` and the PNG figures into ``out``; returns the summary."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(results)
@@ -196,6 +204,8 @@ def write_outputs(
                 e: explained(d["estimated"][e], d["true"]).tolist() for e in d["estimated"]
             },
             "dF_relative_error": d["dF_relative_error"],
+            "plain_trajectory_mse": {k: np.asarray(v).tolist() for k, v in d["plain"].items()},
+            "decisions": d["decisions"],
         }
         for d in results["draws"]
     ]
@@ -221,6 +231,7 @@ def write_outputs(
     rp.write_csv(out / "input_error.csv", summary["input_error"])
     rp.write_csv(out / "trajectory.csv", summary["trajectory"])
     rp.write_csv(out / "decomposition.csv", summary["decomposition"])
+    rp.write_csv(out / "relative.csv", summary["relative"])
     figs = {}
     if figures:
         for fname, fn in (
@@ -254,5 +265,6 @@ def main(args: argparse.Namespace) -> int:
     )
     print(rp.text_table(summary["trajectory"]), file=sys.stderr)
     print(rp.text_table(summary["input_error"]), file=sys.stderr)
+    print(rp.text_table(summary["relative"]), file=sys.stderr)
     print(f"report: {out / 'report.md'}")
     return 0

@@ -28,9 +28,7 @@ _CTRL_COLORS = {
 
 
 def _label(row) -> str:
-    return (
-        f"{PROPOSED} [{row['estimator']}]" if row["controller"] == PROPOSED else row["controller"]
-    )
+    return f"{row['controller']} [{row['estimator']}]" if row["estimator"] else row["controller"]
 
 
 def figure_input_error(summary: dict, estimators):

@@ -8,9 +8,12 @@ import math
 import numpy as np
 
 from .config import RobotStudyConfig
-from .trials import INPUTS, NOISE_FREE, PROPOSED
+from .trials import DECISIONS, INPUTS, NOISE_FREE, PLAIN, PROPOSED
 
-__all__ = ["checks", "decompose", "explained", "find_row", "summarize"]
+__all__ = ["checks", "decompose", "explained", "find_row", "relative", "summarize"]
+
+#: Issue 15's guarantee: no draw worse than this multiple of Kanayama's trajectory MSE.
+WORST_VS_KANAYAMA = 1.25
 
 
 def decompose(true: np.ndarray) -> dict:
@@ -113,7 +116,57 @@ def summarize(results: dict) -> dict:
         for name, key in [("Noisy", "Noisy")] + [(PROPOSED, e) for e in ests]:
             runs = np.array([d["trajectory_mse"][key] for d in lv])  # (D, trials, 2)
             traj_rows.append(_traj_row(c, name, "" if name == "Noisy" else key, plant, runs))
-    return {"input_error": du_rows, "trajectory": traj_rows, "decomposition": dec_rows}
+        for e in ests:
+            runs = np.array([d["plain"][e] for d in lv])
+            traj_rows.append(_traj_row(c, PLAIN, e, plant, runs))
+    return {
+        "input_error": du_rows,
+        "trajectory": traj_rows,
+        "decomposition": dec_rows,
+        "relative": relative(results),
+    }
+
+
+def relative(results: dict) -> list[dict]:
+    """Per noise level and noisy controller: the per-draw trajectory MSE (x + y, mean over test
+    trials) over Kanayama's, as mean, worst and best over draws and the draws within
+    :data:`WORST_VS_KANAYAMA`; the share of steps of each decision (:data:`DECISIONS`), the share
+    of the refinement that shrunk steps kept, and the Newton iterations of the refinements."""
+    cfg: RobotStudyConfig = results["config"]
+    kan = float(np.mean([t.mse().sum() for t in results["base"]["Kanayama"]]))
+    rows = []
+    for c in cfg.noise_levels:
+        lv = [d for d in results["draws"] if d["c"] == float(c)]
+        # (controller, estimator, where its per-trial MSEs are, its key in "decisions")
+        ctrls: list[tuple[str, str, tuple[str, str], str]] = [
+            ("Noisy", "", ("trajectory_mse", "Noisy"), "Noisy")
+        ]
+        for e in results["estimators"]:
+            ctrls.append((PROPOSED, e, ("trajectory_mse", e), e))
+            ctrls.append((PLAIN, e, ("plain", e), f"{PLAIN} [{e}]"))
+        for name, est, (part, key), dkey in ctrls:
+            ratio = np.array([np.mean(np.sum(d[part][key], axis=1)) / kan for d in lv])
+            row = {
+                "c": float(c),
+                "controller": name,
+                "estimator": est,
+                "plant": cfg.plant,
+                "mean_vs_kanayama": float(ratio.mean()),
+                "worst_vs_kanayama": float(ratio.max()),
+                "best_vs_kanayama": float(ratio.min()),
+                "draws_within": f"{int(np.sum(ratio <= WORST_VS_KANAYAMA))}/{ratio.size}",
+            }
+            dec = [d["decisions"][dkey] for d in lv]
+            steps = sum(x["steps"] for x in dec)
+            for k in DECISIONS:
+                row[k] = sum(x["counts"][k] for x in dec) / steps
+            kept = [x["kept_when_shrunk"] for x in dec if math.isfinite(x["kept_when_shrunk"])]
+            row["kept_when_shrunk"] = float(np.mean(kept)) if kept else math.nan
+            row["iterations_mean"] = float(np.mean([x["iterations_mean"] for x in dec]))
+            row["iterations_max"] = int(max(x["iterations_max"] for x in dec))
+            row["converged"] = float(np.mean([x["converged"] for x in dec]))
+            rows.append(row)
+    return rows
 
 
 def _traj_row(c, name, est, plant, m: np.ndarray, draws_vary: bool = True) -> dict:
@@ -183,6 +236,29 @@ def checks(results: dict, summary: dict) -> list[dict]:
                 p["mse_xy"] / nom,
                 p["mse_xy"] <= 1.5 * nom,
                 f"Proposed {p['mse_xy']:.3g}, Nominal {nom:.3g}",
+            )
+    # Issue 15: the trust layer does no harm in any draw, and keeps the benefit at low noise.
+    rel = summary["relative"]
+    mean_targets = {0.25: 0.6 if cfg.plant == "degraded" else 0.7}
+    if cfg.plant != "degraded":
+        mean_targets[0.5] = 1.0
+    for c in cfg.noise_levels:
+        r = find_row(rel, c=c, controller=PROPOSED, estimator=default)
+        add(
+            f"Proposed [{default}] <= {WORST_VS_KANAYAMA} x Kanayama in every draw, c={c:g}",
+            r["worst_vs_kanayama"],
+            r["worst_vs_kanayama"] <= WORST_VS_KANAYAMA,
+            f"worst draw {r['worst_vs_kanayama']:.3g}, mean {r['mean_vs_kanayama']:.3g}, "
+            f"{r['draws_within']} draws within",
+        )
+        if c in mean_targets:
+            need = mean_targets[c]
+            add(
+                f"Proposed [{default}] mean over draws <= {need} x Kanayama, c={c:g}",
+                r["mean_vs_kanayama"],
+                r["mean_vs_kanayama"] <= need,
+                f"mean {r['mean_vs_kanayama']:.3g}, best {r['best_vs_kanayama']:.3g}, worst "
+                f"{r['worst_vs_kanayama']:.3g}",
             )
     for r in du:
         if r["estimator"] != default:

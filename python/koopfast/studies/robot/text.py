@@ -119,7 +119,44 @@ def report_markdown(results, summary, chk, figs, command) -> str:
             ],
         )
     )
-    lines.append("\n### Checks (issue 10 targets; means over draws)\n")
+    lines.append("\n### Against Kanayama, per noise draw, and the trust layer's decisions\n")
+    lines.append(
+        "Per draw: the trajectory MSE (x + y, mean over the test trials) over Kanayama's; mean, "
+        "worst and best over the draws, and the draws within 1.25 x Kanayama. Proposed uses the "
+        "trust layer (`trust='band'`): per input the refinement u* - u_o is soft-thresholded at "
+        "2 standard deviations of the band members' refinements (one Newton step of each "
+        "member's model from u*); it falls back to u_o where the rollout leaves the per-feature "
+        "range of the training data (support) or where G_dec lost directions (model). "
+        "`Proposed (plain)` is the paper's correction without it. The decision columns are "
+        "shares of all test steps; `kept` is the mean share of the refinement the shrunk steps "
+        "kept; `iters` the Newton iterations of the refinement (mean, max) and `conv` the share "
+        "of refinements that converged.\n"
+    )
+    lines.append(
+        rp.markdown_table(
+            summary["relative"],
+            [
+                "c",
+                "controller",
+                "estimator",
+                ("mean_vs_kanayama", "mean / Kanayama"),
+                ("worst_vs_kanayama", "worst draw"),
+                ("best_vs_kanayama", "best draw"),
+                ("draws_within", "draws <= 1.25"),
+                "trusted",
+                "shrunk",
+                ("fallback: band", "fallback band"),
+                ("fallback: support", "fallback support"),
+                ("fallback: model", "fallback model"),
+                ("fallback: numerical", "fallback numerical"),
+                ("kept_when_shrunk", "kept"),
+                ("iterations_mean", "iters"),
+                ("iterations_max", "max iters"),
+                ("converged", "conv"),
+            ],
+        )
+    )
+    lines.append("\n### Checks (issue 10 and issue 15 targets)\n")
     lines.append(rp.markdown_table(chk, ["criterion", "value", "pass", "detail"]))
     misses = [r for r in chk if not r["pass"]]
     if misses:

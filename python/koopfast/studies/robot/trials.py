@@ -17,11 +17,14 @@ from ...systems.rosbot import Rosbot, RosbotParams
 from .config import RobotStudyConfig, dictionary, plant_params, reference
 
 __all__ = [
+    "DECISIONS",
     "INPUTS",
     "NOISE_FREE",
+    "PLAIN",
     "PROPOSED",
     "DrawTask",
     "controller",
+    "decisions",
     "estimator_order",
     "fit",
     "refine_all",
@@ -34,17 +37,27 @@ __all__ = [
 #: Controllers whose runs do not depend on the training noise.
 NOISE_FREE = ("Kanayama", "Ideal", "Nominal")
 PROPOSED = "Proposed"
+#: The paper's plain correction (no trust layer), beside Proposed.
+PLAIN = "Proposed (plain)"
+#: What a trust-layer step can report, as ``status`` or ``status: reason``.
+DECISIONS = (
+    "trusted",
+    "shrunk",
+    "fallback: band",
+    "fallback: support",
+    "fallback: model",
+    "fallback: numerical",
+)
 INPUTS = ("v", "omega")
 
 
 def sensitivity(model: EDMDc, noise, estimator: str) -> tuple[NoiseSensitivity, str]:
-    """``NoiseSensitivity`` with ``estimator`` ("default" = the library's default), and the name
-    of the estimator actually used."""
-    # No band is needed here (the study scores the estimate itself).
+    """``NoiseSensitivity`` with ``estimator`` ("default" = the library's default) and the
+    library's default band (the trust layer uses it), and the name of the estimator used."""
     if estimator == "default":
-        sens = NoiseSensitivity(model, noise, n_samples=0, n_blocks=1)
+        sens = NoiseSensitivity(model, noise)
     else:
-        sens = NoiseSensitivity(model, noise, estimator=estimator, n_samples=0, n_blocks=1)
+        sens = NoiseSensitivity(model, noise, estimator=estimator)
     return sens, str(sens.estimator_)
 
 
@@ -76,7 +89,9 @@ def run_trials(ctrl, params: RosbotParams, ref: Reference, cases) -> list[Trajec
     return [track(Rosbot(params, rng=np.random.default_rng(ss)), ctrl, ref, p0) for p0, ss in cases]
 
 
-def controller(model, cfg: RobotStudyConfig, correction=None, name=None) -> KoopmanController:
+def controller(
+    model, cfg: RobotStudyConfig, correction=None, name=None, trust: str | None = "band"
+) -> KoopmanController:
     return KoopmanController(
         model,
         correction,
@@ -85,8 +100,35 @@ def controller(model, cfg: RobotStudyConfig, correction=None, name=None) -> Koop
         bounds=cfg.bounds,
         horizon=cfg.horizon,
         iters=cfg.iters,
+        trust=trust,
         name=name,
     )
+
+
+def decisions(runs: list[Trajectory]) -> dict:
+    """Steps of the runs per decision (:data:`DECISIONS`), the share of the refinement the
+    shrunk steps kept (mean over those steps and inputs of ``|u - u_o| / |u* - u_o|``), and the
+    refinements' Newton iterations (mean, max) and convergence share."""
+    counts = dict.fromkeys(DECISIONS, 0)
+    kept = []
+    for t in runs:
+        assert t.status is not None and t.reason is not None and t.refined is not None
+        for k, (s, r) in enumerate(zip(t.status, t.reason, strict=True)):
+            counts[f"{s}: {r}" if r and s == "fallback" else str(s)] += 1
+            if s == "shrunk":
+                d = t.refined[k] - t.nominal[k]
+                ok = np.abs(d) > 0
+                kept.extend(np.abs(t.commands[k] - t.nominal[k])[ok] / np.abs(d[ok]))
+    its = np.concatenate([t.iterations for t in runs if t.iterations is not None])
+    conv = np.concatenate([t.converged for t in runs if t.converged is not None])
+    return {
+        "counts": counts,
+        "steps": int(its.size),
+        "kept_when_shrunk": float(np.mean(kept)) if kept else float("nan"),
+        "iterations_mean": float(its.mean()),
+        "iterations_max": int(its.max()),
+        "converged": float(conv.mean()),
+    }
 
 
 def refine_all(ctrl: KoopmanController, points: dict) -> np.ndarray:
@@ -147,21 +189,32 @@ def run_draw(task: DrawTask) -> dict:
         "c": task.c,
         "draw": task.draw,
         "requested": requested,
-        "trajectory_mse": {"Noisy": [t.mse() for t in run_trials(c_noisy, params, ref, cases)]},
+        "trajectory_mse": {},
         "true": u_noisy - task.u_clean,
         "estimated": {},
         "dF_relative_error": {},
         "delta_koopman": {},
         "k_noisy": noisy.koopman_operator_,
         "paths": {},
+        "decisions": {},
+        "plain": {},
     }
-    out["paths"]["Noisy"] = run_trials(c_noisy, params, ref, cases[:1])[0].poses
+    noisy_runs = run_trials(c_noisy, params, ref, cases)
+    out["trajectory_mse"]["Noisy"] = [t.mse() for t in noisy_runs]
+    out["decisions"]["Noisy"] = decisions(noisy_runs)
+    out["paths"]["Noisy"] = noisy_runs[0].poses
     for used, s in sens.items():
         ctrl = controller(noisy, cfg, s, name=f"{PROPOSED} [{used}]")
         runs = run_trials(ctrl, params, ref, cases)
         out["trajectory_mse"][used] = [t.mse() for t in runs]
+        out["decisions"][used] = decisions(runs)
         out["paths"][used] = runs[0].poses
-        out["estimated"][used] = u_noisy - refine_all(ctrl, task.points)
+        # The paper's plain correction: its own row, and the input-error estimate of Fig. 6.
+        plain = controller(noisy, cfg, s, name=f"{PLAIN} [{used}]", trust=None)
+        plain_runs = run_trials(plain, params, ref, cases)
+        out["plain"][used] = [t.mse() for t in plain_runs]
+        out["decisions"][f"{PLAIN} [{used}]"] = decisions(plain_runs)
+        out["estimated"][used] = u_noisy - refine_all(plain, task.points)
         out["delta_koopman"][used] = s.delta_koopman_
         out["dF_relative_error"][used] = float(
             np.linalg.norm(s.delta_koopman_[:, sel] - dk_true[:, sel])
