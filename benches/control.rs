@@ -5,6 +5,12 @@
 //! integrated at 100 Hz; dictionary `Trigonometric(angles = [theta], multipliers = [v, omega])`
 //! (Q = 12). Weights (1, 1, 0) on (x, y, theta), rho = 0.002, bounds [-1, 1] x [-3, 3].
 //!
+//! `koopman_layer`: one control step of the Koopman layer built from a fitted model and its
+//! deconvolved correction (`KoopmanLayer::step`, H = 3), the plain correction (`trust = None`)
+//! against the trust layer (`trust = band`: the support check and one Newton step of each of
+//! the 20 jackknife members), on the same model and the same steps: the model is fitted to the
+//! same protocol with uniform noise U[0, 0.5] x U[0, 1] on x, y (the robot study's c = 0.5).
+//!
 //! Run: `cargo bench --bench control`.
 
 use std::hint::black_box;
@@ -16,6 +22,10 @@ use koopfast::data::{Data, Trajectory};
 use koopfast::dictionary::{AnyDictionary, Dictionary, Trigonometric};
 use koopfast::edmd;
 use koopfast::linalg::Regularization;
+use koopfast::model::{Estimator, Features, FittedModel};
+use koopfast::noise::NoiseModel;
+use koopfast::noise_sensitivity::SensitivityOptions;
+use koopfast::trust::{KoopmanLayer, LayerOptions, Trust};
 
 mod common;
 use common::Lcg;
@@ -122,5 +132,90 @@ fn bench_refine(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_refine);
+fn bench_layer(c: &mut Criterion) {
+    let dict: AnyDictionary = Trigonometric::new(5, vec![2], vec![3, 4]).unwrap().into();
+    let mut rng = Lcg(11);
+    let noisy: Vec<(Vec<f64>, Vec<f64>)> = training()
+        .into_iter()
+        .map(|(mut x, u)| {
+            for row in x.chunks_mut(3) {
+                row[0] += rng.uniform(0.0, 0.5);
+                row[1] += rng.uniform(0.0, 1.0);
+            }
+            (x, u)
+        })
+        .collect();
+    let ts = noisy
+        .iter()
+        .map(|(x, u)| Trajectory {
+            x,
+            u,
+            len: x.len() / 3,
+        })
+        .collect();
+    let data = Data::new(3, 2, ts).unwrap();
+    let model = FittedModel::fit(
+        Features::Dictionary(dict),
+        &data,
+        Regularization::Pinv { rcond: 1e-12 },
+    )
+    .unwrap();
+    let noise = NoiseModel::Uniform {
+        low: vec![0.0; 3],
+        high: vec![0.5, 1.0, 0.0],
+    };
+    let sens = model
+        .noise_sensitivity(
+            &noise,
+            &SensitivityOptions {
+                estimator: Estimator::Deconvolved,
+                n_samples: 0,
+                seed: 0,
+                n_blocks: 20,
+                gap_tol: 1e-8,
+            },
+        )
+        .unwrap();
+    let mut group = c.benchmark_group("koopman_layer");
+    group.measurement_time(Duration::from_secs(3));
+    let mut rng = Lcg(3);
+    let cases: Vec<([f64; 3], [f64; 2], [f64; 3])> = (0..16)
+        .map(|i| {
+            let a = 0.2 * i as f64;
+            let x = [a.sin() + 0.02, 1.0 - a.cos() - 0.02, a + 0.05];
+            let uo = [rng.uniform(0.2, 0.5), rng.uniform(0.0, 0.6)];
+            // the reference three holds ahead on the semicircle (v = omega = 0.314)
+            let b = a + 3.0 * 0.1 * 0.314;
+            (x, uo, [b.sin(), 1.0 - b.cos(), b])
+        })
+        .collect();
+    for (name, trust) in [("plain", Trust::None), ("trust", Trust::Band)] {
+        let opts = LayerOptions {
+            weights: &[1.0, 1.0, 0.0],
+            rho: &[0.002, 0.002],
+            lo: &[-1.0, -3.0],
+            hi: &[1.0, 3.0],
+            horizon: 3,
+            iters: 20,
+            trust,
+        };
+        let mut layer = KoopmanLayer::new(&model, Some(&sens), &opts).unwrap();
+        let (mut u, mut refined, mut std) = ([0.0; 2], [0.0; 2], [0.0; 2]);
+        let mut k = 0usize;
+        group.bench_function(format!("H=3_{name}"), |b| {
+            b.iter(|| {
+                let (x, uo, t) = &cases[k % cases.len()];
+                k += 1;
+                black_box(
+                    layer
+                        .step(black_box(x), uo, t, &mut u, &mut refined, &mut std)
+                        .unwrap(),
+                );
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_refine, bench_layer);
 criterion_main!(benches);
