@@ -32,6 +32,8 @@ __all__ = [
     "KoopmanRefiner",
     "Deconvolution",
     "DeconvolvedAccumulator",
+    "NoiseEstimate",
+    "NoiseEstimateAccumulator",
     "fit_deconvolved",
     "set_memory_limit",
     "memory_limit",
@@ -410,7 +412,7 @@ class NoiseEstimate:
 
 @final
 class NoiseEstimateAccumulator:
-    def __init__(self, nx: int, nu: int, order: int) -> None: ...
+    def __new__(cls, nx: int, nu: int, order: int) -> NoiseEstimateAccumulator: ...
     def accumulate(self, xs: list[_F64], us: list[_F64]) -> None: ...
     def merge(self, other: NoiseEstimateAccumulator) -> None: ...
     @property
