@@ -350,6 +350,80 @@ def test_interrupted_run_leaves_no_complete_marker(tmp_path, monkeypatch, study_
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
 
 
+def test_interrupted_rerun_leaves_no_old_report(tmp_path, monkeypatch, study_dir):
+    # issue 17: a rerun into a finished folder, interrupted after writing new results, left them
+    # beside the old report
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("results.json", "report.md", "trials.csv"):
+        (out / name).write_bytes((study_dir[0] / name).read_bytes())
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(vdp, "_write_figures", boom)
+    rc = main(["study", "vdp", "--out", str(out), *SMALL, "--workers", "1", "--no-progress"])
+    assert rc == 130
+    assert not (out / "results.json").exists() and not (out / "report.md").exists()
+
+
+def test_bad_scheduler_creates_no_folder(tmp_path, capsys):
+    # issue 17: the output folder was created before the address was refused
+    for study in ("vdp", "all"):
+        out = tmp_path / study
+        rc = main(["study", study, "--out", str(out), "--scheduler", "not a url", "--quick"])
+        err = capsys.readouterr().err
+        assert rc == 2 and "not a scheduler address" in err, err
+        assert not out.exists()
+
+
+SIGTERM_CHILD = """
+import os, sys, time
+from koopfast.studies import executors
+
+def slow(i):
+    with open(os.path.join(sys.argv[1], f"pid{i}"), "w") as f:
+        f.write(str(os.getpid()))
+    time.sleep(60)
+
+if __name__ == "__main__":
+    from koopfast.cli import _terminate_as_interrupt
+    _terminate_as_interrupt()
+    try:
+        executors.run_tasks(slow, [0, 1], workers=2, threads_per_worker=1)
+    except KeyboardInterrupt:
+        print("interrupted")
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="signals and /proc are Linux's")
+def test_sigterm_stops_the_pool_workers(tmp_path):
+    # issue 17: kill -TERM of the CLI mid-run left its pool workers running
+    import signal
+    import time
+
+    script = tmp_path / "child.py"
+    script.write_text(SIGTERM_CHILD)
+    p = subprocess.Popen(
+        [sys.executable, str(script), str(tmp_path)], stdout=subprocess.PIPE, text=True
+    )
+    deadline = time.monotonic() + 60
+    while len(list(tmp_path.glob("pid*"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    pids = [int(f.read_text()) for f in tmp_path.glob("pid*")]
+    assert len(pids) == 2
+    p.send_signal(signal.SIGTERM)
+    out, _ = p.communicate(timeout=30)
+    assert "interrupted" in out
+    deadline = time.monotonic() + 10
+    while any(Path(f"/proc/{pid}").exists() for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = [pid for pid in pids if Path(f"/proc/{pid}").exists()]
+    for pid in alive:
+        os.kill(pid, signal.SIGKILL)
+    assert not alive, f"workers {alive} outlived the interrupted parent"
+
+
 # -- report helpers -------------------------------------------------------------------------------
 def test_atomic_writes_keep_the_old_file_on_failure(tmp_path):
     p = tmp_path / "a.json"

@@ -256,14 +256,14 @@ class FittedModel:
     def noise_sensitivity(
         self,
         noise: NoiseModel,
-        estimator: str = "deconvolved",
-        n_samples: int = 32,
-        seed: int = 0,
-        n_blocks: int = 20,
-        gap_tol: float = 1e-8,
+        estimator: str,
+        n_samples: int,
+        seed: int,
+        n_blocks: int,
+        gap_tol: float,
     ) -> NoiseSensitivity: ...
     def deconvolved_sensitivity(
-        self, deconvolution: Deconvolution, gap_tol: float = 1e-8
+        self, deconvolution: Deconvolution, noise: NoiseModel, gap_tol: float
     ) -> NoiseSensitivity: ...
     def paper_tensors(self, max_q: int = 24) -> tuple[_C128, _C128, _C128]: ...
 
@@ -302,15 +302,17 @@ class Deconvolution:
     def n_dropped(self) -> int: ...
     @property
     def n_pairs(self) -> int: ...
+    @property
+    def note(self) -> str | None: ...
 
 def fit_deconvolved(
     dictionary: Dictionary,
     xs: list[_F64],
     us: list[_F64],
     noise: NoiseModel,
+    n_blocks: int,
     rcond: float | None = None,
     alpha: float | None = None,
-    n_blocks: int = 20,
 ) -> tuple[FittedModel, Deconvolution]: ...
 def set_memory_limit(limit: int | str) -> None:
     """The core's memory limit: bytes, or a size such as "8G" or "unlimited"."""
@@ -323,7 +325,7 @@ class DeconvolvedAccumulator:
     """Mergeable sums of a deconvolved fit, per jackknife block; pickles."""
 
     def __new__(
-        cls, dictionary: Dictionary, noise: NoiseModel, nx: int, nu: int, n_blocks: int = 20
+        cls, dictionary: Dictionary, noise: NoiseModel, nx: int, nu: int, n_blocks: int
     ) -> DeconvolvedAccumulator: ...
     def accumulate(self, xs: list[_F64], us: list[_F64]) -> None: ...
     def merge(self, other: DeconvolvedAccumulator) -> None: ...

@@ -5,6 +5,7 @@ installed, and nothing needs it otherwise."""
 
 from __future__ import annotations
 
+import copy
 import inspect
 
 
@@ -46,8 +47,20 @@ class Params:
                 nested.setdefault(name, {})[sub] = value
             else:
                 setattr(self, name, value)
+        defaults = inspect.signature(type(self).__init__).parameters
         for name, sub in nested.items():
-            getattr(self, name).set_params(**sub)
+            target = getattr(self, name)
+            default = defaults[name].default
+            if target is default and hasattr(default, "set_params"):
+                # The signature's default object is shared by every instance: set a copy.
+                target = copy.deepcopy(default)
+                setattr(self, name, target)
+            if target is None or not hasattr(target, "set_params"):
+                raise ValueError(
+                    f"cannot set {name}__{next(iter(sub))}: {name} is {target!r}, which has no "
+                    "parameters; set it to an estimator first"
+                )
+            target.set_params(**sub)
         return self
 
     def __repr__(self) -> str:

@@ -124,3 +124,11 @@ def check_count(value, name: str, minimum: int = 0, maximum: int = 2**63 - 1) ->
         )
         raise KoopfastError(f"{name} must be {kind} (at most {maximum}), got {value!r}")
     return int(value)
+
+
+def check_flag(value, name: str) -> bool:
+    """A boolean option (``True``/``False``, numpy's too), or a ``TypeError`` naming it: a string
+    such as ``"no"`` would otherwise count as true."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise TypeError(f"{name} must be True or False, got {value!r}")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import shlex
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -141,6 +142,20 @@ def _run(argv: list[str]) -> int:
     return int(mod.main(sub_args) or 0)
 
 
+def _on_sigterm(signum, frame):
+    raise KeyboardInterrupt("terminated (SIGTERM)")
+
+
+def _terminate_as_interrupt():
+    """SIGTERM raises ``KeyboardInterrupt`` in the main thread, so that ``kill -TERM`` unwinds
+    like Ctrl-C: the study's process pool stops its workers instead of leaving them orphaned.
+    Returns the previous handler (None off the main thread, where no handler can be set)."""
+    try:
+        return signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread
+        return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``koopfast`` console script and of ``python -m koopfast``.
 
@@ -155,6 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         Exit code: 0 success, 2 bad input (one line on stderr), 130 interrupted.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
+    previous = _terminate_as_interrupt()
     try:
         return _run(argv)
     except StudyUsageError as e:
@@ -169,3 +185,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # pragma: no cover - e.g. piped into head
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)

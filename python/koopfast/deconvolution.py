@@ -4,11 +4,20 @@ clean moments, so ``K = pinv(G_dec) A_dec`` is consistent for the clean operator
 
 from __future__ import annotations
 
+import copy
+import warnings
+
 from . import _core
-from ._validation import check_count, trajectories
+from ._validation import check_count, check_flag, trajectories
 from .dictionary import CustomDictionary
-from .edmd import EDMDc, _dictionary, _regularization
+from .edmd import DEFAULT_DICTIONARY, EDMDc, _dictionary, _regularization
 from .noise import core_noise
+
+
+class DeconvolutionWarning(UserWarning):
+    """The deconvolved estimator is not available for this dictionary and noise model (the
+    message says why; the second-order mean was used instead), or its fit is unreliable (an
+    indefinite ``G_dec``)."""
 
 
 class DeconvolvedEDMDc(EDMDc):
@@ -41,7 +50,7 @@ class DeconvolvedEDMDc(EDMDc):
 
     def __init__(
         self,
-        dictionary=None,
+        dictionary=DEFAULT_DICTIONARY,
         noise=None,
         rcond: float = 1e-12,
         alpha=None,
@@ -61,18 +70,21 @@ class DeconvolvedEDMDc(EDMDc):
                 "a CustomDictionary reveals no structure, so no unbiased estimator of its features "
                 "exists; use a built-in dictionary or EDMDc with NoiseSensitivity"
             )
-        n_blocks = check_count(self.n_blocks, "n_blocks", 1, 100_000)
+        n_blocks = check_count(self.n_blocks, "n_blocks")
+        on_inputs = check_flag(self.on_inputs, "on_inputs")
         xs, us = trajectories(X, U)
         nx, nu = xs[0].shape[1], us[0].shape[1]
-        noise = core_noise(self.noise, nx + (nu if self.on_inputs else 0))
+        noise = core_noise(self.noise, nx + (nu if on_inputs else 0))
         built = d.build(nx + nu)
-        model, details = _core.fit_deconvolved(built, xs, us, noise, **reg, n_blocks=n_blocks)
+        model, details = _core.fit_deconvolved(built, xs, us, noise, n_blocks, **reg)
         self._set_model(model, built)
         self._set_details(details)
         return self
 
     def _set_details(self, details: _core.Deconvolution) -> None:
         self.deconvolution_ = details
+        if details.note is not None:
+            warnings.warn(details.note, DeconvolutionWarning, stacklevel=3)
 
     @property
     def n_dropped_eigenvalues_(self) -> int:
@@ -102,14 +114,16 @@ class DeconvolvedAccumulator:
     def __init__(self, template: DeconvolvedEDMDc, nx: int, nu: int):
         if not isinstance(template, DeconvolvedEDMDc):
             raise TypeError(f"template must be a DeconvolvedEDMDc, got {type(template).__name__}")
-        self.template = template
+        # The template's parameters as they are now: a later set_params on it changes nothing.
+        self.template = copy.deepcopy(template)
         d = _dictionary(template.dictionary)
         if isinstance(d, CustomDictionary):
             raise _core.UnsupportedError("deconvolved fitting needs a built-in dictionary")
         self._reg = _regularization(template.rcond, template.alpha)
-        nx, nu = int(nx), int(nu)
-        noise = core_noise(template.noise, nx + (nu if template.on_inputs else 0))
-        n_blocks = check_count(template.n_blocks, "n_blocks", 1, 100_000)
+        nx, nu = check_count(nx, "nx", 1, 2**31), check_count(nu, "nu", 0, 2**31)
+        on_inputs = check_flag(template.on_inputs, "on_inputs")
+        noise = core_noise(template.noise, nx + (nu if on_inputs else 0))
+        n_blocks = check_count(template.n_blocks, "n_blocks")
         self._acc = _core.DeconvolvedAccumulator(d.build(nx + nu), noise, nx, nu, n_blocks)
 
     def add(self, X, U=None) -> DeconvolvedAccumulator:

@@ -204,8 +204,9 @@ class CustomDictionary(Dictionary):
                 "a CustomDictionary's func(Z) must return a tuple (Psi (T, Q), J (T, Q, nz)), "
                 f"got {type(out).__name__}"
             )
-        psi = np.ascontiguousarray(out[0], dtype=np.float64)
-        jac = np.ascontiguousarray(out[1], dtype=np.float64)
+        # Complex or non-numeric features are refused (numpy would drop an imaginary part).
+        psi = np.ascontiguousarray(as_real_array(out[0], "the dictionary's Psi"))
+        jac = np.ascontiguousarray(as_real_array(out[1], "the dictionary's J"))
         t, nz = Z.shape
         if psi.ndim != 2 or psi.shape[0] != t:
             raise _core.ShapeError(
@@ -220,7 +221,7 @@ class CustomDictionary(Dictionary):
         if hessian:
             if self.hessian is None:
                 raise _core.KoopfastError("this CustomDictionary has no hessian function")
-            h = np.ascontiguousarray(self.hessian(Z), dtype=np.float64)
+            h = np.ascontiguousarray(as_real_array(self.hessian(Z), "the dictionary's hessian"))
             if h.shape != (t, q, nz, nz):
                 raise _core.ShapeError(f"hessian must return ({t}, {q}, {nz}, {nz}), got {h.shape}")
         for name, v in (("values", psi), ("jacobian", jac), ("hessian", h)):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import warnings
 
 import numpy as np
@@ -37,8 +38,13 @@ def _regularization(rcond, alpha) -> dict:
     return {"rcond": float(rcond)}
 
 
+#: The default dictionary of the estimators' signatures (``set_params`` never mutates it: a nested
+#: ``dictionary__degree`` first replaces it by a copy).
+DEFAULT_DICTIONARY = Polynomial(3)
+
+
 def _dictionary(d) -> Dictionary:
-    d = Polynomial(3) if d is None else d
+    d = DEFAULT_DICTIONARY if d is None else d
     if not isinstance(d, Dictionary):
         raise TypeError(f"dictionary must be a koopfast Dictionary, got {type(d).__name__}")
     return d
@@ -164,7 +170,9 @@ class EDMDc(Params, _Fitted):
     fold into false pairs.
     """
 
-    def __init__(self, dictionary: Dictionary | None = None, rcond: float = 1e-12, alpha=None):
+    def __init__(
+        self, dictionary: Dictionary | None = DEFAULT_DICTIONARY, rcond: float = 1e-12, alpha=None
+    ):
         self.dictionary = dictionary
         self.rcond = rcond
         self.alpha = alpha
@@ -319,7 +327,8 @@ class GramAccumulator:
     def __init__(self, template: EDMDc, nx: int, nu: int):
         if not isinstance(template, EDMDc):
             raise TypeError(f"template must be an EDMDc, got {type(template).__name__}")
-        self.template = template
+        # The template's parameters as they are now: a later set_params on it changes nothing.
+        self.template = copy.deepcopy(template)
         d = _dictionary(template.dictionary)
         if isinstance(d, CustomDictionary):
             raise _core.KoopfastError("chunked fitting needs a built-in dictionary")

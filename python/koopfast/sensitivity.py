@@ -10,7 +10,8 @@ import warnings
 import numpy as np
 
 from . import _core
-from ._validation import as_matrix, check_count, check_fraction
+from ._validation import as_matrix, check_count, check_flag, check_fraction
+from .deconvolution import DeconvolutionWarning, DeconvolvedEDMDc
 from .edmd import EDMDc
 from .noise import core_noise
 
@@ -18,16 +19,13 @@ ESTIMATORS = ("deconvolved", "second_order", "first_order")
 
 
 class ModalFallbackWarning(UserWarning):
-    """The modal formulas were replaced by the exact direct ones (near-repeated eigenvalues)."""
+    """The modal formulas were replaced by the exact direct ones (near-repeated eigenvalues), or
+    a truncation to ``n_modes`` separates near-equal eigenvalues (the truncated error is then
+    dominated by their gap)."""
 
 
 class RankChangeWarning(UserWarning):
     """The perturbation changes the numerical rank of ``G``: the first-order formula breaks down."""
-
-
-class DeconvolutionWarning(UserWarning):
-    """The deconvolved estimator is not available for this dictionary and noise model (the
-    message says why); the second-order mean was used instead."""
 
 
 def _check_word(value, name: str, accepted: tuple[str, ...]) -> None:
@@ -180,20 +178,20 @@ class NoiseSensitivity:
             )
         self.model, self.noise, self.estimator = model, noise, estimator
         self.n_samples = check_count(n_samples, "n_samples", 0, 100_000)
-        self.n_blocks = check_count(n_blocks, "n_blocks", 0, 100_000)
+        self.n_blocks = check_count(n_blocks, "n_blocks")
         self.gap_tol = check_fraction(gap_tol, "gap_tol")
-        self.random_state, self.on_inputs = random_state, bool(on_inputs)
-        noise_core = core_noise(noise, m.nx + (m.nu if on_inputs else 0))
+        self.random_state, self.on_inputs = random_state, check_flag(on_inputs, "on_inputs")
+        noise_core = core_noise(noise, m.nx + (m.nu if self.on_inputs else 0))
         if deconvolved is not None:
-            from .deconvolution import DeconvolvedEDMDc
-
             if not isinstance(deconvolved, DeconvolvedEDMDc) or estimator != "deconvolved":
                 raise TypeError(
                     "deconvolved must be a fitted DeconvolvedEDMDc (with estimator='deconvolved'),"
                     f" got {type(deconvolved).__name__}"
                 )
             deconvolved._m()
-            self.core_ = m.deconvolved_sensitivity(deconvolved.deconvolution_, self.gap_tol)
+            self.core_ = m.deconvolved_sensitivity(
+                deconvolved.deconvolution_, noise_core, self.gap_tol
+            )
         else:
             self.core_ = m.noise_sensitivity(
                 noise_core,
@@ -216,8 +214,10 @@ class NoiseSensitivity:
                 DeconvolutionWarning,
                 stacklevel=2,
             )
+        dec = self.core_.deconvolution
+        if deconvolved is None and dec is not None and dec.note is not None:
+            warnings.warn(dec.note, DeconvolutionWarning, stacklevel=2)
         _warn_rank(m.rank, self.core_.perturbed_rank)
-        self._eig = None
 
     # -- the estimate --------------------------------------------------------------------------
     @property
@@ -267,13 +267,12 @@ class NoiseSensitivity:
 
     # -- spectrum ------------------------------------------------------------------------------
     def _eigen(self):
-        if self._eig is None:
-            try:
-                self._eig = self.core_.eigen()
-            except _core.NearRepeatedEigenvaluesError as e:
-                warnings.warn(str(e), ModalFallbackWarning, stacklevel=3)
-                self._eig = False
-        return self._eig or None
+        # The core computes the eigen-sensitivities once and keeps them.
+        try:
+            return self.core_.eigen()
+        except _core.NearRepeatedEigenvaluesError as e:
+            warnings.warn(str(e), ModalFallbackWarning, stacklevel=3)
+            return None
 
     @property
     def delta_eigenvalues_(self):

@@ -97,6 +97,11 @@ class BagIncompleteError(BagCorruptError):
             "what is left"
         )
 
+    def __reduce__(self):
+        # Rebuilt from the constructor's own arguments (the default would pass the message as
+        # ``path`` and fail), so the error crosses process pools.
+        return (type(self), (self.path, self.counts, self.source))
+
 
 class RosbagsNotInstalledError(BagError, ImportError):
     """The optional ``rosbags`` package is missing (also an ``ImportError``)."""
@@ -369,6 +374,10 @@ def read_rosbag(
     ``.mcap`` without a summary section (an unfinished recording) carry no count of their own
     to check against: they are read as they are.
     """
+    if dt is not None and (
+        isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating))
+    ):
+        raise TypeError(f"dt must be a number of seconds, got {dt!r}")
     if dt is not None and (not np.isfinite(dt) or dt <= 0):
         raise BagError(f"dt must be a positive number, got {dt!r}")
     bag, kind = _resolve(path)

@@ -19,7 +19,13 @@ import numpy as np
 
 from . import StudyUsageError
 
-__all__ = ["connect_scheduler", "executor_name", "run_tasks", "task_seed"]
+__all__ = [
+    "check_scheduler_address",
+    "connect_scheduler",
+    "executor_name",
+    "run_tasks",
+    "task_seed",
+]
 
 
 def task_seed(root: int, *key: int) -> np.random.SeedSequence:
@@ -117,6 +123,10 @@ def run_tasks(
             for f in cf.as_completed(futs):
                 done(futs[f], f.result())
         except BaseException:
+            # Interrupted (or SIGTERM, which the CLI turns into an exception): stop the workers
+            # too, so that none is left running its task after this process exits.
+            for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                proc.terminate()
             pool.shutdown(wait=False, cancel_futures=True)
             raise
         pool.shutdown(wait=True)
@@ -126,13 +136,19 @@ def run_tasks(
 _ADDRESS = re.compile(r"^(tcp|tls|inproc|ucx|ws|wss)://\S+$|^[A-Za-z0-9_.\-\[\]:]+:\d+$")
 
 
-def connect_scheduler(address: str, timeout: float = 10.0):
-    """A ``dask.distributed.Client`` for ``address``; :class:`StudyUsageError` if dask is not
-    installed, the address is malformed or the scheduler does not answer within ``timeout``."""
+def check_scheduler_address(address: str) -> None:
+    """:class:`StudyUsageError` unless ``address`` looks like a scheduler address (checked with
+    the other options, before any folder is created)."""
     if not _ADDRESS.match(address):
         raise StudyUsageError(
             f"--scheduler: {address!r} is not a scheduler address like tcp://HOST:PORT"
         )
+
+
+def connect_scheduler(address: str, timeout: float = 10.0):
+    """A ``dask.distributed.Client`` for ``address``; :class:`StudyUsageError` if dask is not
+    installed, the address is malformed or the scheduler does not answer within ``timeout``."""
+    check_scheduler_address(address)
     try:
         from distributed import Client
     except ImportError:

@@ -178,10 +178,17 @@ impl EigenSensitivity {
         for k in 0..q {
             for j in 0..q {
                 let d = divided_power(l[j], l[k], n as u64).ok_or_else(|| {
+                    let term = if j == k {
+                        format!("n lambda_{j}^(n-1) exceeds the floating-point range (|lambda_{j}| = {:.6})", l[j].norm())
+                    } else {
+                        format!(
+                            "(lambda_{j}^n - lambda_{k}^n) / (lambda_{j} - lambda_{k}) exceeds the floating-point range (|lambda_{j}| = {:.6}, |lambda_{k}| = {:.6})",
+                            l[j].norm(),
+                            l[k].norm()
+                        )
+                    };
                     KoopError::Numerical(format!(
-                        "d(K^n) at horizon n = {n} overflows: (lambda_{j}^n - lambda_{k}^n) / (lambda_{j} - lambda_{k}) exceeds the floating-point range (|lambda_{j}| = {:.6}, |lambda_{k}| = {:.6}); use a shorter horizon",
-                        l[j].norm(),
-                        l[k].norm()
+                        "d(K^n) at horizon n = {n} overflows: {term}; use a shorter horizon"
                     ))
                 })?;
                 dn[(j, k)] = self.c[(j, k)] * d;
@@ -270,7 +277,15 @@ pub fn divided_power(a: c64, b: c64, n: u64) -> Option<c64> {
         }
     } else {
         let d = (a - b) / b;
-        expm1_c(log1p_c(d) * nf) / d
+        let mut l = log1p_c(d);
+        // Moduli equal to rounding (a conjugate pair): log |1 + d| is rounding noise of order
+        // eps, which n would amplify into a false growth (and overflow) at long horizons; it is
+        // kept where n leaves it negligible (it matters there, against the tiny d).
+        let same_modulus = (a.norm() - b.norm()).abs() <= 4.0 * f64::EPSILON * b.norm();
+        if same_modulus && nf * l.re.abs() > 1e-3 {
+            l = c64::new(0.0, l.im);
+        }
+        expm1_c(l * nf) / d
     };
     let (log_mag, phase) = power_parts(b, n - 1);
     let fm = f.norm();

@@ -107,6 +107,16 @@ impl Precomputed {
                 "selection must list {nz} feature indices below Q = {q}, got {selection:?}"
             )));
         }
+        // One feature per coordinate of z: a repeated index would make B rank-deficient.
+        if let Some((k, s)) = selection
+            .iter()
+            .enumerate()
+            .find(|(k, s)| selection[..*k].contains(s))
+        {
+            return Err(KoopError::InvalidArgument(format!(
+                "selection lists feature {s} twice (entry {k}): each coordinate of z needs its own feature"
+            )));
+        }
         if psi.len() != jac.len() || hess.as_ref().is_some_and(|h| h.len() != psi.len()) {
             return Err(KoopError::Shape(
                 "psi, jacobian and hessian need one entry per trajectory".into(),

@@ -159,13 +159,8 @@ impl FittedModel {
         reg: Regularization,
         n_blocks: usize,
     ) -> Result<(Self, crate::deconvolution::DeconvolvedFit)> {
-        let dec = crate::deconvolution::deconvolved_fit(
-            features.as_map(),
-            data,
-            noise,
-            reg,
-            n_blocks.max(1),
-        )?;
+        let dec =
+            crate::deconvolution::deconvolved_fit(features.as_map(), data, noise, reg, n_blocks)?;
         let m = Self::from_deconvolution(features, Some(data), data.nx, data.nu, &dec)?;
         Ok((m, dec))
     }

@@ -56,6 +56,34 @@ impl NoiseModel {
         Ok(())
     }
 
+    /// Refuses (`Unsupported`) sampled noise whose columns are visibly correlated: the
+    /// deconvolved estimator needs noise independent across coordinates (it uses each column's
+    /// marginal). A sample correlation counts as visible above `max(0.05, 4 / sqrt(S))`, four
+    /// standard errors of a correlation of independent columns. Parametric models are
+    /// independent by construction.
+    pub fn check_independent(&self) -> Result<()> {
+        let NoiseModel::Samples { rows, nx } = self else {
+            return Ok(());
+        };
+        let n = rows.len() / nx;
+        let cov = self.covariance();
+        let tol = (4.0 / (n as f64).sqrt()).max(0.05);
+        for i in 0..*nx {
+            for j in 0..i {
+                let d = (cov[(i, i)] * cov[(j, j)]).sqrt();
+                if d > 0.0 && (cov[(i, j)] / d).abs() > tol {
+                    return Err(KoopError::Unsupported(format!(
+                        "the noise samples of coordinates {j} and {i} are correlated (sample \
+                         correlation {:.3} over {n} samples), but the deconvolved estimator needs \
+                         noise independent across coordinates",
+                        cov[(i, j)] / d
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+
     pub fn nx(&self) -> usize {
         match self {
             NoiseModel::Uniform { low, .. } => low.len(),

@@ -3,11 +3,13 @@
 //! responses, or a block jackknife), the eigen-sensitivities, prediction errors (one-step,
 //! n-step, modal or direct) and the online estimator built from them.
 
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 use faer::{c64, Mat};
 
-use crate::deconvolution::{deconvolved_fit, DeconvolvedFit};
+use crate::deconvolution::{
+    add_z_sum, check_n_blocks, deconvolved_fit, fingerprint, DeconvolvedFit,
+};
 use crate::edmd::select_columns;
 use crate::eigen_sensitivity::{power_delta, EigenSensitivity};
 use crate::error::{KoopError, Result};
@@ -24,7 +26,8 @@ pub struct SensitivityOptions {
     pub n_samples: usize,
     /// Seed of those draws.
     pub seed: u64,
-    /// Contiguous blocks of pairs of the deconvolved estimator's jackknife band (0 or 1: none).
+    /// Contiguous blocks of pairs of the deconvolved estimator's jackknife band (>= 1; 1: none;
+    /// see [`check_n_blocks`]).
     pub n_blocks: usize,
     /// Eigenvalues closer than `gap_tol * max(1, max |lambda|)` count as repeated.
     pub gap_tol: f64,
@@ -32,6 +35,7 @@ pub struct SensitivityOptions {
 
 impl SensitivityOptions {
     pub fn validate(&self) -> Result<()> {
+        check_n_blocks(self.n_blocks)?;
         if !(self.gap_tol.is_finite() && self.gap_tol >= 0.0) {
             return Err(KoopError::InvalidArgument(format!(
                 "gap_tol must be a finite number >= 0, got {}",
@@ -63,9 +67,11 @@ impl Band {
     }
 }
 
-/// An estimated `dK` with its band and derived quantities; immutable.
+/// An estimated `dK` with its band and derived quantities, of the model it holds; immutable.
 #[derive(Debug)]
 pub struct NoiseSensitivity {
+    /// The fitted model whose `dK` this is (every method below reads it).
+    pub model: Arc<FittedModel>,
     /// The estimator used (another than requested after a fallback).
     pub estimator: Estimator,
     /// Why the requested estimator was not used, if it was not.
@@ -110,7 +116,7 @@ impl FittedModel {
     /// The sensitivity of this model to `noise` on its training data (`noise` covers the `nx`
     /// states, or all `nx + nu` coordinates when the inputs were measured with noise too).
     pub fn noise_sensitivity(
-        &self,
+        self: &Arc<Self>,
         noise: &NoiseModel,
         opts: &SensitivityOptions,
     ) -> Result<NoiseSensitivity> {
@@ -130,16 +136,19 @@ impl FittedModel {
         }
         let fm = self.features().as_map();
         if estimator == Estimator::SecondOrder && !fm.has_hessian() {
-            let why = "the dictionary gives no second derivatives (a CustomDictionary without \
-                       hessian), so the second-order mean is replaced by the first-order one";
+            let lacks = "the dictionary gives no second derivatives (a CustomDictionary without \
+                         hessian)";
             if opts.estimator == Estimator::SecondOrder {
                 return Err(KoopError::InvalidArgument(format!(
-                    "estimator='second_order' needs second derivatives: {why}"
+                    "estimator='second_order' needs second derivatives, but {lacks}: give the \
+                     CustomDictionary a hessian, or use estimator='first_order'"
                 )));
             }
+            let why =
+                format!("{lacks}, so the second-order mean is replaced by the first-order one");
             fallback = Some(match fallback {
                 Some(r) => format!("{r}; {why}"),
-                None => why.to_string(),
+                None => why,
             });
             estimator = Estimator::FirstOrder;
         }
@@ -159,6 +168,7 @@ impl FittedModel {
         };
         let clean_koopman = self.koopman() - &d.dk;
         Ok(NoiseSensitivity {
+            model: Arc::clone(self),
             estimator,
             fallback,
             dk: d.dk,
@@ -177,29 +187,31 @@ impl FittedModel {
 
     /// The deconvolved estimate; `Unsupported` where no unbiased estimator exists.
     fn deconvolved_sensitivity(
-        &self,
+        self: &Arc<Self>,
         noise: &NoiseModel,
         opts: &SensitivityOptions,
     ) -> Result<NoiseSensitivity> {
         let data = self.training_data()?;
         let reg = self.fit_result().inverse.regularization;
-        let dec = deconvolved_fit(
-            self.features().as_map(),
-            &data,
-            noise,
-            reg,
-            opts.n_blocks.max(1),
-        )?;
-        self.sensitivity_of_deconvolution(dec, opts.gap_tol)
+        let dec = deconvolved_fit(self.features().as_map(), &data, noise, reg, opts.n_blocks)?;
+        self.sensitivity_of_deconvolution(dec, noise, opts.gap_tol)
     }
 
     /// The deconvolved estimate from a deconvolved fit of this model's training data made
-    /// elsewhere (e.g. merged from chunks): `dK = K - K_dec`, the jackknife band of its members.
+    /// elsewhere (e.g. merged from chunks) under `noise`: `dK = K - K_dec`, the jackknife band of
+    /// its members. Fails unless the fit used this model's dictionary, `noise`, `(nx, nu)` and
+    /// training data.
     pub fn sensitivity_of_deconvolution(
-        &self,
+        self: &Arc<Self>,
         dec: DeconvolvedFit,
+        noise: &NoiseModel,
         gap_tol: f64,
     ) -> Result<NoiseSensitivity> {
+        if !(gap_tol.is_finite() && gap_tol >= 0.0) {
+            return Err(KoopError::InvalidArgument(format!(
+                "gap_tol must be a finite number >= 0, got {gap_tol}"
+            )));
+        }
         let q = self.n_features();
         if dec.k.nrows() != q {
             return Err(KoopError::Shape(format!(
@@ -215,6 +227,11 @@ impl FittedModel {
                 self.fit_result().n_pairs
             )));
         }
+        let data = self.training_data()?;
+        let mut z_sum = vec![0.0; data.nz()];
+        add_z_sum(&data, &mut z_sum);
+        let identity = fingerprint(self.features().as_map(), noise, self.nx(), self.nu());
+        dec.check_matches(identity, &z_sum)?;
         let members = dec.jackknife_ensemble(self.selection());
         let band = if members.is_empty() {
             Band::None
@@ -222,6 +239,7 @@ impl FittedModel {
             Band::Jackknife
         };
         Ok(NoiseSensitivity {
+            model: Arc::clone(self),
             estimator: Estimator::Deconvolved,
             fallback: None,
             dk: self.koopman() - &dec.k,
@@ -253,9 +271,37 @@ pub fn kept_modes(eigenvalues: &[c64], r: usize) -> Vec<usize> {
     kept
 }
 
+/// A caution when a truncation to the modes `kept` separates two eigenvalues closer than
+/// `sqrt(gap_tol) * max(1, max |lambda|)`: the truncated model's derivative carries the terms
+/// `C_jq / (lambda_q - lambda_j)` between a kept and a dropped mode, which the full sum cancels,
+/// so the truncated error is dominated by that near-degeneracy (and meaningless beyond it).
+fn split_caution(eigenvalues: &[c64], kept: &[usize], gap_tol: f64) -> Option<String> {
+    let scale = eigenvalues.iter().map(|l| l.norm()).fold(1.0, f64::max);
+    let tol = gap_tol.sqrt() * scale;
+    let mut worst: Option<(usize, usize, f64)> = None;
+    for &q in kept {
+        for j in (0..eigenvalues.len()).filter(|j| !kept.contains(j)) {
+            let gap = (eigenvalues[q] - eigenvalues[j]).norm();
+            if gap < tol && worst.is_none_or(|w| gap < w.2) {
+                worst = Some((q, j, gap));
+            }
+        }
+    }
+    worst.map(|(q, j, gap)| {
+        format!(
+            "n_modes = {} separates the near-equal eigenvalues lambda_{q} (kept) and lambda_{j} \
+             (dropped), |lambda_{q} - lambda_{j}| = {gap:.3e} below sqrt(gap_tol) = {:.1e} (relative): \
+             the truncated modal error is dominated by 1 / {gap:.3e}; keep both modes or neither",
+            kept.len(),
+            tol / scale
+        )
+    })
+}
+
 impl NoiseSensitivity {
     /// The eigen-sensitivities to `dk` (computed once).
-    pub fn eigen(&self, model: &FittedModel) -> Result<&EigenSensitivity> {
+    pub fn eigen(&self) -> Result<&EigenSensitivity> {
+        let model = &*self.model;
         self.eigen
             .get_or_init(|| {
                 let spec = model.spectrum()?;
@@ -268,12 +314,8 @@ impl NoiseSensitivity {
     /// `D` (Q x nz) with `error(z) = Psi(z) D` of the `horizon`-step prediction `Psi K^n B`.
     /// A modal request with all modes falls back to the (exact) direct formula when the
     /// eigenvalues are near-repeated, and says so; a truncated modal request then fails.
-    pub fn error_matrix(
-        &self,
-        model: &FittedModel,
-        method: ErrorMethod,
-        horizon: u64,
-    ) -> Result<ErrorMatrix> {
+    pub fn error_matrix(&self, method: ErrorMethod, horizon: u64) -> Result<ErrorMatrix> {
+        let model = &*self.model;
         let q = model.n_features();
         if horizon == 0 {
             return Err(KoopError::InvalidArgument(
@@ -299,15 +341,20 @@ impl NoiseSensitivity {
                         .into(),
                 ));
             }
-            match self.eigen(model) {
+            match self.eigen() {
                 Ok(e) => {
                     let spec = model.spectrum()?;
+                    let kept = kept_modes(&spec.eigenvalues, r);
                     let d = if horizon > 1 {
                         e.horizon_error_matrix(spec, sel, horizon)?
                     } else {
-                        e.modal_error_matrix(spec, sel, &kept_modes(&spec.eigenvalues, r))?
+                        e.modal_error_matrix(spec, sel, &kept)?
                     };
-                    return Ok(ErrorMatrix { d, fallback: None });
+                    let caution = split_caution(&spec.eigenvalues, &kept, self.gap_tol);
+                    return Ok(ErrorMatrix {
+                        d,
+                        fallback: caution,
+                    });
                 }
                 Err(KoopError::NearRepeatedEigenvalues(m)) if !truncated => {
                     fallback = Some(format!("{m}; using the direct formula"));
@@ -336,7 +383,6 @@ impl NoiseSensitivity {
     #[allow(clippy::too_many_arguments)]
     pub fn prediction_error(
         &self,
-        model: &FittedModel,
         at: Points<'_>,
         rows: usize,
         outputs: usize,
@@ -344,7 +390,8 @@ impl NoiseSensitivity {
         horizon: u64,
         out: &mut [f64],
     ) -> Result<Option<String>> {
-        let e = self.error_matrix(model, method, horizon)?;
+        let model = &*self.model;
+        let e = self.error_matrix(method, horizon)?;
         let nz = model.nz();
         let coef = row_major(&e.d);
         match at {
@@ -358,12 +405,12 @@ impl NoiseSensitivity {
     /// without a band).
     pub fn prediction_std(
         &self,
-        model: &FittedModel,
         at: Points<'_>,
         rows: usize,
         outputs: usize,
         out: &mut [f64],
     ) -> Result<()> {
+        let model = &*self.model;
         let nz = model.nz();
         let s = self.members.len();
         let width = s * nz;
@@ -405,13 +452,13 @@ impl NoiseSensitivity {
     /// The per-step estimator: prediction of the fitted model, estimated error and band std.
     pub fn online(
         &self,
-        model: &FittedModel,
         outputs: Outputs,
         method: ErrorMethod,
     ) -> Result<(OnlineEstimator, usize, Option<String>)> {
+        let model = &*self.model;
         let dict = model.dictionary()?.clone();
         let f = select_columns(model.koopman().as_ref(), model.selection());
-        let e = self.error_matrix(model, method, 1)?;
+        let e = self.error_matrix(method, 1)?;
         let est = OnlineEstimator::new(dict, &f, &e.d, &self.members)?;
         let n_out = match outputs {
             Outputs::State => model.nx(),

@@ -424,7 +424,9 @@ pub fn noise_ensemble(
         "the noise ensemble",
         guard::total(&[
             task_bytes.saturating_mul(in_flight),
-            guard::f64_bytes(&[n_samples + 4, q, q.max(3 * nz)]),
+            // The S members D_s (Q x nz), and one member's transients (Q x 3 nz, and H H).
+            guard::f64_bytes(&[n_samples, q, nz]),
+            guard::f64_bytes(&[3, q, q.max(3 * nz)]),
         ]),
         &format!("n_samples = {n_samples}, Q = {q}"),
         &format!(

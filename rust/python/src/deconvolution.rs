@@ -55,6 +55,11 @@ impl PyDeconvolution {
     fn n_pairs(&self) -> usize {
         self.inner.n_pairs
     }
+    /// A caution about the fit (an indefinite `G_dec`), or None.
+    #[getter]
+    fn note(&self) -> Option<String> {
+        self.inner.note()
+    }
 
     #[staticmethod]
     #[allow(clippy::too_many_arguments)]
@@ -66,6 +71,8 @@ impl PyDeconvolution {
         group_pairs: Vec<usize>,
         rcond: Option<f64>,
         alpha: Option<f64>,
+        identity: u64,
+        z_sum: Vec<f64>,
     ) -> PyResult<Self> {
         let reg = regularization(rcond, alpha).map_err(to_py)?;
         let jk = jackknife
@@ -79,6 +86,8 @@ impl PyDeconvolution {
             jk,
             group_pairs,
             reg,
+            identity,
+            z_sum,
         )
         .map_err(to_py)?;
         Ok(PyDeconvolution { inner })
@@ -102,6 +111,8 @@ impl PyDeconvolution {
             d.group_pairs.clone(),
             rcond,
             alpha,
+            d.identity,
+            d.z_sum.clone(),
         )
             .into_pyobject(py)?;
         Ok((
@@ -113,7 +124,7 @@ impl PyDeconvolution {
 
 /// Fits the deconvolved model of noisy trajectories: `(model, details)`.
 #[pyfunction]
-#[pyo3(signature = (dictionary, xs, us, noise, rcond = None, alpha = None, n_blocks = 20))]
+#[pyo3(signature = (dictionary, xs, us, noise, n_blocks, rcond = None, alpha = None))]
 #[allow(clippy::too_many_arguments)]
 pub fn fit_deconvolved(
     py: Python<'_>,
@@ -121,9 +132,9 @@ pub fn fit_deconvolved(
     xs: Vec<Rows2<'_>>,
     us: Vec<Rows2<'_>>,
     noise: PyRef<'_, PyNoiseModel>,
+    n_blocks: usize,
     rcond: Option<f64>,
     alpha: Option<f64>,
-    n_blocks: usize,
 ) -> PyResult<(PyFittedModel, PyDeconvolution)> {
     let reg = regularization(rcond, alpha).map_err(to_py)?;
     let d = data(&xs, &us)?;
@@ -144,12 +155,9 @@ pub fn fit_deconvolved(
 }
 
 /// Mergeable sums of a deconvolved fit, per jackknife block; safe to share between threads.
+/// The core accumulator holds its dictionary, noise model, `nx` and `nu`.
 #[pyclass(module = "koopfast._core", name = "DeconvolvedAccumulator", frozen)]
 pub struct PyDeconvolvedAccumulator {
-    dict: PyDictionary,
-    noise: koopfast::noise::NoiseModel,
-    nx: usize,
-    nu: usize,
     inner: Mutex<DeconvolvedAccumulator>,
 }
 
@@ -162,7 +170,7 @@ impl PyDeconvolvedAccumulator {
 #[pymethods]
 impl PyDeconvolvedAccumulator {
     #[new]
-    #[pyo3(signature = (dictionary, noise, nx, nu, n_blocks = 20))]
+    #[pyo3(signature = (dictionary, noise, nx, nu, n_blocks))]
     fn new(
         dictionary: PyDictionary,
         noise: PyRef<'_, PyNoiseModel>,
@@ -173,10 +181,6 @@ impl PyDeconvolvedAccumulator {
         let acc = DeconvolvedAccumulator::new(&dictionary.inner, &noise.inner, nx, nu, n_blocks)
             .map_err(to_py)?;
         Ok(PyDeconvolvedAccumulator {
-            dict: dictionary,
-            noise: noise.inner.clone(),
-            nx,
-            nu,
             inner: Mutex::new(acc),
         })
     }
@@ -225,26 +229,7 @@ impl PyDeconvolvedAccumulator {
             Some(data(&xs, &us)?)
         };
         let acc = self.lock().clone();
-        let (dict, nx, nu) = (self.dict.inner.clone(), self.nx, self.nu);
-        let (m, dec) = run(py, || {
-            if let Some(d) = &d {
-                if d.n_pairs() != acc.n_pairs() || d.nx != nx || d.nu != nu {
-                    return Err(koopfast::KoopError::Shape(format!(
-                        "the training data hold {} pairs of (nx, nu) = ({}, {}), the accumulator {} of ({nx}, {nu})",
-                        d.n_pairs(), d.nx, d.nu, acc.n_pairs()
-                    )));
-                }
-            }
-            let dec = acc.fit(reg)?;
-            let m = FittedModel::from_deconvolution(
-                Features::Dictionary(dict),
-                d.as_ref(),
-                nx,
-                nu,
-                &dec,
-            )?;
-            Ok((m, dec))
-        })?;
+        let (m, dec) = run(py, || acc.to_model(reg, d.as_ref()))?;
         Ok((
             PyFittedModel { inner: Arc::new(m) },
             PyDeconvolution { inner: dec },
@@ -263,10 +248,6 @@ impl PyDeconvolvedAccumulator {
             DeconvolvedAccumulator::from_state(&dictionary.inner, &noise.inner, nx, nu, &state)
                 .map_err(to_py)?;
         Ok(PyDeconvolvedAccumulator {
-            dict: dictionary,
-            noise: noise.inner.clone(),
-            nx,
-            nu,
             inner: Mutex::new(acc),
         })
     }
@@ -275,14 +256,18 @@ impl PyDeconvolvedAccumulator {
         &self,
         py: Python<'py>,
     ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
-        let state = self.lock().state();
-        let noise = Bound::new(
-            py,
-            PyNoiseModel {
-                inner: self.noise.clone(),
-            },
-        )?;
-        let args = (self.dict.clone(), noise, self.nx, self.nu, state).into_pyobject(py)?;
+        let (dictionary, noise, (nx, nu), state) = {
+            let acc = self.lock();
+            (
+                acc.dictionary().clone(),
+                acc.noise().clone(),
+                acc.dims(),
+                acc.state(),
+            )
+        };
+        let noise = Bound::new(py, PyNoiseModel { inner: noise })?;
+        let dictionary = PyDictionary { inner: dictionary };
+        let args = (dictionary, noise, nx, nu, state).into_pyobject(py)?;
         Ok((
             py.get_type::<PyDeconvolvedAccumulator>()
                 .getattr("_from_state")?,

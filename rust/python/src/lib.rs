@@ -22,14 +22,26 @@ pub(crate) use errors::{run, to_py, ShapeError};
 /// Sets the process-wide memory limit of the core: bytes, or a size such as "8G" or "unlimited".
 #[pyfunction]
 fn set_memory_limit(limit: &Bound<'_, PyAny>) -> PyResult<()> {
+    let type_error = || {
+        pyo3::exceptions::PyTypeError::new_err(format!(
+            "the memory limit must be a positive integer of bytes or a size string such as '8G', got {}",
+            limit.repr().map_or_else(|_| "?".into(), |r| r.to_string())
+        ))
+    };
     let bytes = if let Ok(s) = limit.extract::<String>() {
         koopfast::guard::parse_memory_size(&s).map_err(to_py)?
+    } else if limit.is_instance_of::<pyo3::types::PyBool>() {
+        return Err(type_error());
     } else {
-        limit.extract::<usize>().map_err(|_| {
-            pyo3::exceptions::PyTypeError::new_err(
-                "the memory limit must be a positive integer of bytes or a size string such as '8G'",
-            )
-        })?
+        // Python and numpy integers (anything with __index__); no float.
+        let n = limit.call_method0("__index__").map_err(|_| type_error())?;
+        if n.lt(1)? {
+            return Err(errors::KoopfastError::new_err(format!(
+                "the memory limit must be a positive number of bytes, got {n}"
+            )));
+        }
+        // Beyond the address space: no limit (as the string 'unlimited').
+        n.extract::<usize>().unwrap_or(usize::MAX)
     };
     koopfast::guard::set_memory_limit(bytes).map_err(to_py)
 }

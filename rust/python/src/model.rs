@@ -17,7 +17,7 @@ use pyo3::types::PyTuple;
 
 use crate::convert::{mat_ref, matrix, np1, np2, np2c, npd, slice2, Points, Rows2, Values};
 use crate::dictionary::{features, PyDictionary};
-use crate::errors::{run, run_held, to_py, KoopfastError, ShapeError};
+use crate::errors::{run, run_held, to_py, ShapeError};
 
 /// Above this many query points the GIL is released while the core evaluates.
 const DETACH_ROWS: usize = 64;
@@ -469,7 +469,7 @@ impl PyFittedModel {
     }
 
     /// The noise sensitivity of this model (see `koopfast.NoiseSensitivity`).
-    #[pyo3(signature = (noise, estimator = "deconvolved", n_samples = 32, seed = 0, n_blocks = 20, gap_tol = 1e-8))]
+    #[pyo3(signature = (noise, estimator, n_samples, seed, n_blocks, gap_tol))]
     #[allow(clippy::too_many_arguments)]
     fn noise_sensitivity(
         &self,
@@ -491,27 +491,24 @@ impl PyFittedModel {
         let m = Arc::clone(&self.inner);
         let noise = noise.inner.clone();
         let s = run(py, || m.noise_sensitivity(&noise, &opts))?;
-        Ok(crate::sensitivity::PyNoiseSensitivity::new(m, s))
+        Ok(crate::sensitivity::PyNoiseSensitivity::new(s))
     }
 
     /// The deconvolved estimate from a deconvolved fit of this model's training data made
     /// elsewhere (e.g. merged from chunks).
-    #[pyo3(signature = (deconvolution, gap_tol = 1e-8))]
+    #[pyo3(signature = (deconvolution, noise, gap_tol))]
     fn deconvolved_sensitivity(
         &self,
         py: Python<'_>,
         deconvolution: PyRef<'_, crate::deconvolution::PyDeconvolution>,
+        noise: PyRef<'_, crate::noise::PyNoiseModel>,
         gap_tol: f64,
     ) -> PyResult<crate::sensitivity::PyNoiseSensitivity> {
-        if !(gap_tol.is_finite() && gap_tol >= 0.0) {
-            return Err(KoopfastError::new_err(format!(
-                "gap_tol must be a finite number >= 0, got {gap_tol}"
-            )));
-        }
         let m = Arc::clone(&self.inner);
         let dec = deconvolution.inner.clone();
-        let s = run(py, || m.sensitivity_of_deconvolution(dec, gap_tol))?;
-        Ok(crate::sensitivity::PyNoiseSensitivity::new(m, s))
+        let noise = noise.inner.clone();
+        let s = run(py, || m.sensitivity_of_deconvolution(dec, &noise, gap_tol))?;
+        Ok(crate::sensitivity::PyNoiseSensitivity::new(s))
     }
 
     /// The paper's per-element tensors (c_lambda (Q, Q, Q), c_xi (Q, Q, Q, Q), c_w (Q, Q, Q, Q)),

@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use koopfast::model::{ErrorMethod, FittedModel, Outputs};
+use koopfast::model::{ErrorMethod, Outputs};
 use koopfast::noise_sensitivity::{NoiseSensitivity, Points as At};
 use koopfast::online::OnlineEstimator;
 use numpy::{PyArray1, PyArray2};
@@ -15,13 +15,12 @@ use crate::model::PyFittedModel;
 /// An estimate of `dK = K_fitted - K_clean` from a noise model, with its band (immutable).
 #[pyclass(module = "koopfast._core", name = "NoiseSensitivity", frozen)]
 pub struct PyNoiseSensitivity {
-    model: Arc<FittedModel>,
     inner: NoiseSensitivity,
 }
 
 impl PyNoiseSensitivity {
-    pub fn new(model: Arc<FittedModel>, inner: NoiseSensitivity) -> Self {
-        PyNoiseSensitivity { model, inner }
+    pub fn new(inner: NoiseSensitivity) -> Self {
+        PyNoiseSensitivity { inner }
     }
 }
 
@@ -40,7 +39,7 @@ impl PyNoiseSensitivity {
         horizon: u64,
     ) -> PyResult<(Bound<'py, PyAny>, Option<String>)> {
         let mth = self::method(method, n_modes)?;
-        let (m, s) = (&*self.model, &self.inner);
+        let (m, s) = (&*self.inner.model, &self.inner);
         let nx = m.nx();
         let at = if features {
             At::Features(&p.z)
@@ -49,7 +48,7 @@ impl PyNoiseSensitivity {
         };
         let mut out = vec![0.0; p.rows * nx];
         let (out, note) = run(py, || {
-            let note = s.prediction_error(m, at, p.rows, nx, mth, horizon, &mut out)?;
+            let note = s.prediction_error(at, p.rows, nx, mth, horizon, &mut out)?;
             Ok((out, note))
         })?;
         Ok((p.output(py, out, nx), note))
@@ -61,7 +60,7 @@ impl PyNoiseSensitivity {
         p: &Points,
         features: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let (m, s) = (&*self.model, &self.inner);
+        let (m, s) = (&*self.inner.model, &self.inner);
         let nx = m.nx();
         let at = if features {
             At::Features(&p.z)
@@ -70,7 +69,7 @@ impl PyNoiseSensitivity {
         };
         let mut out = vec![0.0; p.rows * nx];
         let out = run(py, || {
-            s.prediction_std(m, at, p.rows, nx, &mut out)?;
+            s.prediction_std(at, p.rows, nx, &mut out)?;
             Ok(out)
         })?;
         Ok(p.output(py, out, nx))
@@ -138,17 +137,17 @@ impl PyNoiseSensitivity {
         np3(
             py,
             &self.inner.members,
-            self.model.n_features(),
-            self.model.nz(),
+            self.inner.model.n_features(),
+            self.inner.model.nz(),
         )
     }
 
     /// The eigen-sensitivities to `delta_koopman` (raises `NearRepeatedEigenvaluesError`).
     fn eigen(&self, py: Python<'_>) -> PyResult<PyEigenSensitivity> {
-        let (m, s) = (&*self.model, &self.inner);
+        let (m, s) = (&*self.inner.model, &self.inner);
         let e = run(py, || {
             let spec = m.spectrum()?;
-            let e = s.eigen(m)?;
+            let e = s.eigen()?;
             Ok((
                 e.dlambda.clone(),
                 e.delta_right(spec),
@@ -175,8 +174,8 @@ impl PyNoiseSensitivity {
         horizon: u64,
     ) -> PyResult<(Bound<'py, PyArray2<f64>>, Option<String>)> {
         let mth = self::method(method, n_modes)?;
-        let (m, s) = (&*self.model, &self.inner);
-        let e = run(py, || s.error_matrix(m, mth, horizon))?;
+        let s = &self.inner;
+        let e = run(py, || s.error_matrix(mth, horizon))?;
         Ok((np2(py, e.d.as_ref()), e.fallback))
     }
 
@@ -191,7 +190,7 @@ impl PyNoiseSensitivity {
         n_modes: Option<usize>,
         horizon: u64,
     ) -> PyResult<(Bound<'py, PyAny>, Option<String>)> {
-        let m = &*self.model;
+        let m = &*self.inner.model;
         let p = Points::extract(x, u, m.nx(), m.nu())?;
         self.error_at(py, &p, false, method, n_modes, horizon)
     }
@@ -206,7 +205,7 @@ impl PyNoiseSensitivity {
         n_modes: Option<usize>,
         horizon: u64,
     ) -> PyResult<(Bound<'py, PyAny>, Option<String>)> {
-        let p = Points::extract(psi, None, self.model.n_features(), 0)?;
+        let p = Points::extract(psi, None, self.inner.model.n_features(), 0)?;
         self.error_at(py, &p, true, method, n_modes, horizon)
     }
 
@@ -218,7 +217,7 @@ impl PyNoiseSensitivity {
         x: &Bound<'py, PyAny>,
         u: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let m = &*self.model;
+        let m = &*self.inner.model;
         let p = Points::extract(x, u, m.nx(), m.nu())?;
         self.std_at(py, &p, false)
     }
@@ -229,7 +228,7 @@ impl PyNoiseSensitivity {
         py: Python<'py>,
         psi: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let p = Points::extract(psi, None, self.model.n_features(), 0)?;
+        let p = Points::extract(psi, None, self.inner.model.n_features(), 0)?;
         self.std_at(py, &p, true)
     }
 
@@ -237,7 +236,7 @@ impl PyNoiseSensitivity {
     fn corrected_model(&self) -> PyResult<PyFittedModel> {
         let k = self.inner.clean_koopman.clone();
         Ok(PyFittedModel {
-            inner: Arc::new(self.model.with_koopman(k).map_err(to_py)?),
+            inner: Arc::new(self.inner.model.with_koopman(k).map_err(to_py)?),
         })
     }
 
@@ -252,8 +251,8 @@ impl PyNoiseSensitivity {
     ) -> PyResult<(PyOnline, Option<String>)> {
         let mth = self::method(method, n_modes)?;
         let outs: Outputs = outputs.parse().map_err(to_py)?;
-        let (m, s) = (&*self.model, &self.inner);
-        let (est, n_out, note) = run(py, || s.online(m, outs, mth))?;
+        let (m, s) = (&*self.inner.model, &self.inner);
+        let (est, n_out, note) = run(py, || s.online(outs, mth))?;
         Ok((
             PyOnline {
                 inner: est,

@@ -184,6 +184,10 @@ def write_outputs(
     ``report.md`` and the PNG figures into ``out``; returns the summary."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    # The index files go first and come back last: an interrupted rerun never leaves new
+    # results beside the old report.
+    (out / "report.md").unlink(missing_ok=True)
+    (out / "results.json").unlink(missing_ok=True)
     summary = summarize(results)
     chk = checks(results, summary)
     draws_json = [
@@ -217,7 +221,6 @@ def write_outputs(
         "workers": results["workers"],
         "seconds": results["seconds"],
     }
-    rp.atomic_write_json(out / "results.json", payload)
     rp.write_csv(out / "input_error.csv", summary["input_error"])
     rp.write_csv(out / "trajectory.csv", summary["trajectory"])
     rp.write_csv(out / "decomposition.csv", summary["decomposition"])
@@ -232,6 +235,7 @@ def write_outputs(
             save_figure(fn(), out / fname)
             figs[fname] = fname
     rp.atomic_write_text(out / "report.md", report_markdown(results, summary, chk, figs, command))
+    rp.atomic_write_json(out / "results.json", payload)
     return summary
 
 
@@ -239,6 +243,9 @@ def main(args: argparse.Namespace) -> int:
     """Runs ``koopfast study robot``; returns the exit code (0)."""
     cfg = config_from_args(args)
     out = output_folder(args.out)
+    # Before the (long) trials: a rerun interrupted there leaves no old report behind.
+    (out / "report.md").unlink(missing_ok=True)
+    (out / "results.json").unlink(missing_ok=True)
     progress = None
     if not getattr(args, "no_progress", False):
 

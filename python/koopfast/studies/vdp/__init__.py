@@ -201,7 +201,10 @@ def run_study(
     """
     cfg.validate()
     out = rp.ensure_writable_dir(out)
+    # A rerun first removes the index files of the last one: an interrupted rerun must never
+    # leave new results beside the old report.
     (out / "results.json").unlink(missing_ok=True)
+    (out / "report.md").unlink(missing_ok=True)
     specs = trial_specs(cfg)
     t0 = time.perf_counter()
     with rp.Progress(len(specs), "vdp trials", disable=not progress) as bar:

@@ -78,6 +78,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> StudyConfig:
     """Resolve defaults (explicit option > --quick > full grid) and validate every option
     (bounds: :data:`LIMITS`); raises :class:`StudyUsageError` before any work."""
+    if getattr(args, "scheduler", None):
+        from ..executors import check_scheduler_address
+
+        check_scheduler_address(args.scheduler)
     pairs = (
         parse_list(args.pairs, int, "--pairs")
         if args.pairs is not None

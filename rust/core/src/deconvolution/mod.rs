@@ -34,9 +34,11 @@ pub use estimator::{AtomEstimator, BumpEstimator, CoordinateNoise, MIN_ATTENUATI
 pub use plan::MAX_PLAN_BYTES;
 
 use crate::data::Data;
+use crate::dictionary::AnyDictionary;
 use crate::edmd::{map_tasks, select_columns};
 use crate::error::{KoopError, Result};
 use crate::features::FeatureMap;
+use crate::guard;
 use crate::linalg::{GramInverse, Regularization};
 use crate::noise::NoiseModel;
 use plan::Plan;
@@ -58,13 +60,20 @@ pub struct DeconvolvedFit {
     pub n_dropped: usize,
     /// The leave-one-group-out fits `K_dec^(-j)`, `j = 0..J` (empty when `J = 1`).
     pub jackknife: Vec<Mat<f64>>,
-    /// Pairs in each jackknife group (len `J`).
+    /// Pairs in each jackknife group (len `J`; groups that received no pair are left out).
     pub group_pairs: Vec<usize>,
+    /// The fingerprint of the dictionary, the noise model and `(nx, nu)` of the fit, so that a
+    /// sensitivity built from it can check that it describes the model's setting.
+    pub identity: u64,
+    /// The sum of `z` over the X-role snapshots of the pairs (nz), so that a sensitivity can
+    /// check that the fit saw the model's training data.
+    pub z_sum: Vec<f64>,
 }
 
 impl DeconvolvedFit {
     /// A fit from its saved parts (unpickling): the inverse of the positive part of `G_dec` and
     /// the dropped count are recomputed under `reg`.
+    #[allow(clippy::too_many_arguments)]
     pub fn from_parts(
         k: Mat<f64>,
         g: Mat<f64>,
@@ -72,6 +81,8 @@ impl DeconvolvedFit {
         jackknife: Vec<Mat<f64>>,
         group_pairs: Vec<usize>,
         reg: Regularization,
+        identity: u64,
+        z_sum: Vec<f64>,
     ) -> Result<Self> {
         let q = k.nrows();
         let square = |m: &Mat<f64>| m.nrows() == q && m.ncols() == q;
@@ -97,7 +108,53 @@ impl DeconvolvedFit {
             n_dropped,
             jackknife,
             group_pairs,
+            identity,
+            z_sum,
         })
+    }
+
+    /// A caution about the fit, if any: `G_dec` was indefinite (non-positive eigenvalues dropped
+    /// from its inverse), which happens when the noise is large against the spread of the data or
+    /// the pairs are too few; `K_dec` and its band are then unreliable.
+    pub fn note(&self) -> Option<String> {
+        (self.n_dropped > 0).then(|| {
+            format!(
+                "G_dec is indefinite: {} of its {} eigenvalues are not positive and were dropped \
+                 from its inverse; the noise is too large for these data (or the {} pairs too \
+                 few), so K_deconvolved and its band are unreliable",
+                self.n_dropped,
+                self.g.nrows(),
+                self.n_pairs
+            )
+        })
+    }
+
+    /// Checks that this fit describes a model's setting: same dictionary, noise model and
+    /// `(nx, nu)` (`identity`), and the same training data (the sum of `z` over the X-role
+    /// snapshots, `z_sum`, equal up to the rounding of a different summation order).
+    pub fn check_matches(&self, identity: u64, z_sum: &[f64]) -> Result<()> {
+        if identity != self.identity {
+            return Err(KoopError::InvalidArgument(
+                "deconvolved: the deconvolved fit was made with another dictionary, noise model \
+                 or (nx, nu) than this model and noise; fit it with the model's dictionary and \
+                 the same noise"
+                    .into(),
+            ));
+        }
+        let scale: f64 = z_sum.iter().map(|v| v.abs()).sum::<f64>().max(1.0);
+        let same = z_sum.len() == self.z_sum.len()
+            && z_sum
+                .iter()
+                .zip(&self.z_sum)
+                .all(|(a, b)| (a - b).abs() <= 1e-9 * scale);
+        if !same {
+            return Err(KoopError::InvalidArgument(
+                "deconvolved: the deconvolved fit was made on other training data than the \
+                 model (the sums of the snapshots differ); fit both on the same data"
+                    .into(),
+            ));
+        }
+        Ok(())
     }
 
     /// The jackknife members as ensemble columns of the online estimator:
@@ -141,6 +198,16 @@ impl GroupSums {
         }
     }
 
+    /// Like `new`, allocated fallibly (the accumulator's blocks: a failure is a `ResourceLimit`).
+    fn try_new(n_gram: usize, q: usize) -> Result<Self> {
+        let what = "the deconvolved accumulator's block sums";
+        Ok(GroupSums {
+            n_pairs: 0,
+            gram_terms: guard::try_vec(n_gram, 0.0, what)?,
+            a_sum: guard::try_zeros(q, q, what)?,
+        })
+    }
+
     fn add(&mut self, o: &GroupSums) {
         self.n_pairs += o.n_pairs;
         for (a, b) in self.gram_terms.iter_mut().zip(&o.gram_terms) {
@@ -150,23 +217,28 @@ impl GroupSums {
     }
 }
 
-/// Mergeable sums of the deconvolved fit, per jackknife group.
+/// Mergeable sums of the deconvolved fit, per jackknife group, with what they are sums of (the
+/// dictionary, the noise model, `nx`, `nu`).
 #[derive(Clone, Debug)]
 pub struct DeconvolvedAccumulator {
     plan: Arc<Plan>,
+    dictionary: Arc<AnyDictionary>,
+    noise: Arc<NoiseModel>,
     nx: usize,
     nu: usize,
     fingerprint: u64,
     groups: Vec<GroupSums>,
+    /// The sum of `z` over the X-role snapshots of the accumulated pairs (nz).
+    z_sum: Vec<f64>,
 }
 
-/// Version tag of [`DeconvolvedAccumulator::state`].
-const STATE_VERSION: f64 = 1.0;
+/// Version tag of [`DeconvolvedAccumulator::state`] (2: with the sum of the snapshots).
+const STATE_VERSION: f64 = 2.0;
 const STATE_HEADER: usize = 8;
 
 /// A fingerprint of the dictionary, the noise model and the layout that is the same in every
-/// process (for merging accumulators built elsewhere).
-fn fingerprint(fm: &dyn FeatureMap, noise: &NoiseModel, nx: usize, nu: usize) -> u64 {
+/// process (for merging accumulators built elsewhere, and for checking a fit against a model).
+pub fn fingerprint(fm: &dyn FeatureMap, noise: &NoiseModel, nx: usize, nu: usize) -> u64 {
     use crate::identity::{combine, dictionary_fingerprint, noise_fingerprint};
     let dict = fm.dictionary().map_or(0, dictionary_fingerprint);
     combine(&[dict, noise_fingerprint(noise), nx as u64, nu as u64])
@@ -189,15 +261,48 @@ pub fn deconvolved_fit(
     n_blocks: usize,
 ) -> Result<DeconvolvedFit> {
     reg.validate()?;
+    check_n_blocks(n_blocks)?;
     // A block needs at least one pair: with fewer pairs than blocks, one block per pair.
-    let n_blocks = if n_blocks > 0 {
-        n_blocks.min(data.n_pairs()).max(1)
-    } else {
-        n_blocks
-    };
+    let n_blocks = n_blocks.min(data.n_pairs()).max(1);
     let mut acc = DeconvolvedAccumulator::new(fm, noise, data.nx, data.nu, n_blocks)?;
     acc.accumulate(data)?;
     acc.fit(reg)
+}
+
+/// The one rule of `n_blocks`: at least 1 (1 means no jackknife); a fit uses at most one block
+/// per pair, and blocks that receive no pair are left out of the jackknife.
+pub fn check_n_blocks(n_blocks: usize) -> Result<()> {
+    if n_blocks == 0 {
+        return Err(KoopError::InvalidArgument(
+            "n_blocks must be >= 1 (1 means no jackknife), got 0".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// Refuses (`ResourceLimit`) an accumulator whose block sums would not fit the memory limit,
+/// before anything is built: `J` blocks of `n_gram + Q^2` sums, as many again for the per-task
+/// block sums of a pass (a task may touch every block when blocks are short), the fit's `J`
+/// leave-one-block-out operators and the dense algebra of one solve (about 8 `Q x Q`).
+/// `n_gram = 0` (not yet known) gives a lower bound.
+fn check_accumulator_memory(q: usize, n_gram: usize, n_blocks: usize) -> Result<()> {
+    let terms = if n_gram == 0 {
+        "Q x Q".to_string()
+    } else {
+        format!("{n_gram} Gram-term and Q x Q")
+    };
+    guard::check(
+        "the deconvolved fit",
+        guard::total(&[
+            guard::f64_bytes(&[2, n_blocks, n_gram.saturating_add(guard::elements(&[q, q]))]),
+            guard::f64_bytes(&[n_blocks, q, q]),
+            guard::f64_bytes(&[8, q, q]),
+        ]),
+        &format!("n_blocks = {n_blocks}, Q = {q}"),
+        &format!(
+            "{n_blocks} blocks of {terms} sums, twice during a pass, and {n_blocks} jackknife operators"
+        ),
+    )
 }
 
 /// `M` pairs split into `J` groups: the group of pair `g`, and the first pair of group `j`.
@@ -218,19 +323,29 @@ impl DeconvolvedAccumulator {
         nu: usize,
         n_blocks: usize,
     ) -> Result<Self> {
-        if n_blocks == 0 {
-            return Err(KoopError::InvalidArgument(
-                "n_blocks must be >= 1 (1 means no jackknife), got 0".into(),
-            ));
-        }
+        check_n_blocks(n_blocks)?;
+        // Before compiling the plan (whose Gram gather alone grows like Q^2): the block sums
+        // need at least J Q^2 numbers.
+        check_accumulator_memory(fm.n_features(), 0, n_blocks)?;
+        noise.check_independent()?;
         let plan = Plan::new(fm, noise, nx, nu)?;
-        let groups = vec![GroupSums::new(plan.n_gram, plan.q); n_blocks];
+        // The plan exists only for built-in dictionaries.
+        let dictionary = fm.dictionary().cloned().ok_or_else(|| {
+            KoopError::Unsupported("deconvolved fitting needs a built-in dictionary".into())
+        })?;
+        check_accumulator_memory(plan.q, plan.n_gram, n_blocks)?;
+        let groups = (0..n_blocks)
+            .map(|_| GroupSums::try_new(plan.n_gram, plan.q))
+            .collect::<Result<_>>()?;
         Ok(DeconvolvedAccumulator {
             plan: Arc::new(plan),
+            dictionary: Arc::new(dictionary),
+            noise: Arc::new(noise.clone()),
             nx,
             nu,
             fingerprint: fingerprint(fm, noise, nx, nu),
             groups,
+            z_sum: vec![0.0; nx + nu],
         })
     }
 
@@ -242,11 +357,59 @@ impl DeconvolvedAccumulator {
     pub fn empty_like(&self) -> Self {
         DeconvolvedAccumulator {
             plan: Arc::clone(&self.plan),
+            dictionary: Arc::clone(&self.dictionary),
+            noise: Arc::clone(&self.noise),
             nx: self.nx,
             nu: self.nu,
             fingerprint: self.fingerprint,
             groups: vec![GroupSums::new(self.plan.n_gram, self.plan.q); self.groups.len()],
+            z_sum: vec![0.0; self.nx + self.nu],
         }
+    }
+
+    /// The dictionary the sums are of.
+    pub fn dictionary(&self) -> &AnyDictionary {
+        &self.dictionary
+    }
+
+    /// The noise model of the estimators.
+    pub fn noise(&self) -> &NoiseModel {
+        &self.noise
+    }
+
+    /// `(nx, nu)` of the accumulated data.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.nx, self.nu)
+    }
+
+    /// The fitted deconvolved model of the sums and the fit's details; `training` (the chunks'
+    /// union), if given, is kept on the model and must hold exactly the accumulated pairs.
+    pub fn to_model(
+        &self,
+        reg: Regularization,
+        training: Option<&Data>,
+    ) -> Result<(crate::model::FittedModel, DeconvolvedFit)> {
+        let (nx, nu) = (self.nx, self.nu);
+        if let Some(d) = training {
+            if d.n_pairs() != self.n_pairs() || d.nx != nx || d.nu != nu {
+                return Err(KoopError::Shape(format!(
+                    "the training data hold {} pairs of (nx, nu) = ({}, {}), the accumulator {} of ({nx}, {nu})",
+                    d.n_pairs(),
+                    d.nx,
+                    d.nu,
+                    self.n_pairs()
+                )));
+            }
+        }
+        let dec = self.fit(reg)?;
+        let m = crate::model::FittedModel::from_deconvolution(
+            crate::model::Features::Dictionary((*self.dictionary).clone()),
+            training,
+            nx,
+            nu,
+            &dec,
+        )?;
+        Ok((m, dec))
     }
 
     /// `J`, the number of jackknife groups.
@@ -257,11 +420,6 @@ impl DeconvolvedAccumulator {
     /// Pairs accumulated so far.
     pub fn n_pairs(&self) -> usize {
         self.groups.iter().map(|g| g.n_pairs).sum()
-    }
-
-    /// Distinct Gram terms whose means make up `G_dec`.
-    pub fn n_gram_terms(&self) -> usize {
-        self.plan.n_gram
     }
 
     /// Adds every snapshot pair of `data` (one chunk: its pairs are split into the `J` groups by
@@ -361,6 +519,7 @@ impl DeconvolvedAccumulator {
                 self.groups[*grp].add(s);
             }
         }
+        add_z_sum(data, &mut self.z_sum);
         let bad = self.groups.iter().any(|g| {
             g.gram_terms.iter().any(|v| !v.is_finite())
                 || g.a_sum.col_iter().any(|c| c.iter().any(|v| !v.is_finite()))
@@ -404,11 +563,15 @@ impl DeconvolvedAccumulator {
         for (a, b) in self.groups.iter_mut().zip(&other.groups) {
             a.add(b);
         }
+        for (a, b) in self.z_sum.iter_mut().zip(&other.z_sum) {
+            *a += b;
+        }
         Ok(())
     }
 
-    /// `K_dec`, `G_dec`, `A_dec` and the jackknife members. With `J >= 2` every group needs at
-    /// least one pair.
+    /// `K_dec`, `G_dec`, `A_dec` and the jackknife members. Groups that received no pair (a
+    /// chunk smaller than the blocks) are left out of the jackknife; with `J >= 2`, at least two
+    /// groups must hold pairs.
     pub fn fit(&self, reg: Regularization) -> Result<DeconvolvedFit> {
         reg.validate()?;
         let (q, ng) = (self.plan.q, self.plan.n_gram);
@@ -423,16 +586,18 @@ impl DeconvolvedAccumulator {
         }
         let (g, a, inverse, n_dropped, k) = self.solve(&total, reg)?;
         let nj = self.groups.len();
+        let filled: Vec<&GroupSums> = self.groups.iter().filter(|g| g.n_pairs > 0).collect();
         let mut jackknife = Vec::new();
         if nj >= 2 {
-            for (j, grp) in self.groups.iter().enumerate() {
-                if grp.n_pairs == 0 || grp.n_pairs == total.n_pairs {
-                    return Err(KoopError::NotEnoughData(format!(
-                        "jackknife group {j} of {nj} has {} of the {} pairs; every group needs at \
-                         least one pair and the others too (use fewer n_blocks or more data)",
-                        grp.n_pairs, total.n_pairs
-                    )));
-                }
+            if filled.len() < 2 {
+                return Err(KoopError::NotEnoughData(format!(
+                    "all {} pairs fell into one of the n_blocks = {nj} jackknife blocks; the \
+                     jackknife needs pairs in at least two (accumulate more data, or use \
+                     n_blocks = 1 for no jackknife)",
+                    total.n_pairs
+                )));
+            }
+            for grp in &filled {
                 let rest = GroupSums {
                     n_pairs: total.n_pairs - grp.n_pairs,
                     gram_terms: total
@@ -454,7 +619,13 @@ impl DeconvolvedAccumulator {
             n_pairs: total.n_pairs,
             n_dropped,
             jackknife,
-            group_pairs: self.groups.iter().map(|g| g.n_pairs).collect(),
+            group_pairs: if nj >= 2 {
+                filled.iter().map(|g| g.n_pairs).collect()
+            } else {
+                vec![total.n_pairs]
+            },
+            identity: self.fingerprint,
+            z_sum: self.z_sum.clone(),
         })
     }
 
@@ -475,7 +646,7 @@ impl DeconvolvedAccumulator {
 
     /// The sums as a plain vector (for pickling): a header `[version, nx, nu, J, Q, n_terms,
     /// fingerprint high 32 bits, low 32 bits]`, then per group `[n_pairs, n_terms Gram-term sums,
-    /// Q x Q A sums column-major]`.
+    /// Q x Q A sums column-major]`, then the sum of the snapshots (nz).
     pub fn state(&self) -> Vec<f64> {
         let (q, ng) = (self.plan.q, self.plan.n_gram);
         let mut s = Vec::with_capacity(STATE_HEADER + self.groups.len() * (1 + ng + q * q));
@@ -496,6 +667,7 @@ impl DeconvolvedAccumulator {
                 s.extend(g.a_sum.col(j).iter().copied());
             }
         }
+        s.extend_from_slice(&self.z_sum);
         s
     }
 
@@ -531,23 +703,41 @@ impl DeconvolvedAccumulator {
             ));
         }
         let per = 1 + ng + q * q;
-        if state.len() != STATE_HEADER + j * per {
+        let nz = nx + nu;
+        if state.len() != STATE_HEADER + j * per + nz {
             return Err(bad(&format!(
                 "length {} instead of {}",
                 state.len(),
-                STATE_HEADER + j * per
+                STATE_HEADER + j * per + nz
             )));
         }
+        acc.z_sum.copy_from_slice(&state[state.len() - nz..]);
         crate::error::check_finite("accumulator state", state.iter().copied())?;
         for (g, chunk) in acc
             .groups
             .iter_mut()
-            .zip(state[STATE_HEADER..].chunks_exact(per))
+            .zip(state[STATE_HEADER..state.len() - nz].chunks_exact(per))
         {
             g.n_pairs = as_count(chunk[0], "n_pairs")?;
             g.gram_terms.copy_from_slice(&chunk[1..1 + ng]);
             g.a_sum = Mat::from_fn(q, q, |r, c| chunk[1 + ng + c * q + r]);
         }
         Ok(acc)
+    }
+}
+
+/// Adds `z` of every X-role snapshot of `data` (rows `0..T-1` of each trajectory) to `sum` (nz).
+pub fn add_z_sum(data: &Data, sum: &mut [f64]) {
+    let (nx, nu) = (data.nx, data.nu);
+    for t in &data.trajectories {
+        for r in 0..t.len.saturating_sub(1) {
+            for (c, s) in sum.iter_mut().enumerate() {
+                *s += if c < nx {
+                    t.x[r * nx + c]
+                } else {
+                    t.u[r * nu + c - nx]
+                };
+            }
+        }
     }
 }

@@ -65,7 +65,7 @@ impl RadialBasis {
         let eps2 = epsilon * epsilon;
         if kind == RbfKind::Gaussian && !(epsilon > 0.0 && eps2.is_finite() && eps2 > 0.0) {
             return Err(KoopError::InvalidArgument(format!(
-                "epsilon must be > 0 and finite for Gaussian RBFs, got {epsilon}"
+                "epsilon must be positive with epsilon^2 a positive finite number (about 1.5e-154 <= epsilon <= 1.3e154) for Gaussian RBFs, got {epsilon:e}"
             )));
         }
         Ok(RadialBasis {
