@@ -4,12 +4,21 @@ clean moments, so ``K = pinv(G_dec) A_dec`` is consistent for the clean operator
 
 from __future__ import annotations
 
+import copy
+import warnings
+
 from . import _core
-from ._validation import check_count, trajectories
+from ._validation import check_count, check_flag, trajectories
 from .dictionary import CustomDictionary
-from .edmd import EDMDc, _dictionary, _regularization
+from .edmd import DEFAULT_DICTIONARY, EDMDc, _dictionary, _regularization
 from .noise import core_noise
 from .noise_estimate import estimate_noise
+
+
+class DeconvolutionWarning(UserWarning):
+    """The deconvolved estimator is not available for this dictionary and noise model (the
+    message says why; the second-order mean was used instead), or its fit is unreliable (an
+    indefinite ``G_dec``)."""
 
 
 class DeconvolvedEDMDc(EDMDc):
@@ -56,7 +65,7 @@ class DeconvolvedEDMDc(EDMDc):
 
     def __init__(
         self,
-        dictionary=None,
+        dictionary=DEFAULT_DICTIONARY,
         noise=None,
         rcond: float = 1e-12,
         alpha=None,
@@ -76,24 +85,25 @@ class DeconvolvedEDMDc(EDMDc):
                 "a CustomDictionary reveals no structure, so no unbiased estimator of its features "
                 "exists; use a built-in dictionary or EDMDc with NoiseSensitivity"
             )
-        n_blocks = check_count(self.n_blocks, "n_blocks", 1, 100_000)
+        n_blocks = check_count(self.n_blocks, "n_blocks")
         xs, us = trajectories(X, U)
         nx, nu = xs[0].shape[1], us[0].shape[1]
+        on_inputs = check_flag(self.on_inputs, "on_inputs")
         given = self.noise
         if isinstance(self.noise, str):
             if self.noise != "estimate":
                 raise _core.KoopfastError(
                     f"noise must be a noise model or 'estimate', got {self.noise!r}"
                 )
-            if self.on_inputs:
+            if on_inputs:
                 raise _core.KoopfastError(
                     "noise='estimate' estimates the noise on the states only: give a noise "
                     "model to use on_inputs=True"
                 )
             given = estimate_noise(xs, us)
-        noise = core_noise(given, nx + (nu if self.on_inputs else 0))
+        noise = core_noise(given, nx + (nu if on_inputs else 0))
         built = d.build(nx + nu)
-        model, details = _core.fit_deconvolved(built, xs, us, noise, **reg, n_blocks=n_blocks)
+        model, details = _core.fit_deconvolved(built, xs, us, noise, n_blocks, **reg)
         self._set_model(model, built)
         self._set_details(details)
         self.noise_ = given
@@ -101,6 +111,8 @@ class DeconvolvedEDMDc(EDMDc):
 
     def _set_details(self, details: _core.Deconvolution) -> None:
         self.deconvolution_ = details
+        if details.note is not None:
+            warnings.warn(details.note, DeconvolutionWarning, stacklevel=3)
 
     @property
     def n_dropped_eigenvalues_(self) -> int:
@@ -130,19 +142,21 @@ class DeconvolvedAccumulator:
     def __init__(self, template: DeconvolvedEDMDc, nx: int, nu: int):
         if not isinstance(template, DeconvolvedEDMDc):
             raise TypeError(f"template must be a DeconvolvedEDMDc, got {type(template).__name__}")
-        self.template = template
+        # The template's parameters as they are now: a later set_params on it changes nothing.
+        self.template = copy.deepcopy(template)
         d = _dictionary(template.dictionary)
         if isinstance(d, CustomDictionary):
             raise _core.UnsupportedError("deconvolved fitting needs a built-in dictionary")
         self._reg = _regularization(template.rcond, template.alpha)
-        nx, nu = int(nx), int(nu)
+        nx, nu = check_count(nx, "nx", 1, 2**31), check_count(nu, "nu", 0, 2**31)
+        on_inputs = check_flag(template.on_inputs, "on_inputs")
         if isinstance(template.noise, str):
             raise _core.KoopfastError(
                 "a DeconvolvedAccumulator needs the noise before the first chunk: estimate it "
                 "with a NoiseAccumulator over the same chunks first, and give its estimate()"
             )
-        noise = core_noise(template.noise, nx + (nu if template.on_inputs else 0))
-        n_blocks = check_count(template.n_blocks, "n_blocks", 1, 100_000)
+        noise = core_noise(template.noise, nx + (nu if on_inputs else 0))
+        n_blocks = check_count(template.n_blocks, "n_blocks")
         self._acc = _core.DeconvolvedAccumulator(d.build(nx + nu), noise, nx, nu, n_blocks)
 
     def add(self, X, U=None) -> DeconvolvedAccumulator:

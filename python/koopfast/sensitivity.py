@@ -11,7 +11,8 @@ import warnings
 import numpy as np
 
 from . import _core
-from ._validation import as_matrix, check_count, check_fraction
+from ._validation import as_matrix, check_count, check_flag, check_fraction
+from .deconvolution import DeconvolutionWarning, DeconvolvedEDMDc
 from .edmd import EDMDc
 from .noise import core_noise
 
@@ -19,16 +20,13 @@ ESTIMATORS = ("deconvolved", "second_order", "first_order")
 
 
 class ModalFallbackWarning(UserWarning):
-    """The modal formulas were replaced by the exact direct ones (near-repeated eigenvalues)."""
+    """The modal formulas were replaced by the exact direct ones (near-repeated eigenvalues), or
+    a truncation to ``n_modes`` separates near-equal eigenvalues (the truncated error is then
+    dominated by their gap)."""
 
 
 class RankChangeWarning(UserWarning):
     """The perturbation changes the numerical rank of ``G``: the first-order formula breaks down."""
-
-
-class DeconvolutionWarning(UserWarning):
-    """The deconvolved estimator is not available for this dictionary and noise model (the
-    message says why); the second-order mean was used instead."""
 
 
 def _check_word(value, name: str, accepted: tuple[str, ...]) -> None:
@@ -236,22 +234,22 @@ class NoiseSensitivity:
             )
         self.model, self.noise, self.estimator = model, noise, estimator
         self.n_samples = check_count(n_samples, "n_samples", 0, 100_000)
-        self.n_blocks = check_count(n_blocks, "n_blocks", 0, 100_000)
+        self.n_blocks = check_count(n_blocks, "n_blocks")
         self.gap_tol = check_fraction(gap_tol, "gap_tol")
-        self.random_state, self.on_inputs = random_state, bool(on_inputs)
+        self.random_state, self.on_inputs = random_state, check_flag(on_inputs, "on_inputs")
         self.noise_tolerance = noise_tolerance
         self.noise_ = _noise_or_estimate(noise, m, self.on_inputs)
-        noise_core = core_noise(self.noise_, m.nx + (m.nu if on_inputs else 0))
+        noise_core = core_noise(self.noise_, m.nx + (m.nu if self.on_inputs else 0))
         if deconvolved is not None:
-            from .deconvolution import DeconvolvedEDMDc
-
             if not isinstance(deconvolved, DeconvolvedEDMDc) or estimator != "deconvolved":
                 raise TypeError(
                     "deconvolved must be a fitted DeconvolvedEDMDc (with estimator='deconvolved'),"
                     f" got {type(deconvolved).__name__}"
                 )
             deconvolved._m()
-            self.core_ = m.deconvolved_sensitivity(deconvolved.deconvolution_, self.gap_tol)
+            self.core_ = m.deconvolved_sensitivity(
+                deconvolved.deconvolution_, noise_core, self.gap_tol
+            )
         else:
             self.core_ = m.noise_sensitivity(
                 noise_core,
@@ -274,12 +272,14 @@ class NoiseSensitivity:
                 DeconvolutionWarning,
                 stacklevel=2,
             )
+        dec = self.core_.deconvolution
+        if deconvolved is None and dec is not None and dec.note is not None:
+            warnings.warn(dec.note, DeconvolutionWarning, stacklevel=2)
         _warn_rank(m.rank, self.core_.perturbed_rank)
         self.noise_tolerance_ = _tolerance(noise_tolerance, self.noise_)
         self._untolerated = self.core_
         if self.noise_tolerance_ > 0:
             self.core_ = self.core_.with_noise_tolerance(noise_core, self.noise_tolerance_)
-        self._eig = None
 
     def with_noise_tolerance(self, noise_tolerance: float) -> NoiseSensitivity:
         """This estimate with another ``noise_tolerance`` (the band widened from the untolerated
@@ -292,7 +292,6 @@ class NoiseSensitivity:
         noise_core = core_noise(self.noise_, m.nx + (m.nu if self.on_inputs else 0))
         base = self._untolerated
         out.core_ = base.with_noise_tolerance(noise_core, tol) if tol > 0 else base
-        out._eig = None
         return out
 
     # -- the estimate --------------------------------------------------------------------------
@@ -343,13 +342,12 @@ class NoiseSensitivity:
 
     # -- spectrum ------------------------------------------------------------------------------
     def _eigen(self):
-        if self._eig is None:
-            try:
-                self._eig = self.core_.eigen()
-            except _core.NearRepeatedEigenvaluesError as e:
-                warnings.warn(str(e), ModalFallbackWarning, stacklevel=3)
-                self._eig = False
-        return self._eig or None
+        # The core computes the eigen-sensitivities once and keeps them.
+        try:
+            return self.core_.eigen()
+        except _core.NearRepeatedEigenvaluesError as e:
+            warnings.warn(str(e), ModalFallbackWarning, stacklevel=3)
+            return None
 
     @property
     def delta_eigenvalues_(self):
