@@ -95,16 +95,6 @@ impl TrainingSet {
     pub fn n_trajectories(&self) -> usize {
         self.len.len()
     }
-
-    /// States of trajectory `k` (`len_k x nx`, row-major) and its length.
-    pub fn states(&self, k: usize) -> (&[f64], usize) {
-        (&self.x[k], self.len[k])
-    }
-
-    /// Inputs of trajectory `k` (`len_k x nu`, row-major).
-    pub fn inputs(&self, k: usize) -> &[f64] {
-        &self.u[k]
-    }
 }
 
 /// How the Koopman operator was regularized, parsed from the Python options.
@@ -376,11 +366,6 @@ impl FittedModel {
             .get_or_init(|| Spectrum::new(self.fit.k.as_ref()))
             .as_ref()
             .map_err(Clone::clone)
-    }
-
-    /// `K B` (Q x nz), row-major.
-    pub fn prediction_coefficients(&self) -> &[f64] {
-        &self.kb
     }
 
     /// Features at `rows` points `z` (rows x nz, row-major) into `psi` (rows x Q).
