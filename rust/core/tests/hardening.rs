@@ -246,9 +246,10 @@ fn the_limit_is_configurable_at_run_time() {
 #[test]
 #[ignore]
 fn environment_child() {
-    let Ok(expect) = std::env::var("HARDENING_CHILD_EXPECT") else {
-        return;
-    };
+    // Run only by `the_limit_is_read_from_the_environment`, which sets the variable: run alone,
+    // it fails instead of passing without checking anything.
+    let expect = std::env::var("HARDENING_CHILD_EXPECT")
+        .expect("environment_child is run by the_limit_is_read_from_the_environment");
     if expect == "bad" {
         let e = guard::memory_limit().unwrap_err();
         assert!(message(&e).contains("KOOPFAST_MEMORY_LIMIT"), "{e}");
