@@ -254,9 +254,9 @@ impl PyNoiseSensitivity {
         tolerance: f64,
     ) -> PyResult<PyNoiseSensitivity> {
         let noise = noise.inner.clone();
-        let (m, s) = (&*self.model, &self.inner);
-        let inner = run(py, || s.with_noise_tolerance(m, &noise, tolerance))?;
-        Ok(PyNoiseSensitivity::new(self.model.clone(), inner))
+        let s = &self.inner;
+        let inner = run(py, || s.with_noise_tolerance(&noise, tolerance))?;
+        Ok(PyNoiseSensitivity::new(inner))
     }
 
     /// `(estimator, note)`: the per-step estimator (outputs 'state' or 'all').

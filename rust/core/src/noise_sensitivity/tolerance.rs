@@ -9,7 +9,6 @@ use faer::Mat;
 use super::{NoiseSensitivity, SensitivityOptions};
 use crate::edmd::select_columns;
 use crate::error::{KoopError, Result};
-use crate::model::FittedModel;
 use crate::noise::NoiseModel;
 
 /// Relative step of the central difference in the noise scale. The estimated error is smooth in
@@ -45,12 +44,8 @@ pub fn scaled_noise(noise: &NoiseModel, f: f64) -> Result<NoiseModel> {
 }
 
 impl NoiseSensitivity {
-    /// `d dK / d log(scale)` (Q x Q) of this estimate's estimator on `model`'s training data.
-    pub fn noise_scale_derivative(
-        &self,
-        model: &FittedModel,
-        noise: &NoiseModel,
-    ) -> Result<Mat<f64>> {
+    /// `d dK / d log(scale)` (Q x Q) of this estimate's estimator on its model's training data.
+    pub fn noise_scale_derivative(&self, noise: &NoiseModel) -> Result<Mat<f64>> {
         let opts = SensitivityOptions {
             estimator: self.estimator,
             n_samples: 0,
@@ -59,7 +54,9 @@ impl NoiseSensitivity {
             gap_tol: self.gap_tol,
         };
         let at = |f: f64| -> Result<Mat<f64>> {
-            let s = model.noise_sensitivity(&scaled_noise(noise, f)?, &opts)?;
+            let s = self
+                .model
+                .noise_sensitivity(&scaled_noise(noise, f)?, &opts)?;
             if s.estimator != self.estimator {
                 return Err(KoopError::Numerical(format!(
                     "the {} estimator is not available at a noise scale of {f}",
@@ -77,25 +74,18 @@ impl NoiseSensitivity {
     /// plus `(tolerance * Psi dD/dlog(scale) B)^2`. `tolerance = 0` returns a copy.
     pub fn with_noise_tolerance(
         &self,
-        model: &FittedModel,
         noise: &NoiseModel,
         tolerance: f64,
     ) -> Result<NoiseSensitivity> {
+        let model = &self.model;
         if !(tolerance.is_finite() && tolerance >= 0.0) {
             return Err(KoopError::InvalidArgument(format!(
                 "noise_tolerance must be a finite number >= 0, got {tolerance}"
             )));
         }
-        if self.dk.nrows() != model.n_features() {
-            return Err(KoopError::Shape(format!(
-                "the estimate has Q = {}, the model {}",
-                self.dk.nrows(),
-                model.n_features()
-            )));
-        }
         let mut members = self.members.clone();
         if tolerance > 0.0 {
-            let d = self.noise_scale_derivative(model, noise)?;
+            let d = self.noise_scale_derivative(noise)?;
             let s = members.len() as f64;
             if s > 0.0 {
                 let grow = ((s + 1.0) / s).sqrt();
@@ -107,6 +97,7 @@ impl NoiseSensitivity {
             members.push(select_columns(d.as_ref(), model.selection()) * faer::Scale(scale));
         }
         Ok(NoiseSensitivity {
+            model: self.model.clone(),
             estimator: self.estimator,
             fallback: self.fallback.clone(),
             dk: self.dk.clone(),
