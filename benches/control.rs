@@ -154,12 +154,14 @@ fn bench_layer(c: &mut Criterion) {
         })
         .collect();
     let data = Data::new(3, 2, ts).unwrap();
-    let model = FittedModel::fit(
-        Features::Dictionary(dict),
-        &data,
-        Regularization::Pinv { rcond: 1e-12 },
-    )
-    .unwrap();
+    let model = std::sync::Arc::new(
+        FittedModel::fit(
+            Features::Dictionary(dict),
+            &data,
+            Regularization::Pinv { rcond: 1e-12 },
+        )
+        .unwrap(),
+    );
     let noise = NoiseModel::Uniform {
         low: vec![0.0; 3],
         high: vec![0.5, 1.0, 0.0],
