@@ -21,6 +21,16 @@ Cases (targets from the project brief):
    and ``model.predict(x, u)`` for one state beside it (within 2x of the step).
 5. The modal per-step path (Rust, ``online(method="modal")``) vs the paper's per-element formula
    with its pretrained Q^4 tensors in numpy, Q = 56 (>= 50x).
+
+``--large`` runs only the large-dictionary cases (issue 16) instead: Gaussian RBF dictionaries on
+the unicycle data (nz = 5, 1000 trajectories, M = 50,000), Q = 26, 206, 806:
+
+6. the whole fit against numpy's two Gram GEMMs alone (``PsiX^T PsiX``, ``PsiX^T PsiY`` on the
+   precomputed features), target within 1.25x at Q = 806;
+7. the deconvolved fit (Gaussian noise, J = 20) against the plain fit, target within 3x at Q = 206;
+8. ``est.step_batch`` of 10,000 rows with 1 and 2 rayon threads (fresh subprocesses,
+   ``RAYON_NUM_THREADS``), and from 2 Python threads at once (the GIL is released), target
+   2 threads >= 1.6x one.
 """
 
 from __future__ import annotations
@@ -229,14 +239,125 @@ def memory_case(m: int) -> dict:
 
 
 # -- main ---------------------------------------------------------------------------------------
+def rbf_case(n_centers: int, epsilon: float, seed: int = SEED):
+    """The unicycle data (1000 trajectories of 50 pairs) with Gaussian RBF centers drawn from
+    the snapshots: lists xs, us, the centers."""
+    xs, us, _ = unicycle_data(n_traj=1000, length=50, seed=seed)
+    z = np.concatenate([np.hstack([x, u]) for x, u in zip(xs, us, strict=True)])
+    rng = np.random.default_rng(seed + n_centers)
+    return xs, us, z[rng.choice(len(z), n_centers, replace=False)]
+
+
+STEP_CHILD = """
+import os, sys, time, threading
+import numpy as np
+sys.path.insert(0, {benches!r})
+from bench_python import rbf_case
+import koopfast as kf
+xs, us, C = rbf_case(200, 3.0)
+noise = kf.GaussianNoise(np.zeros(3), np.array([0.05, 0.05, 0.02]))
+model = kf.EDMDc(kf.RadialBasis(C, kind="gaussian", epsilon=3.0)).fit(xs, us)
+est = kf.NoiseSensitivity(model, noise, estimator="second_order", n_samples=32).online()
+X = np.concatenate(xs)[:10000]; U = np.concatenate(us)[:10000]
+callers = int(sys.argv[1])
+def work(n):
+    for _ in range(n):
+        est.step_batch(X, U)
+work(2)
+n = 20
+t = time.perf_counter()
+th = [threading.Thread(target=work, args=(n,)) for _ in range(callers)]
+[x.start() for x in th]; [x.join() for x in th]
+print(callers * n / (time.perf_counter() - t))
+"""
+
+
+def step_batch_rate(rayon_threads: int, callers: int) -> float:
+    """Batches of 10,000 rows per second in a fresh process with ``rayon_threads`` threads and
+    ``callers`` Python threads calling ``step_batch`` at once."""
+    env = dict(os.environ, RAYON_NUM_THREADS=str(rayon_threads))
+    here = str(Path(__file__).resolve().parent)
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(koopfast.__file__).resolve().parents[1])])
+    code = STEP_CHILD.format(benches=here)
+    r = subprocess.run(
+        [sys.executable, "-W", "ignore", "-c", code, str(callers)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return float(r.stdout.split()[-1])
+
+
+def rbf_fit_case(n_centers: int, eps: float, reps: int) -> None:
+    """Case 6 at one Q (and case 7 at Q = 206): prints table rows."""
+    from koopfast.dictionary import RadialBasis
+    from koopfast.noise import GaussianNoise
+
+    xs, us, C = rbf_case(n_centers, eps)
+    est = EDMDc(RadialBasis(C, kind="gaussian", epsilon=eps))
+    psis = [est.fit(xs, us).transform(x, u) for x, u in zip(xs, us, strict=True)]
+    px = np.concatenate([p[:-1] for p in psis])
+    py = np.concatenate([p[1:] for p in psis])
+    q, m = px.shape[1], px.shape[0]
+    for _ in range(2):  # alternate, so that a load change hits both
+        t_fit = median_time(lambda: est.fit(xs, us), reps)
+        t_np = median_time(lambda: (px.T @ px, px.T @ py), reps)
+    d = rel(est.gram_, px.T @ px / m)
+    target = "<= 1.25x" if q > 800 else "-"
+    print(
+        f"| 6. fit, Gaussian RBF Q={q}, M={m} vs numpy's 2 Gram GEMMs alone | "
+        f"{fmt_time(t_fit)} | {fmt_time(t_np)} | {t_fit / t_np:.2f}x | {target} (G: {d:.1e}) |"
+    )
+    if n_centers != 200:
+        return
+    noise = GaussianNoise(np.zeros(3), np.array([0.05, 0.05, 0.02]))
+    rng = np.random.default_rng(SEED)
+    xn = [x + noise.sample(len(x), rng) for x in xs]
+    plain = EDMDc(RadialBasis(C, kind="gaussian", epsilon=eps))
+    dec = DeconvolvedEDMDc(RadialBasis(C, kind="gaussian", epsilon=eps), noise)
+    for _ in range(2):
+        t_plain = median_time(lambda: plain.fit(xn, us), reps)
+        t_dec = median_time(lambda: dec.fit(xn, us), reps)
+    print(
+        f"| 7. deconvolved fit (J = 20, Gaussian noise), Q={q}, M={m} vs the plain fit | "
+        f"{fmt_time(t_dec)} | {fmt_time(t_plain)} | {t_dec / t_plain:.2f}x | <= 3x |"
+    )
+
+
+def large_dictionaries(reps: int) -> None:
+    """Cases 6-8 (issue 16): see the module docstring."""
+    print(f"load average at start: {os.getloadavg()}; rayon threads: {config()['rayon_threads']}")
+    print("\n| case | koopfast | baseline | ratio | target |")
+    print("|---|---|---|---|---|")
+    for n_centers, eps in ((20, 1.0), (200, 3.0), (800, 1.0)):
+        rbf_fit_case(n_centers, eps, reps)
+    r1 = step_batch_rate(1, 1)
+    r2 = step_batch_rate(2, 1)
+    r2c = step_batch_rate(1, 2)
+    print(
+        f"| 8. step_batch, 10,000 rows, Q=206, S=32: 2 rayon threads vs 1 (batches/s) | "
+        f"{r2:.0f}/s | {r1:.0f}/s | {r2 / r1:.2f}x | >= 1.6x |"
+    )
+    print(
+        f"| 8b. same, 2 Python threads calling at once vs 1 (1 rayon thread each) | "
+        f"{r2c:.0f}/s | {r1:.0f}/s | {r2c / r1:.2f}x | >= 1.6x |"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats and steps")
     ap.add_argument("--m", type=int, default=200_000, help="snapshot pairs M (default 200,000)")
     ap.add_argument("--memory-child", choices=("rust", "numpy"), help=argparse.SUPPRESS)
+    ap.add_argument("--large", action="store_true", help="only the large-dictionary cases 6-8")
     args = ap.parse_args()
     if args.memory_child:
         memory_child(args.memory_child, args.m)
+        return
+    if args.large:
+        warnings.simplefilter("ignore")
+        large_dictionaries(2 if args.quick else 3)
         return
     warnings.simplefilter("ignore")
     reps = 3 if args.quick else 7

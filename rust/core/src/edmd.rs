@@ -4,7 +4,6 @@
 use faer::linalg::matmul::matmul;
 use faer::reborrow::ReborrowMut;
 use faer::{Accum, Mat, MatRef, Par};
-use rayon::prelude::*;
 
 use crate::data::{Block, Data, BLOCK_PAIRS};
 use crate::error::{KoopError, Result};
@@ -12,6 +11,7 @@ use crate::features::FeatureMap;
 use crate::guard;
 use crate::identity::AccumulatorIdentity;
 use crate::linalg::{GramInverse, Regularization};
+use crate::schedule::{tasks_in_flight, try_map_tasks_finished};
 
 /// Unnormalized sums `sum_m psi_m^T psi_m` and `sum_m psi_m^T psi_m+1` over `n_pairs` pairs.
 /// Chunks of a data set accumulate separately and merge to the same sums.
@@ -113,91 +113,6 @@ pub fn check_features(fm: &dyn FeatureMap, data: &Data) -> Result<()> {
     Ok(())
 }
 
-/// Below this many bytes for all task accumulators together, every task runs in one parallel
-/// wave; above it, waves of one task per thread bound the memory. Results are the same either way.
-const ONE_WAVE_BYTES: usize = 64 << 20;
-
-/// Tasks per parallel wave of [`try_map_tasks`] for accumulators of `task_bytes` each.
-fn wave_size(n_tasks: usize, task_bytes: usize) -> usize {
-    if task_bytes.saturating_mul(n_tasks) <= ONE_WAVE_BYTES {
-        n_tasks.max(1)
-    } else {
-        rayon::current_num_threads().clamp(1, n_tasks.max(1))
-    }
-}
-
-/// How many task accumulators of `task_bytes` each are alive at once in [`try_map_tasks`] over
-/// `data` (a wave's results plus the running total): multiply by `task_bytes` for the guard.
-pub(crate) fn tasks_in_flight(data: &Data, task_bytes: usize) -> usize {
-    let n = data.tasks().len();
-    let w = wave_size(n, task_bytes);
-    if w >= n {
-        n
-    } else {
-        w + 1
-    }
-}
-
-/// Runs `f` over every block, one accumulator per task (from `init`, which may fail, e.g. on an
-/// allocation), in parallel, and adds the task results in task order, so the sums do not depend
-/// on the number of threads (nor on the wave size: the additions are the same left fold).
-/// `task_bytes` (the size of one accumulator) decides whether all tasks run in one wave or in
-/// waves of one per thread, which bounds memory to [`tasks_in_flight`] accumulators.
-pub(crate) fn try_map_tasks<T, I, F, R>(
-    data: &Data,
-    task_bytes: usize,
-    init: I,
-    f: F,
-    reduce: R,
-) -> Result<Option<T>>
-where
-    T: Send,
-    I: Fn() -> Result<T> + Sync,
-    F: Fn(&mut T, &Block) + Sync,
-    R: Fn(&mut T, T),
-{
-    let tasks = data.tasks();
-    let wave = wave_size(tasks.len(), task_bytes);
-    let mut total: Option<T> = None;
-    for chunk in tasks.chunks(wave) {
-        let parts: Vec<Result<T>> = chunk
-            .par_iter()
-            .map(|blocks| {
-                let mut acc = init()?;
-                for b in blocks {
-                    f(&mut acc, b);
-                }
-                Ok(acc)
-            })
-            .collect();
-        for p in parts {
-            let p = p?;
-            match total.as_mut() {
-                None => total = Some(p),
-                Some(t) => reduce(t, p),
-            }
-        }
-    }
-    Ok(total)
-}
-
-/// [`try_map_tasks`] with an infallible `init`.
-pub(crate) fn map_tasks<T, I, F, R>(
-    data: &Data,
-    task_bytes: usize,
-    init: I,
-    f: F,
-    reduce: R,
-) -> Option<T>
-where
-    T: Send,
-    I: Fn() -> T + Sync,
-    F: Fn(&mut T, &Block) + Sync,
-    R: Fn(&mut T, T),
-{
-    try_map_tasks(data, task_bytes, || Ok(init()), f, reduce).unwrap_or(None)
-}
-
 /// `dst += sum_i L_i^T R_i` for row-major blocks `L_i` (rows_i x q1) and `R_i` (rows_i x q2), as
 /// ONE product of the stacked blocks: small-Q products are far more efficient batched.
 /// `buf_l`, `buf_r` are reused scratch.
@@ -221,6 +136,48 @@ pub(crate) fn add_stacked_at_b(
     matmul(dst.as_mut(), Accum::Add, l.transpose(), r, 1.0, Par::Seq);
 }
 
+/// `g += x^T x` on the lower triangle only (diagonal included): half the flops of the full
+/// product; [`mirror_lower`] completes the symmetric matrix once, after the pass.
+pub(crate) fn add_gram_lower(g: faer::MatMut<'_, f64>, x: MatRef<'_, f64>) {
+    use faer::linalg::matmul::triangular::{matmul as tri_matmul, BlockStructure};
+    tri_matmul(
+        g,
+        BlockStructure::TriangularLower,
+        Accum::Add,
+        x.transpose(),
+        BlockStructure::Rectangular,
+        x,
+        BlockStructure::Rectangular,
+        1.0,
+        Par::Seq,
+    );
+}
+
+/// `g = x^T x` on the lower triangle only (the strict upper triangle is left as it was).
+pub(crate) fn set_gram_lower(g: faer::MatMut<'_, f64>, x: MatRef<'_, f64>) {
+    use faer::linalg::matmul::triangular::{matmul as tri_matmul, BlockStructure};
+    tri_matmul(
+        g,
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        x.transpose(),
+        BlockStructure::Rectangular,
+        x,
+        BlockStructure::Rectangular,
+        1.0,
+        Par::Seq,
+    );
+}
+
+/// Copies the strict lower triangle of a square `g` onto its upper one.
+pub(crate) fn mirror_lower(mut g: faer::MatMut<'_, f64>) {
+    for j in 0..g.ncols() {
+        for i in 0..j {
+            g[(i, j)] = g[(j, i)];
+        }
+    }
+}
+
 /// Matrices of `Q x Q` the fit from normalized sums allocates at its peak (normalized `G`, `A`,
 /// the symmetrized `G`, the eigenvectors of `G` and faer's workspace, the kept eigenvectors
 /// twice, `pinv(G)`, the null-space projector and `K`), plus the accumulator's two sums.
@@ -233,7 +190,7 @@ fn accumulate_task_bytes(q: usize, nz: usize) -> usize {
     guard::total(&[
         guard::f64_bytes(&[q, 2 * q]),
         guard::f64_bytes(&[ld, nz]),
-        guard::f64_bytes(&[ld, q]),
+        guard::f64_bytes(&[2, ld, q]),
     ])
 }
 
@@ -314,43 +271,71 @@ impl GramAccumulator {
             &format!("Q x 2Q task accumulators in flight: {in_flight}"),
         )?;
         // Per task: [G | A] sums (Q x 2Q). Features are evaluated column-major, feature by
-        // feature down the rows of a block, and PsiY is PsiX shifted by one row.
+        // feature down the rows of a block, into a stack of up to BLOCK_PAIRS rows: `x` holds
+        // the X-role rows of consecutive blocks, `y` their successors, so that short
+        // trajectories (blocks of a few pairs) still feed the GEMMs tall panels. The stack is
+        // flushed (G += X^T X on the lower triangle, A += X^T Y) when the next block would not
+        // fit, and at the end of the task.
         let ld = BLOCK_PAIRS + 1;
         struct Acc {
             ga: Mat<f64>,
             n: usize,
+            rows: usize,
             z: Vec<f64>,
-            psi: Vec<f64>,
+            x: Vec<f64>,
+            y: Vec<f64>,
+        }
+        fn flush(acc: &mut Acc, q: usize, ld: usize) {
+            let r = acc.rows;
+            if r == 0 {
+                return;
+            }
+            let x = MatRef::from_column_major_slice_with_stride(&acc.x, r, q, ld);
+            let y = MatRef::from_column_major_slice_with_stride(&acc.y, r, q, ld);
+            let (g, mut a) = acc.ga.as_mut().split_at_col_mut(q);
+            add_gram_lower(g, x);
+            matmul(a.rb_mut(), Accum::Add, x.transpose(), y, 1.0, Par::Seq);
+            acc.n += r;
+            acc.rows = 0;
         }
         let what = "a task's [G | A] sums";
-        let part = try_map_tasks(
+        let part = try_map_tasks_finished(
             data,
             task_bytes,
             || {
                 Ok(Acc {
                     ga: guard::try_zeros(q, 2 * q, what)?,
                     n: 0,
+                    rows: 0,
                     z: guard::try_vec(ld * nz, 0.0, what)?,
-                    psi: guard::try_vec(ld * q, 0.0, what)?,
+                    x: guard::try_vec(ld * q, 0.0, what)?,
+                    y: guard::try_vec(ld * q, 0.0, what)?,
                 })
             },
             |acc, b| {
-                data.gather_z(b, &mut acc.z);
-                fm.eval_block_columns(b, &acc.z, &mut acc.psi, ld);
                 let p = b.pairs;
-                let psi = MatRef::from_column_major_slice_with_stride(&acc.psi, p + 1, q, ld);
-                let (x, y) = (psi.subrows(0, p), psi.subrows(1, p));
-                let (mut g, mut a) = acc.ga.as_mut().split_at_col_mut(q);
-                matmul(g.rb_mut(), Accum::Add, x.transpose(), x, 1.0, Par::Seq);
-                matmul(a.rb_mut(), Accum::Add, x.transpose(), y, 1.0, Par::Seq);
-                acc.n += p;
+                if acc.rows + p > BLOCK_PAIRS {
+                    flush(acc, q, ld);
+                }
+                let at = acc.rows;
+                data.gather_z(b, &mut acc.z);
+                // Rows at..=at + p of the stack; row at + p (the block's last snapshot, a
+                // Y-role row only) is overwritten by the next block's first.
+                fm.eval_block_columns(b, &acc.z, &mut acc.x[at..], ld);
+                for f in 0..q {
+                    let src = f * ld + at + 1;
+                    acc.y[f * ld + at..f * ld + at + p].copy_from_slice(&acc.x[src..src + p]);
+                }
+                acc.rows += p;
             },
+            |acc| flush(acc, q, ld),
             |a, b| {
                 a.ga += &b.ga;
                 a.n += b.n;
             },
         )?;
-        if let Some(p) = part {
+        if let Some(mut p) = part {
+            mirror_lower(p.ga.as_mut().subcols_mut(0, q));
             self.g_sum += p.ga.as_ref().subcols(0, q);
             self.a_sum += p.ga.as_ref().subcols(q, q);
             self.n_pairs += p.n;
@@ -511,71 +496,4 @@ pub fn fit(fm: &dyn FeatureMap, data: &Data, reg: Regularization) -> Result<Edmd
 /// `K B`: the columns of `K` at the selected features (Q x nz).
 pub fn select_columns(k: MatRef<'_, f64>, selection: &[usize]) -> Mat<f64> {
     Mat::from_fn(k.nrows(), selection.len(), |i, j| k[(i, selection[j])])
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::data::{Trajectory, BLOCKS_PER_TASK};
-
-    #[test]
-    fn waves_give_the_same_sums_as_one_wave() {
-        // 40 tasks; per-task sums of values of very different magnitudes, so that any other
-        // order of additions would change the bits.
-        let len = 40 * BLOCKS_PER_TASK * BLOCK_PAIRS + 1;
-        let x: Vec<f64> = (0..len)
-            .map(|i| ((i as f64) * 0.618).sin() * 10f64.powi((i % 17) as i32 - 8))
-            .collect();
-        let data = Data::new(1, 0, vec![Trajectory { x: &x, u: &[], len }]).unwrap();
-        let n_tasks = data.tasks().len();
-        assert_eq!(n_tasks, 40);
-        let run = |task_bytes: usize, threads: usize| {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap()
-                .install(|| {
-                    let flight = tasks_in_flight(&data, task_bytes);
-                    let sum = try_map_tasks(
-                        &data,
-                        task_bytes,
-                        || Ok([0.0f64; 2]),
-                        |acc, b| {
-                            for r in 0..b.pairs {
-                                acc[0] += x[b.start + r];
-                                acc[1] += x[b.start + r] * x[b.start + r + 1];
-                            }
-                        },
-                        |a, b| {
-                            a[0] += b[0];
-                            a[1] += b[1];
-                        },
-                    )
-                    .unwrap()
-                    .unwrap();
-                    (sum, flight)
-                })
-        };
-        let (one, flight) = run(0, 2);
-        assert_eq!(flight, n_tasks);
-        for threads in [1, 2, 3] {
-            // Accumulators too big for one wave: waves of one task per thread.
-            let (waves, flight) = run(usize::MAX / 4096, threads);
-            assert_eq!(flight, threads + 1);
-            assert_eq!(
-                waves.map(f64::to_bits),
-                one.map(f64::to_bits),
-                "{threads} threads"
-            );
-        }
-        // A failing init is the pass's error.
-        let r = try_map_tasks(
-            &data,
-            0,
-            || -> Result<f64> { Err(KoopError::ResourceLimit("test".into())) },
-            |_, _| {},
-            |_, _| {},
-        );
-        assert!(matches!(r, Err(KoopError::ResourceLimit(_))));
-    }
 }

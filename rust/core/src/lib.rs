@@ -22,7 +22,9 @@ pub mod model;
 pub mod noise;
 pub mod noise_sensitivity;
 pub mod online;
+pub mod schedule;
 pub mod sensitivity;
 pub mod spectrum;
+pub mod vmath;
 
 pub use error::{KoopError, Result};

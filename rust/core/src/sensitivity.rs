@@ -8,15 +8,13 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
 
 use crate::data::{Block, Data};
-use crate::edmd::{
-    add_stacked_at_b, check_features, map_tasks, select_columns, tasks_in_flight, try_map_tasks,
-    EdmdFit, Scratch,
-};
+use crate::edmd::{add_stacked_at_b, check_features, select_columns, EdmdFit, Scratch};
 use crate::error::{KoopError, Result};
 use crate::features::FeatureMap;
 use crate::guard;
 use crate::linalg::GramInverse;
 use crate::noise::{psd_sqrt, row_block_stream, NoiseModel};
+use crate::schedule::{map_tasks, tasks_in_flight, try_map_tasks};
 
 /// `dG` and `dA` (both normalized by `M`).
 #[derive(Clone, Debug)]

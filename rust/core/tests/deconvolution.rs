@@ -745,6 +745,45 @@ fn gram_matches_naive_rbf_and_concat() {
     check_against_naive("concat poly+trig+rbf", cat.into(), gauss, 2, 1, &noisy);
 }
 
+/// The factorized Gaussian-RBF Gram block (`C_ij (Phi^T Phi)_ij`) near the noise limit
+/// (`1 - 4 a s^2 = 0.02`, so `b = 100 a`) with distant centers: for centers 6 apart the
+/// factorized product `Phi_i Phi_j` underflows (`b d^2 / 4 = 900`) while the true entry is
+/// `~exp(-(a/2) d^2) = 1.5e-8` of the diagonal, so such pairs must be evaluated directly. Every
+/// entry (not only the largest) equals the naive transcription's to 1e-10 relative.
+#[test]
+fn rbf_gram_entries_exact_for_distant_centers_near_the_noise_limit() {
+    let mut rng = Lcg(15);
+    let trajs = vec![
+        random_traj(400, 1, 1, 4.0, &mut rng),
+        random_traj(300, 1, 1, 4.0, &mut rng),
+    ];
+    let s = (0.98f64 / 4.0).sqrt();
+    let gauss = NoiseModel::Gaussian {
+        mean: vec![0.1],
+        std: vec![s],
+    };
+    let noisy = add_noise(&trajs, 1, 1, &gauss, 9);
+    let centers = vec![-3.0, 0.0, 3.0, 0.0, 0.0, 0.5, 2.5, -0.5, 1.0, 1.0];
+    let rbf: AnyDictionary = RadialBasis::new(2, centers, 5, RbfKind::Gaussian, 1.0)
+        .unwrap()
+        .into();
+    let data = data_of(1, 1, &noisy);
+    let f = deconvolved_fit(&rbf, &data, &gauss, PINV, 1).unwrap();
+    let (g, a) = naive_deconvolved(&rbf, &gauss, 1, 1, &noisy);
+    // Features 3 and 4 are the centers (-3, 0) and (3, 0).
+    assert!(g[(3, 4)].abs() > 1e-12 * g[(3, 3)].abs(), "{:e}", g[(3, 4)]);
+    for i in 0..g.nrows() {
+        for j in 0..g.ncols() {
+            let (x, y) = (f.g[(i, j)], g[(i, j)]);
+            assert!(
+                (x - y).abs() <= 1e-10 * y.abs(),
+                "G_dec[{i}, {j}] = {x:e}, naive {y:e}"
+            );
+        }
+    }
+    assert!(max_abs_rel(f.a.as_ref(), a.as_ref()) < 1e-12);
+}
+
 // ---------------------------------------------------------------------------------------------
 // 4. Zero noise, chunks, merging, state, thread count
 // ---------------------------------------------------------------------------------------------

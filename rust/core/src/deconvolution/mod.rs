@@ -34,11 +34,12 @@ pub use estimator::{AtomEstimator, BumpEstimator, CoordinateNoise, MIN_ATTENUATI
 pub use plan::MAX_PLAN_BYTES;
 
 use crate::data::Data;
-use crate::edmd::{map_tasks, select_columns};
+use crate::edmd::select_columns;
 use crate::error::{KoopError, Result};
 use crate::features::FeatureMap;
 use crate::linalg::{GramInverse, Regularization};
 use crate::noise::NoiseModel;
+use crate::schedule::map_tasks;
 use plan::Plan;
 
 /// The deconvolved fit.

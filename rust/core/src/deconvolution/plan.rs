@@ -13,7 +13,7 @@
 use std::collections::HashMap;
 
 use super::estimator::{AtomEstimator, CoordinateNoise};
-use crate::dictionary::{Dictionary, Term};
+use crate::dictionary::{Atom, Bump, Dictionary, Term, Wave};
 use crate::error::{KoopError, Result};
 use crate::features::FeatureMap;
 use crate::noise::NoiseModel;
@@ -73,6 +73,51 @@ pub(crate) struct Plan {
     /// For each pair `i <= j`, in row-major upper-triangle order, the Gram terms (index,
     /// coefficient) whose sum is the estimator of `Psi_i Psi_j`.
     pub gather: Vec<Vec<(u32, f64)>>,
+    /// Families of Gaussian-bump features whose Gram block is one GEMM (see [`BumpFamily`]).
+    families: Vec<BumpFamily>,
+}
+
+/// Features that are all `coef * exp(-sum_c a_c (z_c - center_c)^2)` over the same coordinates
+/// with the same widths `a_c` (the centers of one Gaussian RBF dictionary). For two of them, with
+/// `d = c_i - c_j` and `m = (c_i + c_j) / 2`, per coordinate
+/// `psi_i psi_j = exp(-(a/2) d^2) exp(-2a (x - m)^2)`, whose estimator under `N(0, s^2)` noise is
+/// `exp(-(a/2) d^2) exp(-b (v - m)^2) / sqrt(r)` with `r = 1 - 4 a s^2`, `b = 2a / r` (`r = 1`,
+/// `b = 2a` on a noise-free coordinate). Completing the square,
+/// `(v - m)^2 = ((v - c_i)^2 + (v - c_j)^2) / 2 - d^2 / 4`, so
+/// `exp(-b (v - m)^2) = Phi_i(v) Phi_j(v) exp(b d^2 / 4)` with `Phi_i(v) = exp(-(b/2) (v - c_i)^2)`:
+/// the estimator of the product is `C_ij Phi_i Phi_j`, with the pair's constant
+/// `ln C_ij = sum_c (b_c / 4 - a_c / 2) d_c^2 - sum_c ln sqrt(r_c)` (`>= 0` in the exponent:
+/// `b/4 >= a/2`). So the family's Gram block is `C .* (Phi^T Phi)`: one exponential per feature and
+/// row, then a GEMM, instead of one exponential per pair and row.
+///
+/// Numerics: `Phi_i Phi_j = exp(-b (v - m)^2 - b d^2 / 4)` underflows where the true term
+/// `exp(-b (v - m)^2)` does not, once `b d^2 / 4` nears 708 (distant centers, or `r` small).
+/// Pairs with `sum_c b_c d_c^2 / 4 <= SAFE_EXPONENT` keep every term above `exp(-(708 -
+/// SAFE_EXPONENT))` times the pair's peak exact; the others are evaluated directly, pair by pair,
+/// as every other Gram term.
+#[derive(Clone, Debug)]
+struct BumpFamily {
+    /// The coordinates of `z` the bumps act on, and `b_c / 2` on each.
+    coords: Vec<usize>,
+    half_b: Vec<f64>,
+    /// The features' widths `a_c`, and `sum_c ln(1 / sqrt(r_c))`.
+    a: Vec<f64>,
+    ln_scale: f64,
+    /// Per feature of the family (in feature order), its center on `coords` (row-major).
+    centers: Vec<f64>,
+    /// Features in the family.
+    len: usize,
+    /// Index of the first of the family's `len (len + 1) / 2` Gram terms: the sums
+    /// `sum_t Phi_ti Phi_tj` for `i <= j`, row-major over the upper triangle.
+    offset: usize,
+}
+
+/// See [`BumpFamily`]: above this `sum_c b_c d_c^2 / 4` a pair is evaluated directly.
+const SAFE_EXPONENT: f64 = 300.0;
+
+/// Position of `(i, j)`, `i <= j`, in the row-major upper triangle of an `n x n` matrix.
+fn packed(i: usize, j: usize, n: usize) -> usize {
+    i * (2 * n - i + 1) / 2 + (j - i)
 }
 
 /// Upper bound on the per-task column memory of a plan (slots x rows x 8 bytes): a dictionary
@@ -254,12 +299,25 @@ impl Plan {
         for (f, t) in feats.iter().enumerate() {
             feature_ids.push(b.term(t, &coords, &|| format!("feature {f}"))?);
         }
+        // Gaussian-bump families (factorized Gram blocks) and their pair constants.
+        let (mut families, member) = bump_families(&feats, &coords)?;
+        let mut deferred: Vec<(usize, usize, usize, usize, f64)> = Vec::new();
         // Gram terms: the distinct terms of every product Psi_i Psi_j, i <= j.
         let mut gram_index: HashMap<usize, u32> = HashMap::new();
         let mut gram_ids: Vec<usize> = Vec::new();
         let mut gather = Vec::with_capacity(q * (q + 1) / 2);
         for i in 0..q {
             for j in i..q {
+                if let (Some((f, fi)), Some((g, fj))) = (member[i], member[j]) {
+                    if f == g {
+                        if let Some(ln_c) = families[f].pair_log_constant(fi, fj) {
+                            let c = feats[i].coef * feats[j].coef * ln_c.exp();
+                            deferred.push((gather.len(), f, fi, fj, c));
+                            gather.push(Vec::new());
+                            continue;
+                        }
+                    }
+                }
                 let mut list = Vec::new();
                 for t in feats[i].times(&feats[j]) {
                     let id = b.term(&t, &coords, &|| {
@@ -275,6 +333,17 @@ impl Plan {
                 gather.push(list);
             }
         }
+
+        let mut n_gram = gram_ids.len();
+        for fam in families.iter_mut() {
+            fam.offset = n_gram;
+            n_gram += fam.len * (fam.len + 1) / 2;
+        }
+        for (at, f, fi, fj, c) in deferred {
+            let fam = &families[f];
+            gather[at].push(((fam.offset + packed(fi, fj, fam.len)) as u32, c));
+        }
+        let families: Vec<BumpFamily> = families.into_iter().filter(|f| f.len > 0).collect();
 
         // Slots: features first (0..Q); an entity read by another operation or shared with a
         // feature keeps a slot; a Gram-only leaf is computed into the scratch column.
@@ -352,8 +421,9 @@ impl Plan {
             n_wave_cols,
             ops,
             n_slots,
-            n_gram: gram_ids.len(),
+            n_gram,
             gather,
+            families,
         };
         let bytes = plan
             .columns()
@@ -371,19 +441,27 @@ impl Plan {
         Ok(plan)
     }
 
-    /// Columns of work space per block row (slots, scratch, waves, `v`, one temporary).
+    /// Features of the largest bump family (0: none).
+    fn max_family(&self) -> usize {
+        self.families.iter().map(|f| f.len).max().unwrap_or(0)
+    }
+
+    /// Columns of work space per block row (slots, scratch, waves, `v`, one temporary, the
+    /// family's `Phi`).
     fn columns(&self) -> usize {
-        self.n_slots + self.n_wave_cols + self.nz + 2
+        self.n_slots + self.n_wave_cols + self.nz + 2 + self.max_family()
     }
 
     /// Bytes of one [`Workspace`] (for the memory guard of the parallel pass).
     pub fn workspace_bytes(&self) -> usize {
         let ld = crate::data::BLOCK_PAIRS + 1;
-        8 * ld * (self.nz + self.n_wave_cols + 2 + self.n_slots)
+        let f = self.max_family();
+        8 * (ld * self.columns() + f * f)
     }
 
     pub fn workspace(&self) -> Workspace {
         let ld = crate::data::BLOCK_PAIRS + 1;
+        let f = self.max_family();
         Workspace {
             ld,
             v: vec![0.0; self.nz * ld],
@@ -391,6 +469,8 @@ impl Plan {
             tmp: vec![0.0; ld],
             scratch: vec![0.0; ld],
             slots: vec![0.0; self.n_slots * ld],
+            phi: vec![0.0; f * ld],
+            phi_gram: faer::Mat::zeros(f, f),
         }
     }
 
@@ -547,6 +627,38 @@ impl Plan {
                 }
             }
         }
+        for fam in &self.families {
+            let (n, nc) = (fam.len, fam.coords.len());
+            for (k, center) in fam.centers.chunks_exact(nc).enumerate() {
+                let col = &mut ws.phi[k * ld..k * ld + rows];
+                col.fill(0.0);
+                for ((&c, &hb), &m) in fam.coords.iter().zip(&fam.half_b).zip(center) {
+                    let v = &ws.v[c * ld..c * ld + rows];
+                    for (o, &x) in col.iter_mut().zip(v) {
+                        let d = x - m;
+                        *o -= hb * d * d;
+                    }
+                }
+                for o in col.iter_mut() {
+                    *o = crate::vmath::exp(*o);
+                }
+            }
+            let phi = faer::MatRef::from_column_major_slice_with_stride(&ws.phi, rows, n, ld);
+            for (&(r0, r1), sum) in segs.iter().zip(sums.iter_mut()) {
+                let x = phi.subrows(r0, r1 - r0);
+                let mut g = ws.phi_gram.as_mut().submatrix_mut(0, 0, n, n);
+                crate::edmd::set_gram_lower(g.as_mut(), x);
+                // Column i of the lower triangle (rows i..n) is row i of the packed upper one.
+                for i in 0..n {
+                    let at = fam.offset + packed(i, i, n);
+                    let dst = &mut sum[at..at + n - i];
+                    let col = g.as_ref().col(i);
+                    for (t, d) in dst.iter_mut().enumerate() {
+                        *d += col[i + t];
+                    }
+                }
+            }
+        }
     }
 
     /// `G[i, j] = sum_t coef_t s[t]` over the Gram terms of `Psi_i Psi_j`, times `scale`.
@@ -667,4 +779,108 @@ pub(crate) struct Workspace {
     tmp: Vec<f64>,
     scratch: Vec<f64>,
     pub slots: Vec<f64>,
+    /// The bump family's `Phi` (rows x family, column-major) and its Gram block.
+    phi: Vec<f64>,
+    phi_gram: faer::Mat<f64>,
+}
+
+impl BumpFamily {
+    /// `ln C_ij` of features `i`, `j` of the family, or `None` when the pair must be evaluated
+    /// directly (see [`SAFE_EXPONENT`]).
+    fn pair_log_constant(&self, i: usize, j: usize) -> Option<f64> {
+        let nc = self.coords.len();
+        let (ci, cj) = (
+            &self.centers[i * nc..(i + 1) * nc],
+            &self.centers[j * nc..(j + 1) * nc],
+        );
+        let (mut loss, mut ln_c) = (0.0, self.ln_scale);
+        for e in 0..nc {
+            let d = ci[e] - cj[e];
+            let d2 = d * d;
+            loss += 0.5 * self.half_b[e] * d2;
+            ln_c += (0.5 * self.half_b[e] - 0.5 * self.a[e]) * d2;
+        }
+        (loss <= SAFE_EXPONENT).then_some(ln_c)
+    }
+}
+
+/// The bump families of `feats` (groups of at least two features that are pure Gaussian bumps on
+/// the same coordinates with the same widths), and per feature its (family, index within it).
+/// Fails with `Unsupported` where the Gram products of a family have no estimator.
+#[allow(clippy::type_complexity)]
+fn bump_families(
+    feats: &[Term],
+    coords: &[CoordinateNoise],
+) -> Result<(Vec<BumpFamily>, Vec<Option<(usize, usize)>>)> {
+    let key = |t: &Term| -> Option<Vec<(usize, u64)>> {
+        if t.factors.is_empty() || t.coef == 0.0 {
+            return None;
+        }
+        t.factors
+            .iter()
+            .map(|(c, a)| match a.bump {
+                Some(b) if a.power == 0 && a.wave == Wave::One => Some((*c, bits(b.a))),
+                _ => None,
+            })
+            .collect()
+    };
+    let mut groups: Vec<(Vec<(usize, u64)>, Vec<usize>)> = Vec::new();
+    let mut index: HashMap<Vec<(usize, u64)>, usize> = HashMap::new();
+    for (f, t) in feats.iter().enumerate() {
+        if let Some(k) = key(t) {
+            let g = *index.entry(k.clone()).or_insert_with(|| {
+                groups.push((k, Vec::new()));
+                groups.len() - 1
+            });
+            groups[g].1.push(f);
+        }
+    }
+    let mut families = Vec::new();
+    let mut member = vec![None; feats.len()];
+    for (_, fs) in groups.into_iter().filter(|g| g.1.len() >= 2) {
+        let first = &feats[fs[0]];
+        let mut fam = BumpFamily {
+            coords: Vec::new(),
+            half_b: Vec::new(),
+            a: Vec::new(),
+            ln_scale: 0.0,
+            centers: Vec::with_capacity(fs.len() * first.factors.len()),
+            len: fs.len(),
+            offset: 0,
+        };
+        for (c, atom) in &first.factors {
+            let a = atom.bump.expect("a bump family").a;
+            // The estimator of the Gram product's bump (width 2a), the same for every pair.
+            let product = Atom {
+                power: 0,
+                wave: Wave::One,
+                bump: Some(Bump {
+                    a: 2.0 * a,
+                    center: 0.0,
+                }),
+            };
+            let e = coords[*c].estimator(*c, &product).map_err(|r| {
+                KoopError::Unsupported(format!(
+                    "{r} (needed by the Gram product of features {} and {})",
+                    fs[0], fs[1]
+                ))
+            })?;
+            let b = e.bump.expect("a bump estimator");
+            fam.coords.push(*c);
+            fam.half_b.push(0.5 * b.b);
+            fam.a.push(a);
+            fam.ln_scale += b.scale.ln();
+        }
+        for (k, &f) in fs.iter().enumerate() {
+            fam.centers.extend(
+                feats[f]
+                    .factors
+                    .iter()
+                    .map(|(_, a)| a.bump.expect("a bump family").center),
+            );
+            member[f] = Some((families.len(), k));
+        }
+        families.push(fam);
+    }
+    Ok((families, member))
 }

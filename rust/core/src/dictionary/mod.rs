@@ -68,14 +68,7 @@ pub trait Dictionary: Send + Sync {
     /// `f` of row `r` goes to `psi[f * ld + r]` (column-major, leading dimension `ld >= rows`).
     /// The fit's hot loop; dictionaries may override it with a loop that runs down the rows.
     fn eval_columns(&self, z: &[f64], rows: usize, psi: &mut [f64], ld: usize) {
-        let (q, nz) = (self.n_features(), self.dim_z());
-        let mut row = vec![0.0; q];
-        for r in 0..rows {
-            self.eval(&z[r * nz..(r + 1) * nz], &mut row, None, None);
-            for (f, v) in row.iter().enumerate() {
-                psi[f * ld + r] = *v;
-            }
-        }
+        eval_columns_by_rows(self, z, rows, psi, ld)
     }
 
     /// Every feature as a product of one-coordinate atoms (len `Q`, in feature order), the form
@@ -186,6 +179,24 @@ fn derivative_full<D: Extras>(d: &D, nz: usize) -> Option<DerivativeOperators> {
         ops.first[i].push((1 + i, 0, 1.0));
     }
     d.derivative_extras(1 + nz, &mut ops).then_some(ops)
+}
+
+/// [`Dictionary::eval_columns`] one point at a time (the default).
+fn eval_columns_by_rows<D: Dictionary + ?Sized>(
+    d: &D,
+    z: &[f64],
+    rows: usize,
+    psi: &mut [f64],
+    ld: usize,
+) {
+    let (q, nz) = (d.n_features(), d.dim_z());
+    let mut row = vec![0.0; q];
+    for r in 0..rows {
+        d.eval(&z[r * nz..(r + 1) * nz], &mut row, None, None);
+        for (f, v) in row.iter().enumerate() {
+            psi[f * ld + r] = *v;
+        }
+    }
 }
 
 fn check_nz(nz: usize) -> Result<()> {

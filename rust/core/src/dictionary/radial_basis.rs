@@ -177,7 +177,7 @@ impl Extras for RadialBasis {
             let (phi, gc, ha, hb, us) = match self.kind {
                 RbfKind::Gaussian => {
                     let s: f64 = z.iter().zip(c).map(|(a, b)| (a - b) * (a - b)).sum();
-                    let phi = (-self.eps2 * s).exp();
+                    let phi = crate::vmath::exp(-self.eps2 * s);
                     if phi == 0.0 {
                         (0.0, 0.0, 0.0, 0.0, 0.0)
                     } else {
@@ -221,7 +221,64 @@ impl Extras for RadialBasis {
     }
 }
 
+/// The fit's column-major evaluation of a Gaussian RBF dictionary: `[1, z]` copied down the
+/// rows, then per center the squared distance accumulated coordinate by coordinate and one
+/// vectorized exponential per column; the same operations in the same order as `eval`, so the
+/// values are equal bit for bit.
+#[inline(always)]
+fn gaussian_columns(d: &RadialBasis, z: &[f64], rows: usize, psi: &mut [f64], ld: usize) {
+    let nz = d.nz;
+    psi[..rows].fill(1.0);
+    for c in 0..nz {
+        let col = &mut psi[(1 + c) * ld..(1 + c) * ld + rows];
+        for (r, v) in col.iter_mut().enumerate() {
+            *v = z[r * nz + c];
+        }
+    }
+    let (head, tail) = psi.split_at_mut((1 + nz) * ld);
+    for (k, center) in d.centers.chunks_exact(nz).enumerate() {
+        let col = &mut tail[k * ld..k * ld + rows];
+        col.fill(0.0);
+        for (c, &cc) in center.iter().enumerate() {
+            let zc = &head[(1 + c) * ld..(1 + c) * ld + rows];
+            for (s, &x) in col.iter_mut().zip(zc) {
+                let t = x - cc;
+                *s += t * t;
+            }
+        }
+        for v in col.iter_mut() {
+            *v = crate::vmath::exp(-d.eps2 * *v);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn gaussian_columns_avx2(
+    d: &RadialBasis,
+    z: &[f64],
+    rows: usize,
+    psi: &mut [f64],
+    ld: usize,
+) {
+    gaussian_columns(d, z, rows, psi, ld)
+}
+
 impl Dictionary for RadialBasis {
+    fn eval_columns(&self, z: &[f64], rows: usize, psi: &mut [f64], ld: usize) {
+        if self.kind != RbfKind::Gaussian {
+            return super::eval_columns_by_rows(self, z, rows, psi, ld);
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above; std caches the check).
+                return unsafe { gaussian_columns_avx2(self, z, rows, psi, ld) };
+            }
+        }
+        gaussian_columns(self, z, rows, psi, ld)
+    }
+
     builtin_dictionary_methods!();
 }
 
