@@ -403,10 +403,13 @@ impl GramAccumulator {
             "",
         )?;
         let inv = 1.0 / self.n_pairs as f64;
-        Ok((
-            &self.g_sum * faer::Scale(inv),
-            &self.a_sum * faer::Scale(inv),
-        ))
+        let what = "the normalized G and A";
+        let (mut g, mut a) = (guard::try_zeros(q, q, what)?, guard::try_zeros(q, q, what)?);
+        g.copy_from(&self.g_sum);
+        a.copy_from(&self.a_sum);
+        g *= faer::Scale(inv);
+        a *= faer::Scale(inv);
+        Ok((g, a))
     }
 
     /// Fits `K = pinv(G) A`.
@@ -463,10 +466,18 @@ impl EdmdFit {
             &format!("Q = {q}"),
             "",
         )?;
-        // Symmetrize: block sums are symmetric only up to rounding.
-        let g = (&g + g.transpose()) * faer::Scale(0.5);
+        // Symmetrize in place: block sums are symmetric only up to rounding.
+        let mut g = g;
+        for j in 0..q {
+            for i in 0..j {
+                let v = 0.5 * (g[(i, j)] + g[(j, i)]);
+                g[(i, j)] = v;
+                g[(j, i)] = v;
+            }
+        }
         let inverse = GramInverse::new(g.as_ref(), reg)?;
-        let k = &inverse.h * &a;
+        let mut k = guard::try_zeros(q, q, "K = pinv(G) A")?;
+        matmul(k.as_mut(), Accum::Replace, &inverse.h, &a, 1.0, Par::Seq);
         if k.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
             return Err(KoopError::Numerical(format!(
                 "K = pinv(G) A has NaN or infinite entries: G is too ill-conditioned for {reg:?} (its smallest kept singular value is {:.3e}); use a larger rcond or alpha",

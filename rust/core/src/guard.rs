@@ -168,7 +168,8 @@ pub fn check(what: &str, bytes: usize, cause: &str, detail: &str) -> Result<()> 
     Ok(())
 }
 
-fn alloc_failed(what: &str, bytes: usize) -> KoopError {
+/// The `ResourceLimit` error of a failed allocation of `bytes` for `what`.
+pub(crate) fn alloc_failed(what: &str, bytes: usize) -> KoopError {
     KoopError::ResourceLimit(format!(
         "allocating {what} ({}) failed: the system is out of memory or an address-space limit (ulimit -v) was reached",
         format_bytes(bytes)

@@ -1,6 +1,7 @@
 //! The (pseudo-)inverse of the symmetric Gram matrix `G` and its first derivative.
 
-use faer::{Mat, MatRef, Side};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par};
 
 use crate::error::{KoopError, Result};
 use crate::guard;
@@ -82,10 +83,8 @@ impl GramInverse {
         if g.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
             return Err(KoopError::NonFinite("G has NaN or infinite entries".into()));
         }
-        let evd = g
-            .self_adjoint_eigen(Side::Lower)
-            .map_err(|e| KoopError::Numerical(format!("eigendecomposition of G failed: {e:?}")))?;
-        let (u, s) = (evd.U(), evd.S().column_vector());
+        let (s, u) = symmetric_eigen(g, "the eigendecomposition of G")?;
+        let u = u.as_ref();
         let n_nonpositive = (0..q).filter(|&i| s[i] <= 0.0).count();
         let mut sv: Vec<f64> = (0..q).map(|i| s[i].max(0.0)).collect();
         sv.sort_by(|a, b| b.total_cmp(a));
@@ -109,13 +108,35 @@ impl GramInverse {
                 .map(|i| (i, 1.0 / (s[i].max(0.0) + alpha)))
                 .unzip(),
         };
+        // Every Q x Q buffer is allocated fallibly: an address-space limit gives ResourceLimit.
+        let what = "the pseudo-inverse of G";
         let r = keep.len();
-        let uk = Mat::from_fn(q, r, |i, c| u[(i, keep[c])]);
-        let us = Mat::from_fn(q, r, |i, c| uk[(i, c)] * inv[c]);
-        let h = &us * uk.transpose();
+        let mut uk = guard::try_zeros(q, r, what)?;
+        let mut us = guard::try_zeros(q, r, what)?;
+        for c in 0..r {
+            for i in 0..q {
+                uk[(i, c)] = u[(i, keep[c])];
+                us[(i, c)] = u[(i, keep[c])] * inv[c];
+            }
+        }
+        let mut h = guard::try_zeros(q, q, what)?;
+        matmul(
+            h.as_mut(),
+            Accum::Replace,
+            &us,
+            uk.transpose(),
+            1.0,
+            Par::Seq,
+        );
+        drop(us);
         let null_projector = match reg {
             Regularization::Pinv { .. } if r < q => {
-                Some(Mat::<f64>::identity(q, q) - &uk * uk.transpose())
+                let mut n = guard::try_zeros(q, q, what)?;
+                for i in 0..q {
+                    n[(i, i)] = 1.0;
+                }
+                matmul(n.as_mut(), Accum::Add, &uk, uk.transpose(), -1.0, Par::Seq);
+                Some(n)
             }
             _ => None,
         };
@@ -170,12 +191,79 @@ impl GramInverse {
                 "the perturbed Gram matrix G + dG + dPsi^T dPsi / M has NaN or infinite entries (the perturbation or the noise is too large)".into(),
             ));
         }
-        let s = g
-            .self_adjoint_eigenvalues(Side::Lower)
-            .map_err(|e| KoopError::Numerical(format!("eigenvalues of G + dG failed: {e:?}")))?;
+        let s = symmetric_eigenvalues(g, "the eigenvalues of G + dG")?;
         let smax = s.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         Ok(s.iter()
             .filter(|v| v.abs() > rcond * smax && v.abs() > 0.0)
             .count())
     }
+}
+
+/// faer's workspace for the symmetric eigensolver of an `n x n` matrix, in bytes.
+pub fn eigen_workspace_bytes(n: usize, vectors: bool) -> usize {
+    use faer::linalg::evd::{self_adjoint_evd_scratch, ComputeEigenvectors};
+    let v = if vectors {
+        ComputeEigenvectors::Yes
+    } else {
+        ComputeEigenvectors::No
+    };
+    self_adjoint_evd_scratch::<f64>(n, v, Par::Seq, Default::default()).size_bytes()
+}
+
+/// The eigenvalues (ascending) and, if `vectors`, the eigenvectors of a symmetric `g` (its lower
+/// triangle is read), with faer's workspace and the outputs allocated fallibly and checked
+/// against the memory limit first: too large a request is `ResourceLimit` naming `what`, never an
+/// abort inside the eigensolver.
+fn symmetric_evd(g: MatRef<'_, f64>, vectors: bool, what: &str) -> Result<(Vec<f64>, Mat<f64>)> {
+    use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+    use faer::linalg::evd::{self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors};
+    let n = g.nrows();
+    let cv = if vectors {
+        ComputeEigenvectors::Yes
+    } else {
+        ComputeEigenvectors::No
+    };
+    let req: StackReq = self_adjoint_evd_scratch::<f64>(n, cv, Par::Seq, Default::default());
+    let bytes = guard::total(&[
+        req.size_bytes(),
+        if vectors {
+            guard::f64_bytes(&[n, n])
+        } else {
+            0
+        },
+    ]);
+    guard::check(
+        what,
+        bytes,
+        &format!("Q = {n}"),
+        "faer's workspace and the eigenvectors",
+    )?;
+    let mut buf = MemBuffer::try_new(req).map_err(|_| guard::alloc_failed(what, bytes))?;
+    let mut u = if vectors {
+        guard::try_zeros(n, n, what)?
+    } else {
+        Mat::new()
+    };
+    let mut s = faer::diag::Diag::<f64>::zeros(n);
+    self_adjoint_evd(
+        g,
+        s.as_mut(),
+        if vectors { Some(u.as_mut()) } else { None },
+        Par::Seq,
+        MemStack::new(&mut buf),
+        Default::default(),
+    )
+    .map_err(|e| KoopError::Numerical(format!("{what} failed: {e:?}")))?;
+    let s = s.column_vector();
+    Ok(((0..n).map(|i| s[i]).collect(), u))
+}
+
+/// [`symmetric_evd`] with eigenvectors.
+pub fn symmetric_eigen(g: MatRef<'_, f64>, what: &str) -> Result<(Vec<f64>, Mat<f64>)> {
+    symmetric_evd(g, true, what)
+}
+
+/// [`symmetric_evd`], eigenvalues only.
+pub fn symmetric_eigenvalues(g: MatRef<'_, f64>, what: &str) -> Result<Vec<f64>> {
+    symmetric_evd(g, false, what).map(|(s, _)| s)
 }

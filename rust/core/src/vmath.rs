@@ -116,7 +116,9 @@ mod tests {
             worst = worst.max(e);
         }
         assert!(worst <= 2, "worst error {worst} ulp");
-        for x in [0.0f64, -0.0, 1.0, -1.0, 709.7, -708.3, -744.0, 1e-300, -1e-300] {
+        for x in [
+            0.0f64, -0.0, 1.0, -1.0, 709.7, -708.3, -744.0, 1e-300, -1e-300,
+        ] {
             let e = if x.exp() < f64::MIN_POSITIVE {
                 ((exp(x) - x.exp()).abs() / 4.9e-324) as u64
             } else {
