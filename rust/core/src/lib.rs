@@ -23,8 +23,10 @@ pub mod noise;
 pub mod noise_estimate;
 pub mod noise_sensitivity;
 pub mod online;
+pub mod schedule;
 pub mod sensitivity;
 pub mod spectrum;
 pub mod trust;
+pub mod vmath;
 
 pub use error::{KoopError, Result};
