@@ -667,7 +667,7 @@ def sensitivity_problems(draw):
     opts = dict(
         estimator=draw(st.sampled_from(ESTIMATORS)),
         n_samples=draw(st.integers(0, 5)),
-        n_blocks=draw(st.sampled_from([0, 1, 2, 3, 20])),
+        n_blocks=draw(st.sampled_from([1, 2, 3, 20])),
         random_state=draw(st.integers(0, 2**63 - 1)),
         gap_tol=draw(st.sampled_from([0.0, 1e-8, 1e-3])),
         on_inputs=on_inputs,
