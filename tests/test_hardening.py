@@ -60,7 +60,8 @@ def test_sample_counts_are_integers_in_range(vdp):
     noise = kf.UniformNoise(0.0, 0.01)
     with pytest.raises(TypeError, match="n_samples must be an integer"):
         kf.NoiseSensitivity(model, noise, n_samples=1e9)
-    with pytest.raises(kf.KoopfastError, match="n_samples must be a nonnegative integer"):
+    # The range is the core's (SensitivityOptions::validate), checked before any draw.
+    with pytest.raises(kf.KoopfastError, match="n_samples must be at most 100000"):
         kf.NoiseSensitivity(model, noise, n_samples=10**9)
 
 

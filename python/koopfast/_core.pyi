@@ -40,6 +40,8 @@ __all__ = [
     "set_memory_limit",
     "memory_limit",
     "stack_points",
+    "regularization_of",
+    "estimator_name",
 ]
 
 _F64: TypeAlias = NDArray[np.float64]
@@ -152,6 +154,20 @@ class OnlineEstimator:
 
 @final
 class NoiseSensitivity:
+    @staticmethod
+    def of_model(
+        model: FittedModel,
+        noise: NoiseModel,
+        estimator: str,
+        n_samples: int,
+        seed: int,
+        n_blocks: int,
+        gap_tol: float,
+    ) -> NoiseSensitivity: ...
+    @staticmethod
+    def of_deconvolution(
+        model: FittedModel, deconvolution: Deconvolution, noise: NoiseModel, gap_tol: float
+    ) -> NoiseSensitivity: ...
     @property
     def estimator(self) -> str: ...
     @property
@@ -258,18 +274,6 @@ class FittedModel:
     def apply_features(self, psi: ArrayLike, coefficients: ArrayLike) -> _F64: ...
     def simulate(self, x0: ArrayLike, u: ArrayLike) -> _F64: ...
     def delta_koopman(self, dxs: list[_F64]) -> DeltaKoopman: ...
-    def noise_sensitivity(
-        self,
-        noise: NoiseModel,
-        estimator: str,
-        n_samples: int,
-        seed: int,
-        n_blocks: int,
-        gap_tol: float,
-    ) -> NoiseSensitivity: ...
-    def deconvolved_sensitivity(
-        self, deconvolution: Deconvolution, noise: NoiseModel, gap_tol: float
-    ) -> NoiseSensitivity: ...
     def paper_tensors(self, max_q: int = 24) -> tuple[_C128, _C128, _C128]: ...
 
 @final
@@ -324,6 +328,10 @@ def set_memory_limit(limit: int | str) -> None:
 
 def memory_limit() -> int: ...
 def stack_points(x: ArrayLike, u: ArrayLike | None, nx: int, nu: int) -> tuple[_F64, bool]: ...
+def regularization_of(
+    rcond: float | None, alpha: float | None
+) -> tuple[float | None, float | None]: ...
+def estimator_name(estimator: str) -> str: ...
 
 @final
 class DeconvolvedAccumulator:

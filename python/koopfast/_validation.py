@@ -103,6 +103,14 @@ def real(value) -> float:
         return float("inf") if value > 0 else float("-inf")
 
 
+def real_number(value, name: str) -> float:
+    """A real number as a float (infinite for an integer beyond the float range), or a
+    ``TypeError`` naming it; its range is the core's to check."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    return real(value)
+
+
 def check_fraction(value, name: str, *, positive: bool = False) -> float:
     """A finite real number ``>= 0`` (``> 0`` with ``positive``), or an error naming it."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):

@@ -9,7 +9,7 @@ import numpy as np
 
 from . import _core
 from ._params import Params
-from ._validation import as_real_array, check_count, real, trajectories
+from ._validation import as_real_array, check_count, real_number, trajectories
 from .dictionary import CustomDictionary, Dictionary, Polynomial, coordinate_names
 
 
@@ -23,19 +23,13 @@ class NotFittedError(_core.KoopfastError, AttributeError):
 
 
 def _regularization(rcond, alpha) -> dict:
-    """The core's keyword arguments of the inverse of ``G``, validated."""
-    for name, v in (("rcond", rcond), ("alpha", alpha)):
-        if v is not None and (
-            isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))
-        ):
-            raise TypeError(f"{name} must be a real number, got {v!r}")
-    if alpha is not None:
-        if not (np.isfinite(real(alpha)) and alpha > 0):
-            raise _core.KoopfastError(f"alpha must be a positive number, got {alpha!r}")
-        return {"alpha": float(alpha)}
-    if rcond is None or not (np.isfinite(real(rcond)) and 0 <= rcond < 1):
-        raise _core.KoopfastError(f"rcond must be in [0, 1) (or give alpha), got {rcond!r}")
-    return {"rcond": float(rcond)}
+    """The core's keyword arguments of the inverse of ``G``: coerced to floats here, checked by
+    the core (``model::regularization``, the one rule)."""
+    rcond, alpha = (
+        None if v is None else real_number(v, n) for n, v in (("rcond", rcond), ("alpha", alpha))
+    )
+    rcond, alpha = _core.regularization_of(rcond, alpha)
+    return {"rcond": rcond} if alpha is None else {"alpha": alpha}
 
 
 #: The default dictionary of the estimators' signatures (``set_params`` never mutates it: a nested

@@ -1,7 +1,7 @@
 """How noise in the training data perturbs the Koopman operator, its spectrum and its
 predictions (paper Sec. III, corrected as in method.md; the deconvolved estimator of method.md's
 last section), and the per-step online estimator. The math lives in the Rust core; this module
-validates arguments and turns the core's notes into warnings."""
+coerces argument types and turns the core's notes into warnings."""
 
 from __future__ import annotations
 
@@ -11,12 +11,10 @@ import warnings
 import numpy as np
 
 from . import _core
-from ._validation import as_matrix, check_count, check_flag, check_fraction
+from ._validation import as_matrix, check_count, check_flag, check_fraction, real_number
 from .deconvolution import DeconvolutionWarning, DeconvolvedEDMDc
 from .edmd import EDMDc
 from .noise import core_noise
-
-ESTIMATORS = ("deconvolved", "second_order", "first_order")
 
 
 class ModalFallbackWarning(UserWarning):
@@ -228,14 +226,14 @@ class NoiseSensitivity:
         noise_tolerance: float | None = None,
     ):
         m = _fitted_with_data(model)
-        if estimator not in ESTIMATORS:
-            raise _core.KoopfastError(
-                f"estimator must be one of {', '.join(map(repr, ESTIMATORS))}, got {estimator!r}"
-            )
+        if not isinstance(estimator, str):
+            raise TypeError(f"estimator must be a string, got {estimator!r}")
+        estimator = _core.estimator_name(estimator)  # the core's one rule, before any data pass
         self.model, self.noise, self.estimator = model, noise, estimator
-        self.n_samples = check_count(n_samples, "n_samples", 0, 100_000)
+        # Types here; ranges in the core (SensitivityOptions::validate).
+        self.n_samples = check_count(n_samples, "n_samples")
         self.n_blocks = check_count(n_blocks, "n_blocks")
-        self.gap_tol = check_fraction(gap_tol, "gap_tol")
+        self.gap_tol = real_number(gap_tol, "gap_tol")
         self.random_state, self.on_inputs = random_state, check_flag(on_inputs, "on_inputs")
         self.noise_tolerance = noise_tolerance
         self.noise_ = _noise_or_estimate(noise, m, self.on_inputs)
@@ -247,11 +245,12 @@ class NoiseSensitivity:
                     f" got {type(deconvolved).__name__}"
                 )
             deconvolved._m()
-            self.core_ = m.deconvolved_sensitivity(
-                deconvolved.deconvolution_, noise_core, self.gap_tol
+            self.core_ = _core.NoiseSensitivity.of_deconvolution(
+                m, deconvolved.deconvolution_, noise_core, self.gap_tol
             )
         else:
-            self.core_ = m.noise_sensitivity(
+            self.core_ = _core.NoiseSensitivity.of_model(
+                m,
                 noise_core,
                 estimator,
                 self.n_samples,

@@ -6,6 +6,7 @@ use faer::reborrow::ReborrowMut;
 use faer::{Accum, Mat, MatRef, Par};
 
 use crate::data::{Block, Data, BLOCK_PAIRS};
+use crate::dictionary::{AnyDictionary, Dictionary};
 use crate::error::{KoopError, Result};
 use crate::features::FeatureMap;
 use crate::guard;
@@ -13,10 +14,11 @@ use crate::identity::AccumulatorIdentity;
 use crate::linalg::{GramInverse, Regularization};
 use crate::schedule::{tasks_in_flight, try_map_tasks_finished};
 
-/// Unnormalized sums `sum_m psi_m^T psi_m` and `sum_m psi_m^T psi_m+1` over `n_pairs` pairs.
+/// Unnormalized sums `sum_m psi_m^T psi_m` and `sum_m psi_m^T psi_m+1` over `n_pairs` pairs, of
+/// any feature map (the one-shot fit's, and the sums a [`GramAccumulator`] owns).
 /// Chunks of a data set accumulate separately and merge to the same sums.
 #[derive(Clone, Debug)]
-pub struct GramAccumulator {
+pub struct GramSums {
     pub g_sum: Mat<f64>,
     pub a_sum: Mat<f64>,
     pub n_pairs: usize,
@@ -183,7 +185,7 @@ pub(crate) fn mirror_lower(mut g: faer::MatMut<'_, f64>) {
 /// twice, `pinv(G)`, the null-space projector and `K`), plus the accumulator's two sums.
 const FIT_MATRICES: usize = 12;
 
-/// Bytes of one task accumulator of [`GramAccumulator::accumulate`]: `[G | A]` (Q x 2Q) and
+/// Bytes of one task accumulator of [`GramSums::accumulate`]: `[G | A]` (Q x 2Q) and
 /// the column-major block features and `z`.
 fn accumulate_task_bytes(q: usize, nz: usize) -> usize {
     let ld = BLOCK_PAIRS + 1;
@@ -212,7 +214,7 @@ pub fn check_fit_memory(q: usize, data: &Data) -> Result<()> {
     )
 }
 
-impl GramAccumulator {
+impl GramSums {
     /// Zero sums for `Q = q` features, without identity (it is set by the first `accumulate`).
     /// Refused (`ResourceLimit`) if the two `Q x Q` sums exceed the memory limit.
     pub fn new(q: usize) -> Result<Self> {
@@ -223,7 +225,7 @@ impl GramAccumulator {
             "",
         )?;
         let what = "the accumulator's G and A sums";
-        Ok(GramAccumulator {
+        Ok(GramSums {
             g_sum: guard::try_zeros(q, q, what)?,
             a_sum: guard::try_zeros(q, q, what)?,
             n_pairs: 0,
@@ -358,7 +360,7 @@ impl GramAccumulator {
     /// Adds another accumulator's sums (from another chunk of the same data set). Both must
     /// have the same identity (dictionary, `Q`, `nx`, `nu`); an empty accumulator without
     /// identity merges with anything.
-    pub fn merge(&mut self, other: &GramAccumulator) -> Result<()> {
+    pub fn merge(&mut self, other: &GramSums) -> Result<()> {
         if other.n_features() != self.n_features() {
             return Err(KoopError::Shape(format!(
                 "cannot merge accumulators with Q = {} and Q = {}",
@@ -366,7 +368,7 @@ impl GramAccumulator {
                 other.n_features()
             )));
         }
-        let blank = |a: &GramAccumulator| a.identity.is_none() && a.n_pairs == 0;
+        let blank = |a: &GramSums| a.identity.is_none() && a.n_pairs == 0;
         if blank(other) {
             return Ok(());
         }
@@ -499,7 +501,7 @@ pub fn fit(fm: &dyn FeatureMap, data: &Data, reg: Regularization) -> Result<Edmd
     reg.validate()?;
     check_features(fm, data)?;
     check_fit_memory(fm.n_features(), data)?;
-    let mut acc = GramAccumulator::new(fm.n_features())?;
+    let mut acc = GramSums::new(fm.n_features())?;
     acc.accumulate(fm, data)?;
     acc.fit(reg)
 }
@@ -507,4 +509,130 @@ pub fn fit(fm: &dyn FeatureMap, data: &Data, reg: Regularization) -> Result<Edmd
 /// `K B`: the columns of `K` at the selected features (Q x nz).
 pub fn select_columns(k: MatRef<'_, f64>, selection: &[usize]) -> Mat<f64> {
     Mat::from_fn(k.nrows(), selection.len(), |i, j| k[(i, selection[j])])
+}
+
+/// Mergeable sums of a plain EDMDc fit over chunks of a data set, with what they are sums of:
+/// the dictionary, `nx` and `nu` (as the deconvolved accumulator owns its own). Chunks
+/// accumulate separately (in other threads or processes), merge, and give the model.
+#[derive(Clone, Debug)]
+pub struct GramAccumulator {
+    dictionary: std::sync::Arc<AnyDictionary>,
+    nx: usize,
+    nu: usize,
+    sums: GramSums,
+}
+
+impl GramAccumulator {
+    /// Empty sums of `dictionary` on `z = [x, u]` with `nx` states and `nu` inputs.
+    pub fn new(dictionary: &AnyDictionary, nx: usize, nu: usize) -> Result<Self> {
+        if Dictionary::dim_z(dictionary) != nx + nu {
+            return Err(KoopError::Shape(format!(
+                "the dictionary takes z of length {}, but nx + nu = {nx} + {nu}",
+                Dictionary::dim_z(dictionary)
+            )));
+        }
+        let q = Dictionary::n_features(dictionary);
+        let mut sums = GramSums::new(q)?;
+        sums.identity = Some(AccumulatorIdentity {
+            dictionary: Some(crate::identity::dictionary_fingerprint(dictionary)),
+            n_features: q,
+            nx,
+            nu,
+        });
+        Ok(GramAccumulator {
+            dictionary: std::sync::Arc::new(dictionary.clone()),
+            nx,
+            nu,
+            sums,
+        })
+    }
+
+    /// Saved sums of `dictionary` (unpickling). `identity`, if the state has one, must be that
+    /// of `dictionary`, `nx`, `nu`; a state saved before identities were kept was saved beside
+    /// its dictionary, so it takes theirs.
+    pub fn from_state(
+        dictionary: &AnyDictionary,
+        nx: usize,
+        nu: usize,
+        g_sum: Mat<f64>,
+        a_sum: Mat<f64>,
+        n_pairs: usize,
+        identity: Option<AccumulatorIdentity>,
+    ) -> Result<Self> {
+        let mut acc = Self::new(dictionary, nx, nu)?;
+        let q = acc.sums.n_features();
+        if [g_sum.nrows(), g_sum.ncols(), a_sum.nrows(), a_sum.ncols()] != [q; 4] {
+            return Err(KoopError::Shape(format!(
+                "g_sum and a_sum must be ({q}, {q}), got ({}, {}) and ({}, {})",
+                g_sum.nrows(),
+                g_sum.ncols(),
+                a_sum.nrows(),
+                a_sum.ncols()
+            )));
+        }
+        if let (Some(saved), Some(own)) = (identity, acc.sums.identity) {
+            own.ensure_same(&saved, "restore these sums")?;
+        }
+        acc.sums.g_sum = g_sum;
+        acc.sums.a_sum = a_sum;
+        acc.sums.n_pairs = n_pairs;
+        Ok(acc)
+    }
+
+    /// Empty sums of the same dictionary and layout (for a chunk formed apart, then merged).
+    pub fn empty_like(&self) -> Result<Self> {
+        let mut sums = GramSums::new(self.sums.n_features())?;
+        sums.identity = self.sums.identity;
+        Ok(GramAccumulator {
+            dictionary: std::sync::Arc::clone(&self.dictionary),
+            nx: self.nx,
+            nu: self.nu,
+            sums,
+        })
+    }
+
+    pub fn dictionary(&self) -> &AnyDictionary {
+        &self.dictionary
+    }
+
+    /// `(nx, nu)` of the accumulated data.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.nx, self.nu)
+    }
+
+    /// The sums (and their identity).
+    pub fn sums(&self) -> &GramSums {
+        &self.sums
+    }
+
+    pub fn n_pairs(&self) -> usize {
+        self.sums.n_pairs
+    }
+
+    /// Adds every snapshot pair of `data`, which must have this accumulator's `nx` and `nu`.
+    pub fn accumulate(&mut self, data: &Data) -> Result<()> {
+        if data.nx != self.nx || data.nu != self.nu {
+            return Err(KoopError::Shape(format!(
+                "chunks must have nx = {} and nu = {}, got {} and {}",
+                self.nx, self.nu, data.nx, data.nu
+            )));
+        }
+        self.sums.accumulate(&*self.dictionary, data)
+    }
+
+    /// Adds another accumulator's sums (another chunk of the same data set): same dictionary,
+    /// `nx` and `nu`, empty or not.
+    pub fn merge(&mut self, other: &GramAccumulator) -> Result<()> {
+        self.sums.merge(&other.sums)
+    }
+
+    /// The fitted model of the sums; `training` (the chunks' union), if given, is kept on the
+    /// model and must hold exactly the accumulated pairs.
+    pub fn to_model(
+        &self,
+        reg: Regularization,
+        training: Option<&Data>,
+    ) -> Result<crate::model::FittedModel> {
+        crate::model::FittedModel::from_accumulator(self, reg, training)
+    }
 }

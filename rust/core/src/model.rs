@@ -104,7 +104,7 @@ pub fn regularization(rcond: Option<f64>, alpha: Option<f64>) -> Result<Regulari
         (Some(rcond), None) => Regularization::Pinv { rcond },
         (None, None) => {
             return Err(KoopError::InvalidArgument(
-                "give rcond (pseudo-inverse) or alpha (Tikhonov)".into(),
+                "rcond must be in [0, 1) (or give alpha), got None".into(),
             ))
         }
     };
@@ -184,19 +184,11 @@ impl FittedModel {
     /// The model of accumulated sums (chunked or distributed fitting); `training`, if given, must
     /// hold exactly the accumulated pairs (the sensitivities read it).
     pub fn from_accumulator(
-        dict: AnyDictionary,
         acc: &GramAccumulator,
-        nx: usize,
-        nu: usize,
         reg: Regularization,
         training: Option<&Data<'_>>,
     ) -> Result<Self> {
-        if Dictionary::dim_z(&dict) != nx + nu {
-            return Err(KoopError::Shape(format!(
-                "the dictionary takes z of length {}, but nx + nu = {nx} + {nu}",
-                Dictionary::dim_z(&dict)
-            )));
-        }
+        let ((nx, nu), n_pairs) = (acc.dims(), acc.n_pairs());
         if let Some(d) = training {
             if d.nx != nx || d.nu != nu {
                 return Err(KoopError::Shape(format!(
@@ -204,17 +196,16 @@ impl FittedModel {
                     d.nx, d.nu
                 )));
             }
-            if d.n_pairs() != acc.n_pairs {
+            if d.n_pairs() != n_pairs {
                 return Err(KoopError::Shape(format!(
-                    "the training data hold {} snapshot pairs but the accumulator has {}",
+                    "the training data hold {} snapshot pairs but the accumulator has {n_pairs}",
                     d.n_pairs(),
-                    acc.n_pairs
                 )));
             }
         }
-        let fit = acc.fit(reg)?;
+        let fit = acc.sums().fit(reg)?;
         Self::new(
-            Arc::new(Features::Dictionary(dict)),
+            Arc::new(Features::Dictionary(acc.dictionary().clone())),
             training
                 .map(|d| TrainingSet::copy_of(d).map(Arc::new))
                 .transpose()?,
@@ -545,7 +536,7 @@ impl FromStr for Estimator {
             "second_order" => Ok(Estimator::SecondOrder),
             "deconvolved" => Ok(Estimator::Deconvolved),
             _ => Err(KoopError::InvalidArgument(format!(
-                "estimator must be 'deconvolved', 'second_order' or 'first_order', got {s:?}"
+                "estimator must be one of 'deconvolved', 'second_order', 'first_order', got {s:?}"
             ))),
         }
     }

@@ -35,9 +35,18 @@ pub struct SensitivityOptions {
     pub gap_tol: f64,
 }
 
+/// The most first-order noise draws of a band (more add nothing a user could see).
+pub const MAX_SAMPLES: usize = 100_000;
+
 impl SensitivityOptions {
     pub fn validate(&self) -> Result<()> {
         check_n_blocks(self.n_blocks)?;
+        if self.n_samples > MAX_SAMPLES {
+            return Err(KoopError::InvalidArgument(format!(
+                "n_samples must be at most {MAX_SAMPLES}, got {}",
+                self.n_samples
+            )));
+        }
         if !(self.gap_tol.is_finite() && self.gap_tol >= 0.0) {
             return Err(KoopError::InvalidArgument(format!(
                 "gap_tol must be a finite number >= 0, got {}",

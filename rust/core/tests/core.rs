@@ -7,7 +7,7 @@
 use faer::{c64, Mat, MatRef};
 use koopfast::data::{Data, Trajectory, BLOCK_PAIRS};
 use koopfast::dictionary::{AnyDictionary, Concat, Dictionary, Polynomial, Trigonometric};
-use koopfast::edmd::{fit, select_columns, EdmdFit, GramAccumulator};
+use koopfast::edmd::{fit, select_columns, EdmdFit, GramSums};
 use koopfast::eigen_sensitivity::{paper_tensors, power_delta, EigenSensitivity};
 use koopfast::linalg::Regularization;
 use koopfast::noise::{snapshot_draw, NoiseModel, Stream};
@@ -328,7 +328,7 @@ fn chunked_accumulation_merges_to_one_shot() {
     let dict = poly(3, 3);
     let q = dict.n_features();
     let data = data_of(2, 1, &trajs);
-    let mut one = GramAccumulator::new(q).unwrap();
+    let mut one = GramSums::new(q).unwrap();
     one.accumulate(&dict, &data).unwrap();
 
     // Chunk 1: rows 0..=800 of trajectory 0; chunk 2: rows 800.. of trajectory 0 plus trajectory 1
@@ -343,9 +343,9 @@ fn chunked_accumulation_merges_to_one_shot() {
         u: trajs[0].u[800..].to_vec(),
         len: 700,
     };
-    let mut a1 = GramAccumulator::new(q).unwrap();
+    let mut a1 = GramSums::new(q).unwrap();
     a1.accumulate(&dict, &data_of(2, 1, &[c1])).unwrap();
-    let mut a2 = GramAccumulator::new(q).unwrap();
+    let mut a2 = GramSums::new(q).unwrap();
     a2.accumulate(&dict, &data_of(2, 1, &[c2, trajs[1].clone()]))
         .unwrap();
     a1.merge(&a2).unwrap();
@@ -371,7 +371,7 @@ fn chunked_accumulation_merges_to_one_shot() {
     ));
 
     // Accumulating in two calls on the same accumulator also works.
-    let mut twice = GramAccumulator::new(q).unwrap();
+    let mut twice = GramSums::new(q).unwrap();
     twice
         .accumulate(&dict, &data_of(2, 1, &trajs[..1]))
         .unwrap();
@@ -382,14 +382,14 @@ fn chunked_accumulation_merges_to_one_shot() {
     assert!(rel(twice.g_sum.as_ref(), one.g_sum.as_ref()) <= 1e-13);
 
     // Mismatched Q.
-    let mut other = GramAccumulator::new(q + 1).unwrap();
+    let mut other = GramSums::new(q + 1).unwrap();
     assert!(matches!(other.merge(&one), Err(KoopError::Shape(_))));
     assert!(matches!(
         other.accumulate(&dict, &data),
         Err(KoopError::Shape(_))
     ));
     assert!(matches!(
-        GramAccumulator::new(q).unwrap().fit(PINV),
+        GramSums::new(q).unwrap().fit(PINV),
         Err(KoopError::NotEnoughData(_))
     ));
 }

@@ -16,7 +16,7 @@ use faer::linalg::solvers::DenseSolveCore;
 use faer::{c64, Mat, MatRef};
 use koopfast::data::{Data, Trajectory};
 use koopfast::dictionary::{AnyDictionary, Polynomial, RadialBasis, RbfKind};
-use koopfast::edmd::{fit, EdmdFit, GramAccumulator};
+use koopfast::edmd::{fit, EdmdFit, GramSums};
 use koopfast::eigen_sensitivity::{paper_tensors, power_delta, EigenSensitivity};
 use koopfast::guard;
 use koopfast::linalg::Regularization;
@@ -203,7 +203,7 @@ fn fit_at_q_41664_is_refused_before_allocating() {
     assert!(m.contains("Q = 41664") && m.contains("4.00 GiB"), "{m}");
     assert!(peak < 1 << 20, "refusing allocated {peak} bytes");
     // The accumulator alone is refused too (the binding's chunked path).
-    let e = GramAccumulator::new(41_664).unwrap_err();
+    let e = GramSums::new(41_664).unwrap_err();
     assert!(matches!(e, KoopError::ResourceLimit(_)) && message(&e).contains("Q = 41664"));
 }
 
@@ -293,7 +293,7 @@ fn allocation_failures_are_errors_not_aborts() {
     guard::set_memory_limit(usize::MAX).unwrap();
     FAIL_ABOVE.store(256 << 20, Ordering::Relaxed);
     // 288 MB per sum: the guard lets it through, the allocator refuses.
-    let e = GramAccumulator::new(6000).unwrap_err();
+    let e = GramSums::new(6000).unwrap_err();
     assert!(matches!(e, KoopError::ResourceLimit(_)), "{e:?}");
     assert!(message(&e).contains("allocating"), "{e}");
     // Per-task buffers inside the parallel pass: the ensemble's S x Q (3 nz) sums and its draws.
@@ -575,9 +575,9 @@ fn horizon_overflow_is_an_error_naming_the_horizon() {
 // 3. Merge validation
 // ---------------------------------------------------------------------------------------------
 
-fn accumulated(dict: &AnyDictionary, d: &Owned) -> GramAccumulator {
+fn accumulated(dict: &AnyDictionary, d: &Owned) -> GramSums {
     let q = koopfast::dictionary::Dictionary::n_features(dict);
-    let mut a = GramAccumulator::new(q).unwrap();
+    let mut a = GramSums::new(q).unwrap();
     a.accumulate(dict, &d.data()).unwrap();
     a
 }
@@ -621,18 +621,18 @@ fn accumulators_of_another_dictionary_or_layout_do_not_merge() {
     let once = accumulated(&poly2, &d);
     assert!(rel(a.g_sum.as_ref(), (&once.g_sum * faer::Scale(2.0)).as_ref()) < 1e-14);
     // An empty accumulator merges with anything and takes its identity.
-    let mut empty = GramAccumulator::new(10).unwrap();
+    let mut empty = GramSums::new(10).unwrap();
     empty.merge(&b).unwrap();
     assert_eq!(empty.identity, b.identity);
     // The identity travels with a copied state; sums without one do not mix with known ones.
-    let restored = GramAccumulator {
+    let restored = GramSums {
         g_sum: b.g_sum.clone(),
         a_sum: b.a_sum.clone(),
         n_pairs: b.n_pairs,
         identity: b.identity,
     };
     a.merge(&restored).unwrap();
-    let anonymous = GramAccumulator {
+    let anonymous = GramSums {
         identity: None,
         ..restored
     };
@@ -640,6 +640,89 @@ fn accumulators_of_another_dictionary_or_layout_do_not_merge() {
         a.merge(&anonymous),
         Err(KoopError::InvalidArgument(_))
     ));
+}
+
+#[test]
+fn the_gram_accumulator_owns_its_dictionary_and_layout() {
+    use koopfast::edmd::GramAccumulator;
+    let d = Owned::random(400, 2, 1, 17);
+    let poly2 = poly(3, 2);
+    // The dictionary must take z = [x, u].
+    let e = GramAccumulator::new(&poly2, 1, 1).unwrap_err();
+    assert!(matches!(e, KoopError::Shape(_)) && message(&e).contains("nx + nu = 1 + 1"));
+    let mut acc = GramAccumulator::new(&poly2, 2, 1).unwrap();
+    acc.accumulate(&d.data()).unwrap();
+    assert_eq!(acc.n_pairs(), 399);
+    // Chunks of another layout are refused before any sum is formed.
+    let d12 = Owned::random(50, 1, 2, 18);
+    let e = acc.accumulate(&d12.data()).unwrap_err();
+    assert!(
+        message(&e).contains("chunks must have nx = 2 and nu = 1"),
+        "{e}"
+    );
+    // An empty accumulator of another layout or dictionary does not merge either.
+    let rbf: AnyDictionary =
+        RadialBasis::new(3, Lcg(14).vec(18, -1.0, 1.0), 6, RbfKind::ThinPlate, 1.0)
+            .unwrap()
+            .into(); // Q = 10, as poly2
+    let empty_rbf = GramAccumulator::new(&rbf, 2, 1).unwrap();
+    let e = acc.merge(&empty_rbf).unwrap_err();
+    assert!(message(&e).contains("dictionary differs"), "{e}");
+    let e = acc
+        .merge(&GramAccumulator::new(&poly2, 1, 2).unwrap())
+        .unwrap_err();
+    assert!(message(&e).contains("nx = 2 vs 1"), "{e}");
+    // to_model equals the one-shot fit of the same data.
+    let m = acc.to_model(PINV, Some(&d.data())).unwrap();
+    let once = fit(&poly2, &d.data(), PINV).unwrap();
+    assert!(rel(m.koopman().as_ref(), once.k.as_ref()) < 1e-12);
+    // A saved state: restored with its identity; one of another layout is refused; one saved
+    // without an identity (an older state, saved beside its dictionary) takes the dictionary's.
+    let s = acc.sums();
+    let id = s.identity;
+    let restored = GramAccumulator::from_state(
+        &poly2,
+        2,
+        1,
+        s.g_sum.clone(),
+        s.a_sum.clone(),
+        s.n_pairs,
+        id,
+    )
+    .unwrap();
+    assert_eq!(restored.sums().identity, id);
+    let e = GramAccumulator::from_state(
+        &poly2,
+        1,
+        2,
+        s.g_sum.clone(),
+        s.a_sum.clone(),
+        s.n_pairs,
+        id,
+    )
+    .unwrap_err();
+    assert!(
+        message(&e).contains("nx = 2 vs 1") || message(&e).contains("nx = 1 vs 2"),
+        "{e}"
+    );
+    let mut old = GramAccumulator::from_state(
+        &poly2,
+        2,
+        1,
+        s.g_sum.clone(),
+        s.a_sum.clone(),
+        s.n_pairs,
+        None,
+    )
+    .unwrap();
+    old.merge(&restored).unwrap();
+    assert_eq!(old.n_pairs(), 2 * 399);
+    let e = GramAccumulator::from_state(&poly2, 2, 1, Mat::zeros(3, 3), Mat::zeros(3, 3), 0, None)
+        .unwrap_err();
+    assert!(
+        matches!(e, KoopError::Shape(_)) && message(&e).contains("(10, 10)"),
+        "{e}"
+    );
 }
 
 #[test]

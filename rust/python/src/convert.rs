@@ -2,6 +2,7 @@
 //! per error), fresh read-only arrays out.
 
 use faer::{c64, Mat, MatRef};
+use koopfast::data::{Data, Trajectory};
 use numpy::ndarray::{Array1, Array2, Array3, ArrayD, IxDyn};
 use numpy::npyffi::flags::NPY_ARRAY_WRITEABLE;
 use numpy::{
@@ -351,4 +352,39 @@ impl<'a, 'py> FromPyObject<'a, 'py> for Rows2<'py> {
             pyo3::exceptions::PyTypeError::new_err(format!("array cannot be read: {e}"))
         })?))
     }
+}
+
+/// Borrowed trajectories as validated core data (the Python layer coerced each array to a
+/// C-contiguous float64 2-D array).
+pub fn data<'a>(xs: &'a [Rows2<'_>], us: &'a [Rows2<'_>]) -> PyResult<Data<'a>> {
+    if xs.len() != us.len() {
+        return Err(ShapeError::new_err(format!(
+            "{} state arrays but {} input arrays",
+            xs.len(),
+            us.len()
+        )));
+    }
+    let nx = xs.first().map_or(0, |x| x.0.shape()[1]);
+    let nu = us.first().map_or(0, |u| u.0.shape()[1]);
+    let mut ts = Vec::with_capacity(xs.len());
+    for (k, (x, u)) in xs
+        .iter()
+        .map(|a| &a.0)
+        .zip(us.iter().map(|a| &a.0))
+        .enumerate()
+    {
+        if x.shape()[1] != nx || u.shape()[1] != nu {
+            return Err(ShapeError::new_err(format!(
+                "trajectory {k}: X is {:?} and U is {:?}, but the first has {nx} states and {nu} inputs",
+                x.shape(),
+                u.shape()
+            )));
+        }
+        ts.push(Trajectory {
+            x: slice2(x, "X")?,
+            u: slice2(u, "U")?,
+            len: x.shape()[0],
+        });
+    }
+    Data::new(nx, nu, ts).map_err(crate::errors::to_py)
 }

@@ -8,10 +8,10 @@ use numpy::PyArray1;
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 
-use crate::convert::{matrix, np1, np2, np3, Rows2};
+use crate::convert::{data, matrix, np1, np2, np3, Rows2};
 use crate::dictionary::PyDictionary;
 use crate::errors::{run, to_py};
-use crate::model::{data, PyFittedModel};
+use crate::model::PyFittedModel;
 use crate::noise::PyNoiseModel;
 
 /// Details of a deconvolved fit: `K_dec`, `G_dec`, `A_dec` (Q, Q), the leave-one-block-out

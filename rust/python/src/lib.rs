@@ -90,6 +90,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(set_memory_limit, m)?)?;
     m.add_function(wrap_pyfunction!(memory_limit, m)?)?;
     m.add_function(wrap_pyfunction!(stack_points, m)?)?;
+    m.add_function(wrap_pyfunction!(model::regularization_of, m)?)?;
+    m.add_function(wrap_pyfunction!(model::estimator_name, m)?)?;
     control::register(m)?;
     noise_estimate::register(m)?;
     Ok(())

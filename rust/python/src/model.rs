@@ -3,65 +3,47 @@
 use std::sync::{Arc, Mutex};
 
 use faer::Mat;
-use koopfast::data::{Data, Trajectory};
 use koopfast::edmd::GramAccumulator;
 use koopfast::eigen_sensitivity::paper_tensors;
-use koopfast::features::FeatureMap;
 use koopfast::identity::AccumulatorIdentity;
 use koopfast::linalg::Regularization;
 use koopfast::model::{regularization, row_major, FittedModel, TrainingSet};
 use koopfast::sensitivity::{self, DeltaKoopman};
-use numpy::{PyArray1, PyUntypedArrayMethods};
+use numpy::PyArray1;
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 
-use crate::convert::{mat_ref, matrix, np1, np2, np2c, npd, slice2, Points, Rows2, Values};
+use crate::convert::{data, mat_ref, matrix, np1, np2, np2c, npd, slice2, Points, Rows2, Values};
 use crate::dictionary::{features, PyDictionary};
 use crate::errors::{run, run_held, to_py, ShapeError};
 
 /// Above this many query points the GIL is released while the core evaluates.
 const DETACH_ROWS: usize = 64;
 
-/// Borrowed trajectories as validated core data (the Python layer coerced each array to a
-/// C-contiguous float64 2-D array).
-pub fn data<'a>(xs: &'a [Rows2<'_>], us: &'a [Rows2<'_>]) -> PyResult<Data<'a>> {
-    if xs.len() != us.len() {
-        return Err(ShapeError::new_err(format!(
-            "{} state arrays but {} input arrays",
-            xs.len(),
-            us.len()
-        )));
-    }
-    let nx = xs.first().map_or(0, |x| x.0.shape()[1]);
-    let nu = us.first().map_or(0, |u| u.0.shape()[1]);
-    let mut ts = Vec::with_capacity(xs.len());
-    for (k, (x, u)) in xs
-        .iter()
-        .map(|a| &a.0)
-        .zip(us.iter().map(|a| &a.0))
-        .enumerate()
-    {
-        if x.shape()[1] != nx || u.shape()[1] != nu {
-            return Err(ShapeError::new_err(format!(
-                "trajectory {k}: X is {:?} and U is {:?}, but the first has {nx} states and {nu} inputs",
-                x.shape(),
-                u.shape()
-            )));
-        }
-        ts.push(Trajectory {
-            x: slice2(x, "X")?,
-            u: slice2(u, "U")?,
-            len: x.shape()[0],
-        });
-    }
-    Data::new(nx, nu, ts).map_err(to_py)
-}
-
 fn reg_parts(r: Regularization) -> (Option<f64>, Option<f64>) {
     match r {
         Regularization::Pinv { rcond } => (Some(rcond), None),
         Regularization::Tikhonov { alpha } => (None, Some(alpha)),
     }
+}
+
+/// The regularization of the inverse of `G` as the core reads it, `(rcond, alpha)` (one of them
+/// None): checked once (`model::regularization`), so estimators refuse a bad value before any
+/// data pass.
+#[pyfunction]
+#[pyo3(signature = (rcond, alpha))]
+pub fn regularization_of(
+    rcond: Option<f64>,
+    alpha: Option<f64>,
+) -> PyResult<(Option<f64>, Option<f64>)> {
+    Ok(reg_parts(regularization(rcond, alpha).map_err(to_py)?))
+}
+
+/// The estimator's canonical name, or the core's error naming `estimator`.
+#[pyfunction]
+pub fn estimator_name(estimator: &str) -> PyResult<&'static str> {
+    let e: koopfast::model::Estimator = estimator.parse().map_err(to_py)?;
+    Ok(e.name())
 }
 
 /// Lists of state and input arrays, one per trajectory.
@@ -468,49 +450,6 @@ impl PyFittedModel {
         })
     }
 
-    /// The noise sensitivity of this model (see `koopfast.NoiseSensitivity`).
-    #[pyo3(signature = (noise, estimator, n_samples, seed, n_blocks, gap_tol))]
-    #[allow(clippy::too_many_arguments)]
-    fn noise_sensitivity(
-        &self,
-        py: Python<'_>,
-        noise: PyRef<'_, crate::noise::PyNoiseModel>,
-        estimator: &str,
-        n_samples: usize,
-        seed: u64,
-        n_blocks: usize,
-        gap_tol: f64,
-    ) -> PyResult<crate::sensitivity::PyNoiseSensitivity> {
-        let opts = koopfast::noise_sensitivity::SensitivityOptions {
-            estimator: estimator.parse().map_err(to_py)?,
-            n_samples,
-            seed,
-            n_blocks,
-            gap_tol,
-        };
-        let m = Arc::clone(&self.inner);
-        let noise = noise.inner.clone();
-        let s = run(py, || m.noise_sensitivity(&noise, &opts))?;
-        Ok(crate::sensitivity::PyNoiseSensitivity::new(s))
-    }
-
-    /// The deconvolved estimate from a deconvolved fit of this model's training data made
-    /// elsewhere (e.g. merged from chunks).
-    #[pyo3(signature = (deconvolution, noise, gap_tol))]
-    fn deconvolved_sensitivity(
-        &self,
-        py: Python<'_>,
-        deconvolution: PyRef<'_, crate::deconvolution::PyDeconvolution>,
-        noise: PyRef<'_, crate::noise::PyNoiseModel>,
-        gap_tol: f64,
-    ) -> PyResult<crate::sensitivity::PyNoiseSensitivity> {
-        let m = Arc::clone(&self.inner);
-        let dec = deconvolution.inner.clone();
-        let noise = noise.inner.clone();
-        let s = run(py, || m.sensitivity_of_deconvolution(dec, &noise, gap_tol))?;
-        Ok(crate::sensitivity::PyNoiseSensitivity::new(s))
-    }
-
     /// The paper's per-element tensors (c_lambda (Q, Q, Q), c_xi (Q, Q, Q, Q), c_w (Q, Q, Q, Q)),
     /// indexed [q, a, b(, r)]; refused for Q > max_q.
     #[pyo3(signature = (max_q = 24))]
@@ -578,11 +517,9 @@ impl PyDeltaKoopman {
 }
 
 /// Mergeable sums of a fit over chunks of a data set; safe to share between threads.
+/// The core accumulator holds its dictionary, `nx` and `nu`.
 #[pyclass(module = "koopfast._core", name = "GramAccumulator", frozen)]
 pub struct PyGramAccumulator {
-    dict: PyDictionary,
-    nx: usize,
-    nu: usize,
     inner: Mutex<GramAccumulator>,
 }
 
@@ -596,35 +533,19 @@ impl PyGramAccumulator {
 impl PyGramAccumulator {
     #[new]
     fn new(dictionary: PyDictionary, nx: usize, nu: usize) -> PyResult<Self> {
-        let q = dictionary.inner.n_features();
-        if dictionary.inner.dim_z() != nx + nu {
-            return Err(ShapeError::new_err(format!(
-                "the dictionary takes z of length {}, but nx + nu = {nx} + {nu}",
-                dictionary.inner.dim_z()
-            )));
-        }
+        let acc = GramAccumulator::new(&dictionary.inner, nx, nu).map_err(to_py)?;
         Ok(PyGramAccumulator {
-            dict: dictionary,
-            nx,
-            nu,
-            inner: Mutex::new(GramAccumulator::new(q).map_err(to_py)?),
+            inner: Mutex::new(acc),
         })
     }
 
     /// Adds every snapshot pair of the trajectories `xs[k]` (T_k, nx), `us[k]` (T_k, nu).
     fn accumulate(&self, py: Python<'_>, xs: Vec<Rows2<'_>>, us: Vec<Rows2<'_>>) -> PyResult<()> {
         let d = data(&xs, &us)?;
-        if d.nx != self.nx || d.nu != self.nu {
-            return Err(ShapeError::new_err(format!(
-                "chunks must have nx = {} and nu = {}, got {} and {}",
-                self.nx, self.nu, d.nx, d.nu
-            )));
-        }
-        let dict = &self.dict.inner;
-        // Sums of a chunk are formed without the lock; only the merge holds it.
         run(py, || {
-            let mut part = GramAccumulator::new(dict.n_features())?;
-            part.accumulate(dict, &d)?;
+            // The chunk's sums are formed without the lock; only the merge holds it.
+            let mut part = self.lock().empty_like()?;
+            part.accumulate(&d)?;
             self.lock().merge(&part)
         })
     }
@@ -636,7 +557,7 @@ impl PyGramAccumulator {
 
     #[getter]
     fn n_pairs(&self) -> usize {
-        self.lock().n_pairs
+        self.lock().n_pairs()
     }
 
     /// The fitted model of the sums; `xs`, `us` (the chunks' union) are kept on it for the
@@ -658,10 +579,7 @@ impl PyGramAccumulator {
             Some(data(&xs, &us)?)
         };
         let acc = self.lock().clone();
-        let (dict, nx, nu) = (self.dict.inner.clone(), self.nx, self.nu);
-        let m = run(py, || {
-            FittedModel::from_accumulator(dict, &acc, nx, nu, reg, d.as_ref())
-        })?;
+        let m = run(py, || acc.to_model(reg, d.as_ref()))?;
         Ok(PyFittedModel { inner: Arc::new(m) })
     }
 
@@ -678,25 +596,17 @@ impl PyGramAccumulator {
     ) -> PyResult<Self> {
         let g: Mat<f64> = mat_ref(&g_sum.0, "g_sum")?.to_owned();
         let a: Mat<f64> = mat_ref(&a_sum.0, "a_sum")?.to_owned();
-        let q = dictionary.inner.n_features();
-        if g.nrows() != q || g.ncols() != q || a.nrows() != q || a.ncols() != q {
-            return Err(ShapeError::new_err(format!(
-                "g_sum and a_sum must be ({q}, {q})"
-            )));
-        }
-        let s = Self::new(dictionary, nx, nu)?;
-        *s.lock() = GramAccumulator {
-            g_sum: g,
-            a_sum: a,
-            n_pairs,
-            identity: identity.map(|(dictionary, n_features, nx, nu)| AccumulatorIdentity {
-                dictionary,
-                n_features,
-                nx,
-                nu,
-            }),
-        };
-        Ok(s)
+        let identity = identity.map(|(dictionary, n_features, nx, nu)| AccumulatorIdentity {
+            dictionary,
+            n_features,
+            nx,
+            nu,
+        });
+        let acc = GramAccumulator::from_state(&dictionary.inner, nx, nu, g, a, n_pairs, identity)
+            .map_err(to_py)?;
+        Ok(PyGramAccumulator {
+            inner: Mutex::new(acc),
+        })
     }
 
     fn __reduce__<'py>(
@@ -704,15 +614,17 @@ impl PyGramAccumulator {
         py: Python<'py>,
     ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
         let acc = self.lock().clone();
+        let ((nx, nu), s) = (acc.dims(), acc.sums());
         let args = (
-            self.dict.clone(),
-            self.nx,
-            self.nu,
-            np2(py, acc.g_sum.as_ref()),
-            np2(py, acc.a_sum.as_ref()),
-            acc.n_pairs,
-            acc.identity
-                .map(|i| (i.dictionary, i.n_features, i.nx, i.nu)),
+            PyDictionary {
+                inner: acc.dictionary().clone(),
+            },
+            nx,
+            nu,
+            np2(py, s.g_sum.as_ref()),
+            np2(py, s.a_sum.as_ref()),
+            s.n_pairs,
+            s.identity.map(|i| (i.dictionary, i.n_features, i.nx, i.nu)),
         )
             .into_pyobject(py)?;
         Ok((

@@ -7,9 +7,8 @@ use numpy::PyArray1;
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 
-use crate::convert::{np1, vector, Rows2};
+use crate::convert::{data, np1, vector, Rows2};
 use crate::errors::{run, to_py};
-use crate::model::data;
 use crate::noise::PyNoiseModel;
 
 /// The estimated noise of each state coordinate and its diagnostics (immutable).

@@ -9,8 +9,10 @@ use numpy::{PyArray1, PyArray2};
 use pyo3::prelude::*;
 
 use crate::convert::{np1, np2, np2c, np3, Points};
+use crate::deconvolution::PyDeconvolution;
 use crate::errors::{run, run_held, to_py, ShapeError};
 use crate::model::PyFittedModel;
+use crate::noise::PyNoiseModel;
 
 /// An estimate of `dK = K_fitted - K_clean` from a noise model, with its band (immutable).
 #[pyclass(module = "koopfast._core", name = "NoiseSensitivity", frozen)]
@@ -83,6 +85,51 @@ impl PyNoiseSensitivity {
 
 #[pymethods]
 impl PyNoiseSensitivity {
+    /// The noise sensitivity of `model` (see `koopfast.NoiseSensitivity`).
+    #[staticmethod]
+    #[pyo3(signature = (model, noise, estimator, n_samples, seed, n_blocks, gap_tol))]
+    #[allow(clippy::too_many_arguments)]
+    fn of_model(
+        py: Python<'_>,
+        model: PyRef<'_, PyFittedModel>,
+        noise: PyRef<'_, PyNoiseModel>,
+        estimator: &str,
+        n_samples: usize,
+        seed: u64,
+        n_blocks: usize,
+        gap_tol: f64,
+    ) -> PyResult<Self> {
+        let opts = koopfast::noise_sensitivity::SensitivityOptions {
+            estimator: estimator.parse().map_err(to_py)?,
+            n_samples,
+            seed,
+            n_blocks,
+            gap_tol,
+        };
+        let m = Arc::clone(&model.inner);
+        let noise = noise.inner.clone();
+        let s = run(py, || m.noise_sensitivity(&noise, &opts))?;
+        Ok(Self::new(s))
+    }
+
+    /// The deconvolved estimate of `model` from a deconvolved fit of its training data made
+    /// elsewhere (e.g. merged from chunks).
+    #[staticmethod]
+    #[pyo3(signature = (model, deconvolution, noise, gap_tol))]
+    fn of_deconvolution(
+        py: Python<'_>,
+        model: PyRef<'_, PyFittedModel>,
+        deconvolution: PyRef<'_, PyDeconvolution>,
+        noise: PyRef<'_, PyNoiseModel>,
+        gap_tol: f64,
+    ) -> PyResult<Self> {
+        let m = Arc::clone(&model.inner);
+        let dec = deconvolution.inner.clone();
+        let noise = noise.inner.clone();
+        let s = run(py, || m.sensitivity_of_deconvolution(dec, &noise, gap_tol))?;
+        Ok(Self::new(s))
+    }
+
     /// The estimator used: 'deconvolved', 'second_order' or 'first_order'.
     #[getter]
     fn estimator(&self) -> &'static str {
@@ -130,11 +177,11 @@ impl PyNoiseSensitivity {
     }
     /// The deconvolved fit's details (None for the expansions).
     #[getter]
-    fn deconvolution(&self) -> Option<crate::deconvolution::PyDeconvolution> {
+    fn deconvolution(&self) -> Option<PyDeconvolution> {
         self.inner
             .deconvolved
             .clone()
-            .map(|inner| crate::deconvolution::PyDeconvolution { inner })
+            .map(|inner| PyDeconvolution { inner })
     }
     /// Band members `D_s` (S, Q, nz): the per-point std is their root mean square.
     #[getter]
@@ -250,7 +297,7 @@ impl PyNoiseSensitivity {
     fn with_noise_tolerance(
         &self,
         py: Python<'_>,
-        noise: PyRef<'_, crate::noise::PyNoiseModel>,
+        noise: PyRef<'_, PyNoiseModel>,
         tolerance: f64,
     ) -> PyResult<PyNoiseSensitivity> {
         let noise = noise.inner.clone();
