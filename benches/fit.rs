@@ -12,7 +12,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, Criterion};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
-use koopfast::data::BLOCK_PAIRS;
+use koopfast::data::SPAN_PAIRS;
 use koopfast::dictionary::{AnyDictionary, Dictionary, Polynomial};
 use koopfast::edmd;
 use koopfast::features::FeatureMap;
@@ -87,13 +87,13 @@ fn bench_fit(c: &mut Criterion) {
         .sample_size(10)
         .measurement_time(Duration::from_secs(3));
     let blocks: Vec<_> = data.tasks().into_iter().flatten().collect();
-    let rows = BLOCK_PAIRS + 1;
+    let rows = SPAN_PAIRS + 1;
     let (mut z, mut psi) = (vec![0.0; rows * 3], vec![0.0; rows * q]);
     group.bench_function(format!("gather_and_eval_blocks/M{m}_Q{q}"), |b| {
         b.iter(|| {
             for blk in &blocks {
                 data.gather_z(blk, &mut z);
-                d.eval_block_columns(blk, &z, &mut psi, rows);
+                d.eval_span_columns(blk, &z, &mut psi, rows);
             }
             black_box(&psi);
         })
@@ -103,7 +103,7 @@ fn bench_fit(c: &mut Criterion) {
     group.bench_function(format!("eval_blocks_prepared_z/M{m}_Q{q}"), |b| {
         b.iter(|| {
             for _ in &blocks {
-                d.eval_block_columns(&first, black_box(&z), &mut psi, rows);
+                d.eval_span_columns(&first, black_box(&z), &mut psi, rows);
             }
             black_box(&psi);
         })

@@ -130,7 +130,7 @@ class DeconvolvedEDMDc(EDMDc):
     def block_pairs_(self):
         """Snapshot pairs per jackknife block (J,)."""
         self._m()
-        return self.deconvolution_.group_pairs
+        return self.deconvolution_.block_pairs
 
 
 class DeconvolvedAccumulator:

@@ -1,5 +1,7 @@
 //! Training data: one or several trajectories of states `x` and inputs `u`, borrowed (row-major,
-//! snapshots as rows), and the fixed blocking that every streaming pass uses.
+//! snapshots as rows), and the fixed spans (runs of consecutive pairs) that every streaming pass
+//! visits. ("Block" is the jackknife's word, for its partition of the pairs; a span is the
+//! scheduler's unit of work.)
 
 use crate::error::{check_finite, KoopError, Result};
 
@@ -19,15 +21,16 @@ pub struct Data<'a> {
     pub trajectories: Vec<Trajectory<'a>>,
 }
 
-/// Snapshot pairs per block. Blocks never cross a trajectory boundary, and partial sums are
-/// formed per fixed group of blocks and added in order, so results do not depend on thread count.
-pub const BLOCK_PAIRS: usize = 512;
-/// Blocks per parallel work item.
-pub const BLOCKS_PER_TASK: usize = 16;
+/// Snapshot pairs per span. Spans never cross a trajectory boundary, and partial sums are
+/// formed per fixed group of spans (a task) and added in order, so results do not depend on
+/// thread count.
+pub const SPAN_PAIRS: usize = 512;
+/// Spans per parallel work item (a task).
+pub const SPANS_PER_TASK: usize = 16;
 
-/// A block of consecutive snapshot pairs `(z_m, z_m+1)`, `m = start .. start + pairs`, in one trajectory.
+/// A span of consecutive snapshot pairs `(z_m, z_m+1)`, `m = start .. start + pairs`, in one trajectory.
 #[derive(Clone, Copy, Debug)]
-pub struct Block {
+pub struct Span {
     pub trajectory: usize,
     pub start: usize,
     pub pairs: usize,
@@ -89,15 +92,15 @@ impl<'a> Data<'a> {
             .sum()
     }
 
-    /// The fixed list of blocks, grouped into tasks of `BLOCKS_PER_TASK`.
-    pub fn tasks(&self) -> Vec<Vec<Block>> {
-        let mut blocks = Vec::new();
+    /// The fixed list of spans, grouped into tasks of `SPANS_PER_TASK`.
+    pub fn tasks(&self) -> Vec<Vec<Span>> {
+        let mut spans = Vec::new();
         for (k, t) in self.trajectories.iter().enumerate() {
             let pairs = t.len.saturating_sub(1);
             let mut s = 0;
             while s < pairs {
-                let n = BLOCK_PAIRS.min(pairs - s);
-                blocks.push(Block {
+                let n = SPAN_PAIRS.min(pairs - s);
+                spans.push(Span {
                     trajectory: k,
                     start: s,
                     pairs: n,
@@ -105,11 +108,11 @@ impl<'a> Data<'a> {
                 s += n;
             }
         }
-        blocks.chunks(BLOCKS_PER_TASK).map(|c| c.to_vec()).collect()
+        spans.chunks(SPANS_PER_TASK).map(|c| c.to_vec()).collect()
     }
 
     /// Writes rows `start ..= start + pairs` of trajectory `k` as `z = [x, u]` into `z` (row-major).
-    pub fn gather_z(&self, b: &Block, z: &mut [f64]) {
+    pub fn gather_z(&self, b: &Span, z: &mut [f64]) {
         let t = &self.trajectories[b.trajectory];
         let (nx, nu) = (self.nx, self.nu);
         let nz = nx + nu;

@@ -5,14 +5,14 @@ use faer::linalg::matmul::matmul;
 use faer::reborrow::ReborrowMut;
 use faer::{Accum, Mat, MatRef, Par};
 
-use crate::data::{Block, Data, BLOCK_PAIRS};
+use crate::data::{Data, Span, SPAN_PAIRS};
 use crate::dictionary::{AnyDictionary, Dictionary};
 use crate::error::{KoopError, Result};
 use crate::features::FeatureMap;
 use crate::guard;
 use crate::identity::AccumulatorIdentity;
 use crate::linalg::{GramInverse, Regularization};
-use crate::schedule::{tasks_in_flight, try_map_tasks_finished};
+use crate::schedule::{tasks_in_flight, try_map_tasks};
 
 /// Unnormalized sums `sum_m psi_m^T psi_m` and `sum_m psi_m^T psi_m+1` over `n_pairs` pairs, of
 /// any feature map (the one-shot fit's, and the sums a [`GramAccumulator`] owns).
@@ -28,7 +28,7 @@ pub struct GramSums {
     pub identity: Option<AccumulatorIdentity>,
 }
 
-/// Per-task scratch buffers, sized for one block; reused across the blocks of a task.
+/// Per-task scratch buffers, sized for one span; reused across the spans of a task.
 pub(crate) struct Scratch {
     pub z: Vec<f64>,
     pub psi: Vec<f64>,
@@ -39,7 +39,7 @@ pub(crate) struct Scratch {
 impl Scratch {
     /// Bytes of one `Scratch` (what [`Scratch::new`] allocates).
     pub fn bytes(nz: usize, q: usize, jac: bool, hess: bool) -> usize {
-        let rows = BLOCK_PAIRS + 1;
+        let rows = SPAN_PAIRS + 1;
         guard::total(&[
             guard::f64_bytes(&[rows, nz]),
             guard::f64_bytes(&[rows, q]),
@@ -58,7 +58,7 @@ impl Scratch {
 
     /// [`Scratch::new`], allocated fallibly.
     pub fn try_new(nz: usize, q: usize, jac: bool, hess: bool) -> Result<Self> {
-        let rows = BLOCK_PAIRS + 1;
+        let rows = SPAN_PAIRS + 1;
         let what = "the per-task feature scratch";
         let n = |on: bool, len: usize| if on { len } else { 0 };
         Ok(Scratch {
@@ -70,7 +70,7 @@ impl Scratch {
     }
 
     pub fn new(nz: usize, q: usize, jac: bool, hess: bool) -> Self {
-        let rows = BLOCK_PAIRS + 1;
+        let rows = SPAN_PAIRS + 1;
         Scratch {
             z: vec![0.0; rows * nz],
             psi: vec![0.0; rows * q],
@@ -87,12 +87,12 @@ impl Scratch {
         }
     }
 
-    /// Evaluates the features of block `b` into the scratch buffers.
-    pub fn eval(&mut self, fm: &dyn FeatureMap, data: &Data, b: &Block, jac: bool, hess: bool) {
+    /// Evaluates the features of span `b` into the scratch buffers.
+    pub fn eval(&mut self, fm: &dyn FeatureMap, data: &Data, b: &Span, jac: bool, hess: bool) {
         data.gather_z(b, &mut self.z);
         let j = if jac { Some(&mut self.jac[..]) } else { None };
         let h = if hess { Some(&mut self.hess[..]) } else { None };
-        fm.eval_block(b, &self.z, &mut self.psi, j, h);
+        fm.eval_span(b, &self.z, &mut self.psi, j, h);
     }
 }
 
@@ -186,9 +186,9 @@ pub(crate) fn mirror_lower(mut g: faer::MatMut<'_, f64>) {
 const FIT_MATRICES: usize = 12;
 
 /// Bytes of one task accumulator of [`GramSums::accumulate`]: `[G | A]` (Q x 2Q) and
-/// the column-major block features and `z`.
+/// the column-major span features and `z`.
 fn accumulate_task_bytes(q: usize, nz: usize) -> usize {
-    let ld = BLOCK_PAIRS + 1;
+    let ld = SPAN_PAIRS + 1;
     guard::total(&[
         guard::f64_bytes(&[q, 2 * q]),
         guard::f64_bytes(&[ld, nz]),
@@ -273,12 +273,12 @@ impl GramSums {
             &format!("Q x 2Q task accumulators in flight: {in_flight}"),
         )?;
         // Per task: [G | A] sums (Q x 2Q). Features are evaluated column-major, feature by
-        // feature down the rows of a block, into a stack of up to BLOCK_PAIRS rows: `x` holds
-        // the X-role rows of consecutive blocks, `y` their successors, so that short
-        // trajectories (blocks of a few pairs) still feed the GEMMs tall panels. The stack is
-        // flushed (G += X^T X on the lower triangle, A += X^T Y) when the next block would not
+        // feature down the rows of a span, into a stack of up to SPAN_PAIRS rows: `x` holds
+        // the X-role rows of consecutive spans, `y` their successors, so that short
+        // trajectories (spans of a few pairs) still feed the GEMMs tall panels. The stack is
+        // flushed (G += X^T X on the lower triangle, A += X^T Y) when the next span would not
         // fit, and at the end of the task.
-        let ld = BLOCK_PAIRS + 1;
+        let ld = SPAN_PAIRS + 1;
         struct Acc {
             ga: Mat<f64>,
             n: usize,
@@ -301,7 +301,7 @@ impl GramSums {
             acc.rows = 0;
         }
         let what = "a task's [G | A] sums";
-        let part = try_map_tasks_finished(
+        let part = try_map_tasks(
             data,
             task_bytes,
             || {
@@ -316,14 +316,14 @@ impl GramSums {
             },
             |acc, b| {
                 let p = b.pairs;
-                if acc.rows + p > BLOCK_PAIRS {
+                if acc.rows + p > SPAN_PAIRS {
                     flush(acc, q, ld);
                 }
                 let at = acc.rows;
                 data.gather_z(b, &mut acc.z);
-                // Rows at..=at + p of the stack; row at + p (the block's last snapshot, a
-                // Y-role row only) is overwritten by the next block's first.
-                fm.eval_block_columns(b, &acc.z, &mut acc.x[at..], ld);
+                // Rows at..=at + p of the stack; row at + p (the span's last snapshot, a
+                // Y-role row only) is overwritten by the next span's first.
+                fm.eval_span_columns(b, &acc.z, &mut acc.x[at..], ld);
                 for f in 0..q {
                     let src = f * ld + at + 1;
                     acc.y[f * ld + at..f * ld + at + p].copy_from_slice(&acc.x[src..src + p]);
@@ -468,7 +468,7 @@ impl EdmdFit {
             &format!("Q = {q}"),
             "",
         )?;
-        // Symmetrize in place: block sums are symmetric only up to rounding.
+        // Symmetrize in place: span sums are symmetric only up to rounding.
         let mut g = g;
         for j in 0..q {
             for i in 0..j {

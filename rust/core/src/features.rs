@@ -1,8 +1,8 @@
 //! Feature maps: what the streaming passes call to get `Psi`, `J` and second derivatives on the
-//! rows of a block. Built-in dictionaries evaluate on the fly; `Precomputed` serves values that a
+//! rows of a span. Built-in dictionaries evaluate on the fly; `Precomputed` serves values that a
 //! user dictionary (e.g. a Python callable) evaluated beforehand.
 
-use crate::data::Block;
+use crate::data::Span;
 use crate::dictionary::{AnyDictionary, Dictionary};
 use crate::error::{KoopError, Result};
 
@@ -26,13 +26,13 @@ pub trait FeatureMap: Sync {
         None
     }
     /// Feature values only, column-major (feature `f` of row `r` at `psi[f * ld + r]`), of the
-    /// `b.pairs + 1` rows of block `b`: the fit's layout.
-    fn eval_block_columns(&self, b: &Block, z: &[f64], psi: &mut [f64], ld: usize);
-    /// Features of the `b.pairs + 1` rows of block `b`, whose `z` values are in `z` (row-major).
+    /// `b.pairs + 1` rows of span `b`: the fit's layout.
+    fn eval_span_columns(&self, b: &Span, z: &[f64], psi: &mut [f64], ld: usize);
+    /// Features of the `b.pairs + 1` rows of span `b`, whose `z` values are in `z` (row-major).
     /// `psi` is rows x Q, `jac` rows x Q x nz, `hess` rows x Q x nz x nz, all row-major.
-    fn eval_block(
+    fn eval_span(
         &self,
-        b: &Block,
+        b: &Span,
         z: &[f64],
         psi: &mut [f64],
         jac: Option<&mut [f64]>,
@@ -47,7 +47,7 @@ impl FeatureMap for AnyDictionary {
     fn fingerprint(&self) -> Option<u64> {
         Some(crate::identity::dictionary_fingerprint(self))
     }
-    fn eval_block_columns(&self, b: &Block, z: &[f64], psi: &mut [f64], ld: usize) {
+    fn eval_span_columns(&self, b: &Span, z: &[f64], psi: &mut [f64], ld: usize) {
         self.eval_columns(z, b.pairs + 1, psi, ld)
     }
     fn n_features(&self) -> usize {
@@ -59,9 +59,9 @@ impl FeatureMap for AnyDictionary {
     fn selection(&self) -> Vec<usize> {
         Dictionary::selection(self)
     }
-    fn eval_block(
+    fn eval_span(
         &self,
-        b: &Block,
+        b: &Span,
         z: &[f64],
         psi: &mut [f64],
         mut jac: Option<&mut [f64]>,
@@ -172,7 +172,7 @@ impl Precomputed {
 }
 
 impl FeatureMap for Precomputed {
-    fn eval_block_columns(&self, b: &Block, _z: &[f64], psi: &mut [f64], ld: usize) {
+    fn eval_span_columns(&self, b: &Span, _z: &[f64], psi: &mut [f64], ld: usize) {
         let (q, k) = (self.q, b.trajectory);
         for r in 0..=b.pairs {
             for f in 0..q {
@@ -192,9 +192,9 @@ impl FeatureMap for Precomputed {
     fn has_hessian(&self) -> bool {
         self.hess.is_some()
     }
-    fn eval_block(
+    fn eval_span(
         &self,
-        b: &Block,
+        b: &Span,
         _z: &[f64],
         psi: &mut [f64],
         jac: Option<&mut [f64]>,

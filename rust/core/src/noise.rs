@@ -1,5 +1,5 @@
 //! Noise models on the states and a counter-based random stream, so that a draw depends only on
-//! (seed, sample, trajectory, snapshot) and not on blocking or threads.
+//! (seed, sample, trajectory, snapshot) and not on the spans or threads.
 
 use faer::{c64, Mat, Side};
 
@@ -168,15 +168,15 @@ impl NoiseModel {
     }
 }
 
-/// The draws of one ensemble member on one trajectory come from one stream per aligned block of
-/// `BLOCK_PAIRS` snapshots (rows `j*BP .. (j+1)*BP`), consumed row by row: cheap to generate in
+/// The draws of one ensemble member on one trajectory come from one stream per aligned span of
+/// `SPAN_PAIRS` snapshots (rows `j*BP .. (j+1)*BP`), consumed row by row: cheap to generate in
 /// the streaming pass, and a function of (seed, sample, trajectory, row) only.
-pub fn row_block_stream(seed: u64, sample: usize, trajectory: usize, row_block: usize) -> Stream {
-    Stream::new(seed, &[sample as u64, trajectory as u64, row_block as u64])
+pub fn row_span_stream(seed: u64, sample: usize, trajectory: usize, row_span: usize) -> Stream {
+    Stream::new(seed, &[sample as u64, trajectory as u64, row_span as u64])
 }
 
 /// The centered draw (nx) of ensemble member `sample` at snapshot `row` of `trajectory`, replayed
-/// from its block stream (for tests and inspection; the pass itself draws sequentially).
+/// from its span stream (for tests and inspection; the pass itself draws sequentially).
 pub fn snapshot_draw(
     noise: &NoiseModel,
     seed: u64,
@@ -185,9 +185,9 @@ pub fn snapshot_draw(
     row: usize,
     out: &mut [f64],
 ) {
-    let bp = crate::data::BLOCK_PAIRS;
+    let bp = crate::data::SPAN_PAIRS;
     let mu = noise.mean();
-    let mut st = row_block_stream(seed, sample, trajectory, row / bp);
+    let mut st = row_span_stream(seed, sample, trajectory, row / bp);
     for _ in 0..=row % bp {
         noise.centered_draw(&mut st, &mu, out);
     }

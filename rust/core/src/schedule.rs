@@ -1,12 +1,12 @@
 //! The streaming scheduler of every pass over the training data (the fit, the deconvolved fit,
-//! the sensitivity passes): the fixed blocks of [`Data::tasks`], one accumulator per task, run in
+//! the sensitivity passes): the fixed spans of [`Data::tasks`], one accumulator per task, run in
 //! parallel and added in task order, so that results do not depend on the number of threads, in
 //! waves that bound how many accumulators are alive at once. It knows nothing of what the passes
 //! accumulate; they depend on it, never the other way round.
 
 use rayon::prelude::*;
 
-use crate::data::{Block, Data};
+use crate::data::{Data, Span};
 use crate::error::Result;
 
 /// Below this many bytes for all task accumulators together, every task runs in one parallel
@@ -34,30 +34,14 @@ pub(crate) fn tasks_in_flight(data: &Data, task_bytes: usize) -> usize {
     }
 }
 
-/// Runs `f` over every block, one accumulator per task (from `init`, which may fail, e.g. on an
-/// allocation), in parallel, and adds the task results in task order, so the sums do not depend
-/// on the number of threads (nor on the wave size: the additions are the same left fold).
-/// `task_bytes` (the size of one accumulator) decides whether all tasks run in one wave or in
-/// waves of one per thread, which bounds memory to [`tasks_in_flight`] accumulators.
-pub(crate) fn try_map_tasks<T, I, F, R>(
-    data: &Data,
-    task_bytes: usize,
-    init: I,
-    f: F,
-    reduce: R,
-) -> Result<Option<T>>
-where
-    T: Send,
-    I: Fn() -> Result<T> + Sync,
-    F: Fn(&mut T, &Block) + Sync,
-    R: Fn(&mut T, T),
-{
-    try_map_tasks_finished(data, task_bytes, init, f, |_| {}, reduce)
-}
-
-/// [`try_map_tasks`] with a `finish` step run on each task's accumulator after its last block
-/// (e.g. to flush rows a task stacked for one large product).
-pub(crate) fn try_map_tasks_finished<T, I, F, E, R>(
+/// Runs `f` over every span, one accumulator per task (from `init`, which may fail, e.g. on an
+/// allocation), in parallel, runs `finish` on each task's accumulator after its last span (e.g.
+/// to flush rows a task stacked for one large product), and adds the task results in task
+/// order, so the sums do not depend on the number of threads (nor on the wave size: the
+/// additions are the same left fold). `task_bytes` (the size of one accumulator) decides whether
+/// all tasks run in one wave or in waves of one per thread, which bounds memory to
+/// [`tasks_in_flight`] accumulators.
+pub(crate) fn try_map_tasks<T, I, F, E, R>(
     data: &Data,
     task_bytes: usize,
     init: I,
@@ -68,7 +52,7 @@ pub(crate) fn try_map_tasks_finished<T, I, F, E, R>(
 where
     T: Send,
     I: Fn() -> Result<T> + Sync,
-    F: Fn(&mut T, &Block) + Sync,
+    F: Fn(&mut T, &Span) + Sync,
     E: Fn(&mut T) + Sync,
     R: Fn(&mut T, T),
 {
@@ -78,9 +62,9 @@ where
     for chunk in tasks.chunks(wave) {
         let parts: Vec<Result<T>> = chunk
             .par_iter()
-            .map(|blocks| {
+            .map(|spans| {
                 let mut acc = init()?;
-                for b in blocks {
+                for b in spans {
                     f(&mut acc, b);
                 }
                 finish(&mut acc);
@@ -109,23 +93,23 @@ pub(crate) fn map_tasks<T, I, F, R>(
 where
     T: Send,
     I: Fn() -> T + Sync,
-    F: Fn(&mut T, &Block) + Sync,
+    F: Fn(&mut T, &Span) + Sync,
     R: Fn(&mut T, T),
 {
-    try_map_tasks(data, task_bytes, || Ok(init()), f, reduce).unwrap_or(None)
+    try_map_tasks(data, task_bytes, || Ok(init()), f, |_| {}, reduce).unwrap_or(None)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::{Trajectory, BLOCKS_PER_TASK, BLOCK_PAIRS};
+    use crate::data::{Trajectory, SPANS_PER_TASK, SPAN_PAIRS};
     use crate::error::KoopError;
 
     #[test]
     fn waves_give_the_same_sums_as_one_wave() {
         // 40 tasks; per-task sums of values of very different magnitudes, so that any other
         // order of additions would change the bits.
-        let len = 40 * BLOCKS_PER_TASK * BLOCK_PAIRS + 1;
+        let len = 40 * SPANS_PER_TASK * SPAN_PAIRS + 1;
         let x: Vec<f64> = (0..len)
             .map(|i| ((i as f64) * 0.618).sin() * 10f64.powi((i % 17) as i32 - 8))
             .collect();
@@ -149,6 +133,7 @@ mod tests {
                                 acc[1] += x[b.start + r] * x[b.start + r + 1];
                             }
                         },
+                        |_| {},
                         |a, b| {
                             a[0] += b[0];
                             a[1] += b[1];
@@ -177,6 +162,7 @@ mod tests {
             0,
             || -> Result<f64> { Err(KoopError::ResourceLimit("test".into())) },
             |_, _| {},
+            |_| {},
             |_, _| {},
         );
         assert!(matches!(r, Err(KoopError::ResourceLimit(_))));

@@ -7,13 +7,13 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
 
-use crate::data::{Block, Data};
+use crate::data::{Data, Span};
 use crate::edmd::{add_stacked_at_b, check_features, select_columns, EdmdFit, Scratch};
 use crate::error::{KoopError, Result};
 use crate::features::FeatureMap;
 use crate::guard;
 use crate::linalg::GramInverse;
-use crate::noise::{psd_sqrt, row_block_stream, NoiseModel};
+use crate::noise::{psd_sqrt, row_span_stream, NoiseModel};
 use crate::schedule::{map_tasks, tasks_in_flight, try_map_tasks};
 
 /// `dG` and `dA` (both normalized by `M`).
@@ -50,7 +50,7 @@ pub enum Order {
 /// Bytes of one task accumulator of [`delta_gram_pass`] (`dG`, `dA`, `dPP`, the feature scratch,
 /// `dPsi`, the `J C` rows and the stacked GEMM operands), and of its whole pass.
 fn delta_gram_bytes(data: &Data, q: usize, nx: usize, hess: bool) -> (usize, usize) {
-    let (nz, bp) = (data.nz(), crate::data::BLOCK_PAIRS);
+    let (nz, bp) = (data.nz(), crate::data::SPAN_PAIRS);
     let task = guard::total(&[
         guard::f64_bytes(&[3, q, q]),
         Scratch::bytes(nz, q, true, hess),
@@ -65,7 +65,7 @@ fn delta_gram_bytes(data: &Data, q: usize, nx: usize, hess: bool) -> (usize, usi
     )
 }
 
-/// The streaming pass shared by every `dG`, `dA` estimate: `dpsi(block, row, jac_row, hess_row, out)`
+/// The streaming pass shared by every `dG`, `dA` estimate: `dpsi(span, row, jac_row, hess_row, out)`
 /// gives `dPsi` of one row; `jsj_root` (`C` with `C C^T = S`) adds `sum_m J_m S J_m^T` to `dG`.
 fn delta_gram_pass<F>(
     fm: &dyn FeatureMap,
@@ -75,7 +75,7 @@ fn delta_gram_pass<F>(
     dpsi: F,
 ) -> Result<DeltaGram>
 where
-    F: Fn(&Block, usize, &[f64], &[f64], &mut [f64]) + Sync,
+    F: Fn(&Span, usize, &[f64], &[f64], &mut [f64]) + Sync,
 {
     check_features(fm, data)?;
     // Noisy coordinates (the leading states, or all of z): the size of the noise covariance.
@@ -106,8 +106,8 @@ where
         da: Mat::zeros(q, q),
         dpp: Mat::zeros(q, q),
         s: Scratch::new(nz, q, true, need_hess),
-        dp: vec![0.0; (crate::data::BLOCK_PAIRS + 1) * q],
-        l: vec![0.0; crate::data::BLOCK_PAIRS * nx * q],
+        dp: vec![0.0; (crate::data::SPAN_PAIRS + 1) * q],
+        l: vec![0.0; crate::data::SPAN_PAIRS * nx * q],
         bl: Vec::new(),
         br: Vec::new(),
     };
@@ -400,8 +400,8 @@ fn closed_noise_mean_gram(
 ///
 /// With `F = K B` and residuals `r_m = z_m+1 - Psi_m F`,
 /// `M (dA_s B - dG_s F) = sum_m dPsi_m r_m^T + Psi_m (dz_m+1 - F^T dPsi_m)^T`, which is linear in the
-/// draws: each block contributes `T += DX Phi` with `Phi` (rows nx x Q nz) fixed and `DX`
-/// (S x rows nx) the draws, one GEMM per block, `O(M nx Q nz S)` in all. A rank-deficient `G` adds
+/// draws: each span contributes `T += DX Phi` with `Phi` (rows nx x Q nz) fixed and `DX`
+/// (S x rows nx) the draws, one GEMM per span, `O(M nx Q nz S)` in all. A rank-deficient `G` adds
 /// the null-space terms `H H dG P + N dG R` (`P = N A B`, `R = H F`).
 pub fn noise_ensemble(
     fm: &dyn FeatureMap,
@@ -448,7 +448,7 @@ pub fn noise_ensemble(
     let nvx = vx.as_ref().map_or(0, |v| v.ncols());
     let width = nz + nvx;
     let ncol = q * width;
-    let bp = crate::data::BLOCK_PAIRS;
+    let bp = crate::data::SPAN_PAIRS;
     struct Acc {
         t: Mat<f64>,
         s: Scratch,
@@ -534,18 +534,18 @@ pub fn noise_ensemble(
                     }
                 }
             }
-            // Draws: rows start .. start + min(p, bp - 1) from this block's stream; a full
-            // block's last row is the first row of the next block's stream.
+            // Draws: rows start .. start + min(p, bp - 1) from this span's stream; a full
+            // span's last row is the first row of the next span's stream.
             let rb = b.start / bp;
             let own = rows.min(bp);
             for s in 0..n_samples {
                 let d = &mut acc.dx[s * kdim..(s + 1) * kdim];
-                let mut st = row_block_stream(seed, s, b.trajectory, rb);
+                let mut st = row_span_stream(seed, s, b.trajectory, rb);
                 for k in 0..own {
                     noise.centered_draw(&mut st, &mu, &mut d[k * nx..(k + 1) * nx]);
                 }
                 if rows > own {
-                    let mut st = row_block_stream(seed, s, b.trajectory, rb + 1);
+                    let mut st = row_span_stream(seed, s, b.trajectory, rb + 1);
                     noise.centered_draw(&mut st, &mu, &mut d[own * nx..(own + 1) * nx]);
                 }
             }
@@ -553,6 +553,7 @@ pub fn noise_ensemble(
             let phim = MatRef::from_row_major_slice(&acc.phi[..kdim * ncol], kdim, ncol);
             matmul(acc.t.as_mut(), Accum::Add, dxm, phim, 1.0, Par::Seq);
         },
+        |_| {},
         |a, b| a.t += &b.t,
     )?
     .ok_or_else(|| KoopError::NotEnoughData("no snapshot pair".into()))?;
@@ -577,7 +578,7 @@ pub fn noise_ensemble(
 /// Bytes of one task accumulator of [`noise_ensemble`] (an upper bound: the null-space columns
 /// counted when `G` is rank-deficient).
 fn ensemble_task_bytes(data: &Data, fit: &EdmdFit, q: usize, nx: usize, s: usize) -> usize {
-    let (nz, bp) = (data.nz(), crate::data::BLOCK_PAIRS);
+    let (nz, bp) = (data.nz(), crate::data::SPAN_PAIRS);
     let width = if fit.inverse.null_projector.is_some() {
         3 * nz
     } else {

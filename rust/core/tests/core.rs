@@ -5,7 +5,7 @@
 //! a debug build in well under a minute.
 
 use faer::{c64, Mat, MatRef};
-use koopfast::data::{Data, Trajectory, BLOCK_PAIRS};
+use koopfast::data::{Data, Trajectory, SPAN_PAIRS};
 use koopfast::dictionary::{AnyDictionary, Concat, Dictionary, Polynomial, Trigonometric};
 use koopfast::edmd::{fit, select_columns, EdmdFit, GramSums};
 use koopfast::eigen_sensitivity::{paper_tensors, power_delta, EigenSensitivity};
@@ -807,8 +807,8 @@ fn noise_mean_order2_matches_monte_carlo() {
 // ---------------------------------------------------------------------------------------------
 
 /// The draw of ensemble member `s` at snapshot `row` of trajectory `k`, keyed as sensitivity.rs /
-/// noise.rs document it: one `Stream::new(seed, [s, k, row / BLOCK_PAIRS])` per aligned block of
-/// `BLOCK_PAIRS` rows, consumed row by row.
+/// noise.rs document it: one `Stream::new(seed, [s, k, row / SPAN_PAIRS])` per aligned block of
+/// `SPAN_PAIRS` rows, consumed row by row.
 fn replay_draw(
     noise: &NoiseModel,
     mu: &[f64],
@@ -818,7 +818,7 @@ fn replay_draw(
     row: usize,
     out: &mut [f64],
 ) {
-    let bp = BLOCK_PAIRS;
+    let bp = SPAN_PAIRS;
     let mut st = Stream::new(seed, &[s as u64, k as u64, (row / bp) as u64]);
     for _ in 0..=row % bp {
         noise.centered_draw(&mut st, mu, out);
@@ -1037,7 +1037,7 @@ fn spectrum_of_fitted_and_random_k() {
 
 #[test]
 fn spectrum_tie_breaking() {
-    // Block diagonal: 0.5, 0.6 -+ 0.3i (as [[0.6, 0.3], [-0.3, 0.6]]), -0.9, 0.9.
+    // Span diagonal: 0.5, 0.6 -+ 0.3i (as [[0.6, 0.3], [-0.3, 0.6]]), -0.9, 0.9.
     let mut k = Mat::<f64>::zeros(5, 5);
     k[(0, 0)] = 0.5;
     k[(1, 1)] = 0.6;

@@ -860,10 +860,10 @@ fn chunked_merged_equals_whole_and_state_round_trips() {
         eg < 1e-14 && ea < 1e-14 && ek < 1e-10,
         "merged vs whole: {eg:e} {ea:e} {ek:e}"
     );
-    // Group-wise merge: group j holds the j-th twentieth of each chunk.
+    // Block-wise merge: jackknife block j holds the j-th twentieth of each chunk.
     let grp = |m: usize, j: usize| -> usize { ((j + 1) * m).div_ceil(20) - (j * m).div_ceil(20) };
     let expect2: Vec<usize> = (0..20).map(|j| grp(2999, j) + grp(1998, j)).collect();
-    assert_eq!(merged.group_pairs, expect2);
+    assert_eq!(merged.block_pairs, expect2);
     // The state round trip is exact.
     let c = DeconvolvedAccumulator::from_state(&dict, &noise, 2, 1, &a.state()).unwrap();
     let f2 = c.fit(PINV).unwrap();
@@ -906,7 +906,7 @@ fn chunked_merged_equals_whole_and_state_round_trips() {
 #[test]
 fn deconvolved_independent_of_thread_count() {
     let mut rng = Lcg(8);
-    // ~20000 pairs over three trajectories: several tasks, blocks straddling group boundaries.
+    // ~20000 pairs over three trajectories: several tasks, spans straddling jackknife-block boundaries.
     let trajs = vec![
         vdp_traj(9000, &mut rng),
         vdp_traj(6000, &mut rng),
@@ -1007,7 +1007,7 @@ fn deconvolved_converges_to_clean() {
 }
 
 // ---------------------------------------------------------------------------------------------
-// 6. Jackknife members are leave-one-group-out refits
+// 6. Jackknife members are leave-one-block-out refits
 // ---------------------------------------------------------------------------------------------
 
 #[test]
@@ -1025,7 +1025,7 @@ fn jackknife_members_equal_refits() {
     assert_eq!(f.jackknife.len(), nj);
     let m: usize = noisy.iter().map(|t| t.len - 1).sum();
     for j in 0..nj {
-        // Pairs with global index in [lo, hi) belong to group j.
+        // Pairs with global index in [lo, hi) belong to block j.
         let (lo, hi) = ((j * m).div_ceil(nj), ((j + 1) * m).div_ceil(nj));
         // Cut the trajectories so that exactly those pairs disappear.
         let mut pieces = Vec::new();
@@ -1048,7 +1048,7 @@ fn jackknife_members_equal_refits() {
             off += p;
         }
         let refit = deconvolved_fit(&dict, &data_of(2, 1, &pieces), &noise, PINV, 1).unwrap();
-        assert_eq!(refit.n_pairs, m - f.group_pairs[j]);
+        assert_eq!(refit.n_pairs, m - f.block_pairs[j]);
         let e = rel(f.jackknife[j].as_ref(), refit.k.as_ref());
         assert!(e < 1e-9, "member {j}: {e:.2e}");
     }
@@ -1209,7 +1209,7 @@ fn unsupported_cases_say_why() {
     .unwrap();
     assert!(data.n_pairs() < 60);
     assert_eq!(few.jackknife.len(), data.n_pairs());
-    assert!(few.group_pairs.iter().all(|&n| n == 1));
+    assert!(few.block_pairs.iter().all(|&n| n == 1));
 }
 
 #[test]

@@ -41,10 +41,10 @@ impl PyDeconvolution {
         np3(py, &self.inner.jackknife, q, q)
     }
     #[getter]
-    fn group_pairs<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<u64>> {
+    fn block_pairs<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<u64>> {
         np1(
             py,
-            self.inner.group_pairs.iter().map(|&n| n as u64).collect(),
+            self.inner.block_pairs.iter().map(|&n| n as u64).collect(),
         )
     }
     #[getter]
@@ -68,7 +68,7 @@ impl PyDeconvolution {
         gram: &Bound<'_, PyAny>,
         cross: &Bound<'_, PyAny>,
         jackknife: Vec<Bound<'_, PyAny>>,
-        group_pairs: Vec<usize>,
+        block_pairs: Vec<usize>,
         rcond: Option<f64>,
         alpha: Option<f64>,
         identity: u64,
@@ -84,7 +84,7 @@ impl PyDeconvolution {
             matrix(gram, "gram")?,
             matrix(cross, "cross")?,
             jk,
-            group_pairs,
+            block_pairs,
             reg,
             identity,
             z_sum,
@@ -108,7 +108,7 @@ impl PyDeconvolution {
             np2(py, d.g.as_ref()),
             np2(py, d.a.as_ref()),
             jk,
-            d.group_pairs.clone(),
+            d.block_pairs.clone(),
             rcond,
             alpha,
             d.identity,

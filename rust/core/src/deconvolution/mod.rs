@@ -14,11 +14,11 @@
 //! marginal is used; for sampled noise, dependence between the sample columns is ignored).
 //! Per-coordinate estimators: [`estimator`]; the compiled evaluation: `plan`.
 //!
-//! Spread: a block jackknife over `J` contiguous groups of pairs. Pair `g` (global index, counting
-//! pairs over the trajectories in order) of an accumulation over `M` pairs belongs to group
-//! `floor(g J / M)`. The accumulator keeps per-group sums, so the leave-one-group-out fits
-//! `K_dec^(-j)` come from (total - group j). Chunks accumulated separately (or in other processes)
-//! each split their own pairs into `J` groups, and merging adds group `j` to group `j`: group `j`
+//! Spread: a block jackknife over `J` contiguous blocks of pairs. Pair `g` (global index, counting
+//! pairs over the trajectories in order) of an accumulation over `M` pairs belongs to block
+//! `floor(g J / M)`. The accumulator keeps per-block sums, so the leave-one-block-out fits
+//! `K_dec^(-j)` come from (total - block j). Chunks accumulated separately (or in other processes)
+//! each split their own pairs into `J` blocks, and merging adds block `j` to block `j`: block `j`
 //! of the merged accumulator is the union of the `j`-th sub-range of every chunk. `K_dec` does not
 //! depend on the chunking; the jackknife members do (slightly).
 
@@ -59,10 +59,10 @@ pub struct DeconvolvedFit {
     /// Number of non-positive eigenvalues of `G_dec` that were dropped (0 when it is PSD; values
     /// within rounding of zero count too).
     pub n_dropped: usize,
-    /// The leave-one-group-out fits `K_dec^(-j)`, `j = 0..J` (empty when `J = 1`).
+    /// The leave-one-block-out fits `K_dec^(-j)`, `j = 0..J` (empty when `J = 1`).
     pub jackknife: Vec<Mat<f64>>,
-    /// Pairs in each jackknife group (len `J`; groups that received no pair are left out).
-    pub group_pairs: Vec<usize>,
+    /// Pairs in each jackknife blocks (len `J`; blocks that received no pair are left out).
+    pub block_pairs: Vec<usize>,
     /// The fingerprint of the dictionary, the noise model and `(nx, nu)` of the fit, so that a
     /// sensitivity built from it can check that it describes the model's setting.
     pub identity: u64,
@@ -80,7 +80,7 @@ impl DeconvolvedFit {
         g: Mat<f64>,
         a: Mat<f64>,
         jackknife: Vec<Mat<f64>>,
-        group_pairs: Vec<usize>,
+        block_pairs: Vec<usize>,
         reg: Regularization,
         identity: u64,
         z_sum: Vec<f64>,
@@ -92,11 +92,11 @@ impl DeconvolvedFit {
                 "K, G, A and the jackknife operators must all be ({q}, {q})"
             )));
         }
-        if !jackknife.is_empty() && jackknife.len() != group_pairs.len() {
+        if !jackknife.is_empty() && jackknife.len() != block_pairs.len() {
             return Err(KoopError::Shape(format!(
                 "{} jackknife operators for {} blocks",
                 jackknife.len(),
-                group_pairs.len()
+                block_pairs.len()
             )));
         }
         let (inverse, n_dropped) = GramInverse::of_positive_part(g.as_ref(), reg)?;
@@ -105,10 +105,10 @@ impl DeconvolvedFit {
             g,
             a,
             inverse,
-            n_pairs: group_pairs.iter().sum(),
+            n_pairs: block_pairs.iter().sum(),
             n_dropped,
             jackknife,
-            group_pairs,
+            block_pairs,
             identity,
             z_sum,
         })
@@ -181,18 +181,18 @@ impl DeconvolvedFit {
     }
 }
 
-/// The sums of one jackknife group: pairs, the Gram-term sums (the gather of which, divided by
+/// The sums of one jackknife blocks: pairs, the Gram-term sums (the gather of which, divided by
 /// the pairs, is `G_dec`), and `sum_m Psi~(w_m)^T Psi~(w_m+1)`.
 #[derive(Clone, Debug)]
-struct GroupSums {
+struct BlockSums {
     n_pairs: usize,
     gram_terms: Vec<f64>,
     a_sum: Mat<f64>,
 }
 
-impl GroupSums {
+impl BlockSums {
     fn new(n_gram: usize, q: usize) -> Self {
-        GroupSums {
+        BlockSums {
             n_pairs: 0,
             gram_terms: vec![0.0; n_gram],
             a_sum: Mat::zeros(q, q),
@@ -202,14 +202,14 @@ impl GroupSums {
     /// Like `new`, allocated fallibly (the accumulator's blocks: a failure is a `ResourceLimit`).
     fn try_new(n_gram: usize, q: usize) -> Result<Self> {
         let what = "the deconvolved accumulator's block sums";
-        Ok(GroupSums {
+        Ok(BlockSums {
             n_pairs: 0,
             gram_terms: guard::try_vec(n_gram, 0.0, what)?,
             a_sum: guard::try_zeros(q, q, what)?,
         })
     }
 
-    fn add(&mut self, o: &GroupSums) {
+    fn add(&mut self, o: &BlockSums) {
         self.n_pairs += o.n_pairs;
         for (a, b) in self.gram_terms.iter_mut().zip(&o.gram_terms) {
             *a += b;
@@ -218,7 +218,7 @@ impl GroupSums {
     }
 }
 
-/// Mergeable sums of the deconvolved fit, per jackknife group, with what they are sums of (the
+/// Mergeable sums of the deconvolved fit, per jackknife blocks, with what they are sums of (the
 /// dictionary, the noise model, `nx`, `nu`).
 #[derive(Clone, Debug)]
 pub struct DeconvolvedAccumulator {
@@ -228,7 +228,7 @@ pub struct DeconvolvedAccumulator {
     nx: usize,
     nu: usize,
     fingerprint: u64,
-    groups: Vec<GroupSums>,
+    blocks: Vec<BlockSums>,
     /// The sum of `z` over the X-role snapshots of the accumulated pairs (nz).
     z_sum: Vec<f64>,
 }
@@ -253,7 +253,7 @@ pub fn check_support(fm: &dyn FeatureMap, noise: &NoiseModel, nx: usize, nu: usi
 }
 
 /// Fits the deconvolved EDMDc on noisy `data` in one streaming pass, with a block jackknife over
-/// `n_blocks` groups (`n_blocks = 1`: no jackknife; at most one group per pair).
+/// `n_blocks` blocks (`n_blocks = 1`: no jackknife; at most one block per pair).
 pub fn deconvolved_fit(
     fm: &dyn FeatureMap,
     data: &Data,
@@ -306,17 +306,17 @@ fn check_accumulator_memory(q: usize, n_gram: usize, n_blocks: usize) -> Result<
     )
 }
 
-/// `M` pairs split into `J` groups: the group of pair `g`, and the first pair of group `j`.
-fn group_of(g: usize, j: usize, m: usize) -> usize {
+/// `M` pairs split into `J` blocks: the block of pair `g`, and the first pair of block `j`.
+fn block_of(g: usize, j: usize, m: usize) -> usize {
     ((g as u128 * j as u128) / m as u128) as usize
 }
-fn group_start(grp: usize, j: usize, m: usize) -> usize {
-    ((grp as u128 * m as u128).div_ceil(j as u128)) as usize
+fn block_start(blk: usize, j: usize, m: usize) -> usize {
+    ((blk as u128 * m as u128).div_ceil(j as u128)) as usize
 }
 
 impl DeconvolvedAccumulator {
     /// An empty accumulator for `fm` (a built-in dictionary) on `z = [x, u]` under `noise`, with
-    /// `n_blocks >= 1` jackknife groups. Fails with `Unsupported` where no estimator exists.
+    /// `n_blocks >= 1` jackknife blocks. Fails with `Unsupported` where no estimator exists.
     pub fn new(
         fm: &dyn FeatureMap,
         noise: &NoiseModel,
@@ -335,8 +335,8 @@ impl DeconvolvedAccumulator {
             KoopError::Unsupported("deconvolved fitting needs a built-in dictionary".into())
         })?;
         check_accumulator_memory(plan.q, plan.n_gram, n_blocks)?;
-        let groups = (0..n_blocks)
-            .map(|_| GroupSums::try_new(plan.n_gram, plan.q))
+        let blocks = (0..n_blocks)
+            .map(|_| BlockSums::try_new(plan.n_gram, plan.q))
             .collect::<Result<_>>()?;
         Ok(DeconvolvedAccumulator {
             plan: Arc::new(plan),
@@ -345,7 +345,7 @@ impl DeconvolvedAccumulator {
             nx,
             nu,
             fingerprint: fingerprint(fm, noise, nx, nu),
-            groups,
+            blocks,
             z_sum: vec![0.0; nx + nu],
         })
     }
@@ -363,7 +363,7 @@ impl DeconvolvedAccumulator {
             nx: self.nx,
             nu: self.nu,
             fingerprint: self.fingerprint,
-            groups: vec![GroupSums::new(self.plan.n_gram, self.plan.q); self.groups.len()],
+            blocks: vec![BlockSums::new(self.plan.n_gram, self.plan.q); self.blocks.len()],
             z_sum: vec![0.0; self.nx + self.nu],
         }
     }
@@ -413,17 +413,17 @@ impl DeconvolvedAccumulator {
         Ok((m, dec))
     }
 
-    /// `J`, the number of jackknife groups.
+    /// `J`, the number of jackknife blocks.
     pub fn n_blocks(&self) -> usize {
-        self.groups.len()
+        self.blocks.len()
     }
 
     /// Pairs accumulated so far.
     pub fn n_pairs(&self) -> usize {
-        self.groups.iter().map(|g| g.n_pairs).sum()
+        self.blocks.iter().map(|g| g.n_pairs).sum()
     }
 
-    /// Adds every snapshot pair of `data` (one chunk: its pairs are split into the `J` groups by
+    /// Adds every snapshot pair of `data` (one chunk: its pairs are split into the `J` blocks by
     /// their index within `data`).
     pub fn accumulate(&mut self, data: &Data) -> Result<()> {
         if data.nx != self.nx || data.nu != self.nu {
@@ -433,7 +433,7 @@ impl DeconvolvedAccumulator {
             )));
         }
         let plan = &*self.plan;
-        let (q, nz, ng, nj) = (plan.q, plan.nz, plan.n_gram, self.groups.len());
+        let (q, nz, ng, nj) = (plan.q, plan.nz, plan.n_gram, self.blocks.len());
         let m = data.n_pairs();
         let mut offsets = Vec::with_capacity(data.trajectories.len());
         let mut o = 0;
@@ -443,9 +443,9 @@ impl DeconvolvedAccumulator {
         }
         struct Task {
             ws: plan::Workspace,
-            parts: Vec<(usize, GroupSums)>,
+            parts: Vec<(usize, BlockSums)>,
         }
-        // One task's workspace and its per-group sums (a task touches one or two groups).
+        // One task's workspace and its per-block sums (a task touches one or two blocks).
         let task_bytes = plan.workspace_bytes() + 2 * 8 * (ng + q * q);
         let total = map_tasks(
             data,
@@ -472,15 +472,15 @@ impl DeconvolvedAccumulator {
                         *x = row[i] - shift;
                     }
                 }
-                // Segments of the block's pairs with one jackknife group each.
+                // Segments of the span's pairs with one jackknife blocks each.
                 let g0 = offsets[b.trajectory] + b.start;
                 let mut segs: Vec<(usize, usize)> = Vec::new();
                 let mut r0 = 0;
                 while r0 < p {
-                    let grp = group_of(g0 + r0, nj, m);
-                    let r1 = (group_start(grp + 1, nj, m) - g0).min(p);
-                    if t.parts.last().is_none_or(|l| l.0 != grp) {
-                        t.parts.push((grp, GroupSums::new(ng, q)));
+                    let blk = block_of(g0 + r0, nj, m);
+                    let r1 = (block_start(blk + 1, nj, m) - g0).min(p);
+                    if t.parts.last().is_none_or(|l| l.0 != blk) {
+                        t.parts.push((blk, BlockSums::new(ng, q)));
                     }
                     segs.push((r0, r1));
                     r0 = r1;
@@ -490,7 +490,7 @@ impl DeconvolvedAccumulator {
                     .iter_mut()
                     .map(|(_, s)| &mut s.gram_terms[..])
                     .collect();
-                plan.eval_block(&mut t.ws, rows, &segs, &mut sums);
+                plan.eval_span(&mut t.ws, rows, &segs, &mut sums);
                 let psi = MatRef::from_column_major_slice_with_stride(&t.ws.slots, rows, q, ld);
                 for (&(r0, r1), (_, part)) in segs.iter().zip(&mut t.parts[first..]) {
                     let x = psi.subrows(r0, r1 - r0);
@@ -507,21 +507,21 @@ impl DeconvolvedAccumulator {
                 }
             },
             |a, b| {
-                for (grp, s) in b.parts {
+                for (blk, s) in b.parts {
                     match a.parts.last_mut() {
-                        Some(l) if l.0 == grp => l.1.add(&s),
-                        _ => a.parts.push((grp, s)),
+                        Some(l) if l.0 == blk => l.1.add(&s),
+                        _ => a.parts.push((blk, s)),
                     }
                 }
             },
         );
         if let Some(t) = total {
-            for (grp, s) in &t.parts {
-                self.groups[*grp].add(s);
+            for (blk, s) in &t.parts {
+                self.blocks[*blk].add(s);
             }
         }
         add_z_sum(data, &mut self.z_sum);
-        let bad = self.groups.iter().any(|g| {
+        let bad = self.blocks.iter().any(|g| {
             g.gram_terms.iter().any(|v| !v.is_finite())
                 || g.a_sum.col_iter().any(|c| c.iter().any(|v| !v.is_finite()))
         });
@@ -541,10 +541,10 @@ impl DeconvolvedAccumulator {
                 self.nx, self.nu
             )));
         }
-        if j != self.groups.len() {
+        if j != self.blocks.len() {
             return Err(KoopError::InvalidArgument(format!(
                 "cannot merge deconvolved accumulators with n_blocks = {} and {j}",
-                self.groups.len()
+                self.blocks.len()
             )));
         }
         if fp != self.fingerprint {
@@ -557,11 +557,11 @@ impl DeconvolvedAccumulator {
         Ok(())
     }
 
-    /// Adds another accumulator's sums, group by group (another chunk of the data set); both must
-    /// have the same dictionary, noise model, `nx`, `nu` and number of groups.
+    /// Adds another accumulator's sums, block by block (another chunk of the data set); both must
+    /// have the same dictionary, noise model, `nx`, `nu` and number of blocks.
     pub fn merge(&mut self, other: &DeconvolvedAccumulator) -> Result<()> {
-        self.check_compatible(other.nx, other.nu, other.groups.len(), other.fingerprint)?;
-        for (a, b) in self.groups.iter_mut().zip(&other.groups) {
+        self.check_compatible(other.nx, other.nu, other.blocks.len(), other.fingerprint)?;
+        for (a, b) in self.blocks.iter_mut().zip(&other.blocks) {
             a.add(b);
         }
         for (a, b) in self.z_sum.iter_mut().zip(&other.z_sum) {
@@ -570,14 +570,14 @@ impl DeconvolvedAccumulator {
         Ok(())
     }
 
-    /// `K_dec`, `G_dec`, `A_dec` and the jackknife members. Groups that received no pair (a
+    /// `K_dec`, `G_dec`, `A_dec` and the jackknife members. Blocks that received no pair (a
     /// chunk smaller than the blocks) are left out of the jackknife; with `J >= 2`, at least two
-    /// groups must hold pairs.
+    /// blocks must hold pairs.
     pub fn fit(&self, reg: Regularization) -> Result<DeconvolvedFit> {
         reg.validate()?;
         let (q, ng) = (self.plan.q, self.plan.n_gram);
-        let mut total = GroupSums::new(ng, q);
-        for g in &self.groups {
+        let mut total = BlockSums::new(ng, q);
+        for g in &self.blocks {
             total.add(g);
         }
         if total.n_pairs == 0 {
@@ -586,8 +586,8 @@ impl DeconvolvedAccumulator {
             ));
         }
         let (g, a, inverse, n_dropped, k) = self.solve(&total, reg)?;
-        let nj = self.groups.len();
-        let filled: Vec<&GroupSums> = self.groups.iter().filter(|g| g.n_pairs > 0).collect();
+        let nj = self.blocks.len();
+        let filled: Vec<&BlockSums> = self.blocks.iter().filter(|g| g.n_pairs > 0).collect();
         let mut jackknife = Vec::new();
         if nj >= 2 {
             if filled.len() < 2 {
@@ -598,16 +598,16 @@ impl DeconvolvedAccumulator {
                     total.n_pairs
                 )));
             }
-            for grp in &filled {
-                let rest = GroupSums {
-                    n_pairs: total.n_pairs - grp.n_pairs,
+            for blk in &filled {
+                let rest = BlockSums {
+                    n_pairs: total.n_pairs - blk.n_pairs,
                     gram_terms: total
                         .gram_terms
                         .iter()
-                        .zip(&grp.gram_terms)
+                        .zip(&blk.gram_terms)
                         .map(|(t, s)| t - s)
                         .collect(),
-                    a_sum: &total.a_sum - &grp.a_sum,
+                    a_sum: &total.a_sum - &blk.a_sum,
                 };
                 jackknife.push(self.solve(&rest, reg)?.4);
             }
@@ -620,7 +620,7 @@ impl DeconvolvedAccumulator {
             n_pairs: total.n_pairs,
             n_dropped,
             jackknife,
-            group_pairs: if nj >= 2 {
+            block_pairs: if nj >= 2 {
                 filled.iter().map(|g| g.n_pairs).collect()
             } else {
                 vec![total.n_pairs]
@@ -634,7 +634,7 @@ impl DeconvolvedAccumulator {
     #[allow(clippy::type_complexity)]
     fn solve(
         &self,
-        s: &GroupSums,
+        s: &BlockSums,
         reg: Regularization,
     ) -> Result<(Mat<f64>, Mat<f64>, GramInverse, usize, Mat<f64>)> {
         let inv_n = 1.0 / s.n_pairs as f64;
@@ -646,22 +646,22 @@ impl DeconvolvedAccumulator {
     }
 
     /// The sums as a plain vector (for pickling): a header `[version, nx, nu, J, Q, n_terms,
-    /// fingerprint high 32 bits, low 32 bits]`, then per group `[n_pairs, n_terms Gram-term sums,
+    /// fingerprint high 32 bits, low 32 bits]`, then per block `[n_pairs, n_terms Gram-term sums,
     /// Q x Q A sums column-major]`, then the sum of the snapshots (nz).
     pub fn state(&self) -> Vec<f64> {
         let (q, ng) = (self.plan.q, self.plan.n_gram);
-        let mut s = Vec::with_capacity(STATE_HEADER + self.groups.len() * (1 + ng + q * q));
+        let mut s = Vec::with_capacity(STATE_HEADER + self.blocks.len() * (1 + ng + q * q));
         s.extend_from_slice(&[
             STATE_VERSION,
             self.nx as f64,
             self.nu as f64,
-            self.groups.len() as f64,
+            self.blocks.len() as f64,
             q as f64,
             ng as f64,
             (self.fingerprint >> 32) as f64,
             (self.fingerprint & 0xffff_ffff) as f64,
         ]);
-        for g in &self.groups {
+        for g in &self.blocks {
             s.push(g.n_pairs as f64);
             s.extend_from_slice(&g.gram_terms);
             for j in 0..q {
@@ -715,7 +715,7 @@ impl DeconvolvedAccumulator {
         acc.z_sum.copy_from_slice(&state[state.len() - nz..]);
         crate::error::check_finite("accumulator state", state.iter().copied())?;
         for (g, chunk) in acc
-            .groups
+            .blocks
             .iter_mut()
             .zip(state[STATE_HEADER..state.len() - nz].chunks_exact(per))
         {

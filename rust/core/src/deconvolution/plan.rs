@@ -1,4 +1,4 @@
-//! The compiled evaluation of every estimator a block needs, column by column.
+//! The compiled evaluation of every estimator a span needs, column by column.
 //!
 //! `G_dec` needs, per snapshot, the estimator of every product `Psi_i Psi_j`; each product is a
 //! sum of terms (products of one-coordinate atoms), so only the distinct terms are evaluated
@@ -7,7 +7,7 @@
 //! product of its atoms' estimators (noise independent across coordinates), and bump factors of
 //! all coordinates merge into one exponential. The plan lists column operations in dependency
 //! order (factor columns, bump columns, products sharing prefixes), each running down the rows
-//! of a block; the `Q` feature estimators land in slots `0..Q`, laid out as the column-major
+//! of a span; the `Q` feature estimators land in slots `0..Q`, laid out as the column-major
 //! block `Psi~` the `A_dec` product reads directly.
 
 use std::collections::HashMap;
@@ -427,7 +427,7 @@ impl Plan {
         };
         let bytes = plan
             .columns()
-            .saturating_mul(crate::data::BLOCK_PAIRS + 1)
+            .saturating_mul(crate::data::SPAN_PAIRS + 1)
             .saturating_mul(8);
         if bytes > MAX_PLAN_BYTES {
             return Err(KoopError::ResourceLimit(format!(
@@ -446,7 +446,7 @@ impl Plan {
         self.families.iter().map(|f| f.len).max().unwrap_or(0)
     }
 
-    /// Columns of work space per block row (slots, scratch, waves, `v`, one temporary, the
+    /// Columns of work space per span row (slots, scratch, waves, `v`, one temporary, the
     /// family's `Phi`).
     fn columns(&self) -> usize {
         self.n_slots + self.n_wave_cols + self.nz + 2 + self.max_family()
@@ -454,13 +454,13 @@ impl Plan {
 
     /// Bytes of one [`Workspace`] (for the memory guard of the parallel pass).
     pub fn workspace_bytes(&self) -> usize {
-        let ld = crate::data::BLOCK_PAIRS + 1;
+        let ld = crate::data::SPAN_PAIRS + 1;
         let f = self.max_family();
         8 * (ld * self.columns() + f * f)
     }
 
     pub fn workspace(&self) -> Workspace {
-        let ld = crate::data::BLOCK_PAIRS + 1;
+        let ld = crate::data::SPAN_PAIRS + 1;
         let f = self.max_family();
         Workspace {
             ld,
@@ -477,7 +477,7 @@ impl Plan {
     /// Evaluates every estimator on the `rows` rows whose shifted values `v` the caller wrote
     /// into `ws.v` (column-major), and adds each Gram term's sum over the rows of every segment
     /// `segs[s] = (r0, r1)` to `sums[s][term]`.
-    pub fn eval_block(
+    pub fn eval_span(
         &self,
         ws: &mut Workspace,
         rows: usize,
@@ -488,27 +488,27 @@ impl Plan {
         {
             if std::arch::is_x86_feature_detected!("avx2") {
                 // SAFETY: the CPU supports AVX2 (checked just above; std caches the check).
-                return unsafe { self.eval_block_avx2(ws, rows, segs, sums) };
+                return unsafe { self.eval_span_avx2(ws, rows, segs, sums) };
             }
         }
-        self.eval_block_impl(ws, rows, segs, sums)
+        self.eval_span_impl(ws, rows, segs, sums)
     }
 
     /// The same code on AVX2 lanes (no FMA: results are bitwise those of the portable path).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn eval_block_avx2(
+    unsafe fn eval_span_avx2(
         &self,
         ws: &mut Workspace,
         rows: usize,
         segs: &[(usize, usize)],
         sums: &mut [&mut [f64]],
     ) {
-        self.eval_block_impl(ws, rows, segs, sums)
+        self.eval_span_impl(ws, rows, segs, sums)
     }
 
     #[inline(always)]
-    fn eval_block_impl(
+    fn eval_span_impl(
         &self,
         ws: &mut Workspace,
         rows: usize,
