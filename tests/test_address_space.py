@@ -10,20 +10,12 @@ worker threads, and must give the same operator as an unlimited fit.
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import koopfast as kf
 import numpy as np
-import pytest
-
-LIMIT = 1_500_000_000
+from address_space import linux_only, run_limited
 
 CHILD = """
-import resource, sys
-resource.setrlimit(resource.RLIMIT_AS, ({limit}, {limit}))
+import sys
 import numpy as np
 import koopfast as kf
 rng = np.random.default_rng(7)
@@ -34,22 +26,11 @@ print("fitted", K.shape)
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_AS semantics are Linux's")
+@linux_only
 def test_fit_under_an_address_space_limit(tmp_path):
     out = tmp_path / "k.npy"
-    env = dict(os.environ)
-    env["RAYON_NUM_THREADS"] = "4"  # several threads run GEMMs, each with its own buffer
-    env["PYTHONPATH"] = os.pathsep.join(
-        [str(Path(kf.__file__).resolve().parents[1]), env.get("PYTHONPATH", "")]
-    )
-    r = subprocess.run(
-        [sys.executable, "-c", CHILD.format(limit=LIMIT), str(out)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert r.returncode == 0, f"rc {r.returncode} (SIGABRT is -6)\n{r.stdout}\n{r.stderr}"
+    # Several threads run GEMMs, each with its own buffer.
+    r = run_limited(CHILD, str(out), env={"RAYON_NUM_THREADS": "4"})
     assert "fitted (20, 20)" in r.stdout
     rng = np.random.default_rng(7)
     X, U = rng.uniform(-1, 1, (20000, 2)), rng.uniform(-1, 1, (20000, 1))

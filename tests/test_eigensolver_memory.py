@@ -8,17 +8,9 @@ succeeds or raises ``ResourceLimitError``, and the interpreter survives to say s
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
-import koopfast as kf
-import pytest
+from address_space import linux_only, run_limited
 
 CHILD = """
-import resource
-resource.setrlimit(resource.RLIMIT_AS, (1_500_000_000, 1_500_000_000))
 import numpy as np
 import koopfast as kf
 rng = np.random.default_rng(3)
@@ -31,20 +23,9 @@ except kf.ResourceLimitError as e:
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_AS semantics are Linux's")
+@linux_only
 def test_large_fit_under_an_address_space_limit_does_not_abort():
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(
-        [str(Path(kf.__file__).resolve().parents[1]), env.get("PYTHONPATH", "")]
-    )
-    r = subprocess.run(
-        [sys.executable, "-W", "ignore", "-c", CHILD],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert r.returncode == 0, f"rc {r.returncode} (SIGABRT is -6)\n{r.stdout}\n{r.stderr}"
+    r = run_limited(CHILD, timeout=600)
     assert r.stdout.startswith(("fitted", "refused:")), r.stdout
     if r.stdout.startswith("refused:"):
         assert "memory" in r.stdout or "allocat" in r.stdout

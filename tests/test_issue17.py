@@ -4,16 +4,13 @@ right result."""
 
 from __future__ import annotations
 
-import os
 import pickle
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import koopfast as kf
 import numpy as np
 import pytest
+from address_space import linux_only, run_limited
 from koopfast.systems import collect_vanderpol
 
 
@@ -52,8 +49,6 @@ def test_huge_deconvolved_accumulator_is_refused_at_once():
 
 
 CHILD = """
-import resource
-resource.setrlimit(resource.RLIMIT_AS, ({limit}, {limit}))
 import koopfast as kf
 from koopfast.systems import collect_vanderpol
 X, U = collect_vanderpol(3000, rng=3)
@@ -64,20 +59,9 @@ except kf.KoopfastError as e:
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_AS semantics are Linux's")
+@linux_only
 def test_deconvolved_blocks_under_an_address_space_limit():
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(
-        [str(Path(kf.__file__).resolve().parents[1]), env.get("PYTHONPATH", "")]
-    )
-    r = subprocess.run(
-        [sys.executable, "-c", CHILD.format(limit=1_500_000_000)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert r.returncode == 0, f"rc {r.returncode} (SIGABRT is -6)\n{r.stdout}\n{r.stderr}"
+    r = run_limited(CHILD)
     assert "refused: ResourceLimitError" in r.stdout
 
 

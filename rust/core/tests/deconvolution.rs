@@ -4,8 +4,9 @@
 //! (complex exponentials, uncentered moments, its own products of features), explicit refits.
 //!
 //! Meant for `cargo test --release` (about 15 s): the Monte Carlo, quadrature and M = 2e5
-//! convergence tests are slow in a debug build. `second_order_caution_study` (ignored) prints the
-//! full Monte Carlo table of the second-order double count: `-- --ignored --nocapture`.
+//! convergence tests are slow in a debug build. `second_order_caution_study` (ignored, slow) is
+//! the full Monte Carlo study of the second-order double count behind docs/method.md, asserted:
+//! `-- --ignored --nocapture` also prints its table.
 
 // Transcriptions of formulas index several arrays in lockstep.
 #![allow(clippy::needless_range_loop)]
@@ -1477,8 +1478,11 @@ fn caution_study(
 }
 
 /// method.md's caution and issue 10: evaluated at the noisy data, the second-order `E[dG]` holds
-/// `J mu mu^T J^T` twice (and `E[dA]` its lag-one term). Run with `--ignored --nocapture` for the
-/// table; several seeds, nothing tuned.
+/// `J mu mu^T J^T` twice (and `E[dA]` its lag-one term). The full study behind docs/method.md's
+/// figures (slow: `-- --ignored --nocapture` prints the table); it asserts what the doc claims
+/// from it, per seed: without the extra copy `dG` and `dA` agree better with the Monte Carlo
+/// mean (Van der Pol), the deconvolved `dK` beats the second-order one (Van der Pol), and the
+/// corrected `dK` is worse than method.md's at Van der Pol c = 0.2 and robot-like c = 1.
 #[test]
 #[ignore]
 fn second_order_caution_study() {
@@ -1499,6 +1503,11 @@ fn second_order_caution_study() {
                 g[0][0], g[0][1], g[0][2], g[1][0], g[1][1], g[1][2], g[2][2], g[3][0], g[3][1], g[3][2],
                 r.exact[0], r.exact[1], r.se[0], r.se[1], r.se[2]
             );
+            assert!(g[1][0] < g[0][0] && g[1][1] < g[0][1], "vdp c={c} seed={seed}: {g:?}");
+            assert!(g[2][2] < g[0][2], "vdp c={c} seed={seed}: {g:?}");
+            if c == 0.2 {
+                assert!(g[1][2] > g[0][2], "vdp c={c} seed={seed}: {g:?}");
+            }
         }
     }
     let robot: AnyDictionary = Trigonometric::new(5, vec![2], vec![3, 4]).unwrap().into();
@@ -1519,6 +1528,9 @@ fn second_order_caution_study() {
                 g[0][0], g[0][1], g[0][2], g[1][0], g[1][1], g[1][2], g[2][2], g[3][0], g[3][1], g[3][2],
                 r.exact[0], r.exact[1], r.se[0], r.se[1], r.se[2]
             );
+            if c == 1.0 {
+                assert!(g[1][2] > g[0][2], "robot c={c} seed={seed}: {g:?}");
+            }
         }
     }
 }
