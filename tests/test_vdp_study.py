@@ -23,8 +23,12 @@ SMALL = ["--pairs", "200,400", "--noise", "0.1,0.3", "--trials", "2", "--samples
 
 
 def _spec(**kw):
-    base = dict(n_pairs=300, c=0.2, trial=0, seed=5, n_test=20, n_samples=6)
-    return vdp.TrialSpec(**(base | kw))
+    """A trial spec; ``kw`` sets the cell (n_pairs, c, trial, misspecification) or a setting of
+    its study's config."""
+    cell = {"n_pairs": 300, "c": 0.2, "trial": 0}
+    cell |= {k: kw.pop(k) for k in ("n_pairs", "c", "trial", "misspecification") if k in kw}
+    config = vdp.StudyConfig(**({"seed": 5, "n_test": 20, "n_samples": 6} | kw))
+    return vdp.TrialSpec(config=config, **cell)
 
 
 def _flat(res: dict, exclude: tuple[str, ...] = ()) -> np.ndarray:
@@ -152,7 +156,7 @@ def test_deconvolved_estimate_is_k_noisy_minus_an_independent_deconvolved_fit():
     scale = np.abs(res["arrays"]["true"]).max()
     np.testing.assert_allclose(res["arrays"]["deconvolved"], want, rtol=0, atol=1e-6 * scale)
     # the jackknife: leave out the contiguous block j of pairs, refit, spread of the predictions
-    M, J = spec.n_pairs, spec.n_blocks
+    M, J = spec.n_pairs, spec.config.n_blocks
     preds = []
     for j in range(J):
         a, b = j * M // J, (j + 1) * M // J  # pairs a .. b-1 left out
@@ -173,8 +177,10 @@ def test_sensitivity_of_a_given_deconvolved_fit_is_the_librarys_own():
     spec = _spec()
     d = vdp.make_data(spec)
     noisy = kf.EDMDc(kf.Polynomial(3)).fit(d.Xn, d.U)
-    sens = kf.NoiseSensitivity(noisy, d.noise, n_blocks=spec.n_blocks)
-    dec = kf.DeconvolvedEDMDc(kf.Polynomial(3), d.noise, n_blocks=spec.n_blocks).fit(d.Xn, d.U)
+    sens = kf.NoiseSensitivity(noisy, d.noise, n_blocks=spec.config.n_blocks)
+    dec = kf.DeconvolvedEDMDc(kf.Polynomial(3), d.noise, n_blocks=spec.config.n_blocks).fit(
+        d.Xn, d.U
+    )
     dec = pickle.loads(pickle.dumps(dec))  # as a chunked fit arrives from a worker
     given = kf.NoiseSensitivity(noisy, d.noise, deconvolved=dec)
     x, u = d.Xt[:-1], d.Ut[:-1]
@@ -241,7 +247,7 @@ def test_chunked_jackknife_leaves_out_the_union_of_the_chunks_sub_blocks():
     spec = _spec(chunk_pairs=97, n_blocks=6)
     res = vdp.run_trial(spec)
     d = vdp.make_data(spec)
-    M, J = spec.n_pairs, spec.n_blocks
+    M, J = spec.n_pairs, spec.config.n_blocks
     block = np.concatenate(
         [np.arange(b - 1 - a) * J // (b - 1 - a) for a, b in vdp.chunk_bounds(M, 97)]
     )

@@ -24,16 +24,16 @@ __all__ = [
     "Evaluation",
     "FittedModel",
     "DeltaKoopman",
-    "GramAccumulator",
+    "GramAccumulatorCore",
     "NoiseModel",
-    "NoiseSensitivity",
+    "NoiseSensitivityCore",
     "EigenSensitivity",
     "OnlineEstimator",
     "KoopmanLayer",
     "KoopmanRefiner",
     "LayerStep",
     "Deconvolution",
-    "DeconvolvedAccumulator",
+    "DeconvolvedAccumulatorCore",
     "NoiseEstimate",
     "NoiseEstimateAccumulator",
     "fit_deconvolved",
@@ -153,7 +153,7 @@ class OnlineEstimator:
     def nu(self) -> int: ...
 
 @final
-class NoiseSensitivity:
+class NoiseSensitivityCore:
     @staticmethod
     def of_model(
         model: FittedModel,
@@ -163,11 +163,11 @@ class NoiseSensitivity:
         seed: int,
         n_blocks: int,
         gap_tol: float,
-    ) -> NoiseSensitivity: ...
+    ) -> NoiseSensitivityCore: ...
     @staticmethod
     def of_deconvolution(
         model: FittedModel, deconvolution: Deconvolution, noise: NoiseModel, gap_tol: float
-    ) -> NoiseSensitivity: ...
+    ) -> NoiseSensitivityCore: ...
     @property
     def estimator(self) -> str: ...
     @property
@@ -212,7 +212,7 @@ class NoiseSensitivity:
     def prediction_std(self, x: ArrayLike, u: ArrayLike | None = None) -> _F64: ...
     def prediction_std_features(self, psi: ArrayLike) -> _F64: ...
     def corrected_model(self) -> FittedModel: ...
-    def with_noise_tolerance(self, noise: NoiseModel, tolerance: float) -> NoiseSensitivity: ...
+    def with_noise_tolerance(self, noise: NoiseModel, tolerance: float) -> NoiseSensitivityCore: ...
     def online(
         self, outputs: str = "state", method: str = "direct", n_modes: int | None = None
     ) -> tuple[OnlineEstimator, str | None]: ...
@@ -277,12 +277,12 @@ class FittedModel:
     def paper_tensors(self, max_q: int = 24) -> tuple[_C128, _C128, _C128]: ...
 
 @final
-class GramAccumulator:
+class GramAccumulatorCore:
     """Mergeable sums of a fit; safe to share between threads; pickles."""
 
-    def __new__(cls, dictionary: Dictionary, nx: int, nu: int) -> GramAccumulator: ...
+    def __new__(cls, dictionary: Dictionary, nx: int, nu: int) -> GramAccumulatorCore: ...
     def accumulate(self, xs: list[_F64], us: list[_F64]) -> None: ...
-    def merge(self, other: GramAccumulator) -> None: ...
+    def merge(self, other: GramAccumulatorCore) -> None: ...
     @property
     def n_pairs(self) -> int: ...
     def to_model(
@@ -334,14 +334,14 @@ def regularization_of(
 def estimator_name(estimator: str) -> str: ...
 
 @final
-class DeconvolvedAccumulator:
+class DeconvolvedAccumulatorCore:
     """Mergeable sums of a deconvolved fit, per jackknife block; pickles."""
 
     def __new__(
         cls, dictionary: Dictionary, noise: NoiseModel, nx: int, nu: int, n_blocks: int
-    ) -> DeconvolvedAccumulator: ...
+    ) -> DeconvolvedAccumulatorCore: ...
     def accumulate(self, xs: list[_F64], us: list[_F64]) -> None: ...
-    def merge(self, other: DeconvolvedAccumulator) -> None: ...
+    def merge(self, other: DeconvolvedAccumulatorCore) -> None: ...
     @property
     def n_pairs(self) -> int: ...
     @property
@@ -469,7 +469,7 @@ class KoopmanLayer:
     def __new__(
         cls,
         model: FittedModel,
-        correction: NoiseSensitivity | None,
+        correction: NoiseSensitivityCore | None,
         weights: _F64,
         rho: _F64,
         bounds: _F64,

@@ -157,7 +157,7 @@ class DeconvolvedAccumulator:
             )
         noise = core_noise(template.noise, nx + (nu if on_inputs else 0))
         n_blocks = check_count(template.n_blocks, "n_blocks")
-        self._acc = _core.DeconvolvedAccumulator(d.build(nx + nu), noise, nx, nu, n_blocks)
+        self._acc = _core.DeconvolvedAccumulatorCore(d.build(nx + nu), noise, nx, nu, n_blocks)
 
     def add(self, X, U=None) -> DeconvolvedAccumulator:
         xs, us = trajectories(X, U)

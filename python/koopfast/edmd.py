@@ -334,7 +334,7 @@ class GramAccumulator:
             raise _core.KoopfastError("chunked fitting needs a built-in dictionary")
         self._reg = _regularization(template.rcond, template.alpha)
         nx, nu = check_count(nx, "nx", 1, 2**31), check_count(nu, "nu", 0, 2**31)
-        self._acc = _core.GramAccumulator(d.build(nx + nu), nx, nu)
+        self._acc = _core.GramAccumulatorCore(d.build(nx + nu), nx, nu)
 
     def add(self, X, U=None) -> GramAccumulator:
         xs, us = trajectories(X, U)

@@ -245,11 +245,11 @@ class NoiseSensitivity:
                     f" got {type(deconvolved).__name__}"
                 )
             deconvolved._m()
-            self.core_ = _core.NoiseSensitivity.of_deconvolution(
+            self.core_ = _core.NoiseSensitivityCore.of_deconvolution(
                 m, deconvolved.deconvolution_, noise_core, self.gap_tol
             )
         else:
-            self.core_ = _core.NoiseSensitivity.of_model(
+            self.core_ = _core.NoiseSensitivityCore.of_model(
                 m,
                 noise_core,
                 estimator,

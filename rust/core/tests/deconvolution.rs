@@ -1503,7 +1503,10 @@ fn second_order_caution_study() {
                 g[0][0], g[0][1], g[0][2], g[1][0], g[1][1], g[1][2], g[2][2], g[3][0], g[3][1], g[3][2],
                 r.exact[0], r.exact[1], r.se[0], r.se[1], r.se[2]
             );
-            assert!(g[1][0] < g[0][0] && g[1][1] < g[0][1], "vdp c={c} seed={seed}: {g:?}");
+            assert!(
+                g[1][0] < g[0][0] && g[1][1] < g[0][1],
+                "vdp c={c} seed={seed}: {g:?}"
+            );
             assert!(g[2][2] < g[0][2], "vdp c={c} seed={seed}: {g:?}");
             if c == 0.2 {
                 assert!(g[1][2] > g[0][2], "vdp c={c} seed={seed}: {g:?}");

@@ -156,7 +156,7 @@ pub fn fit_deconvolved(
 
 /// Mergeable sums of a deconvolved fit, per jackknife block; safe to share between threads.
 /// The core accumulator holds its dictionary, noise model, `nx` and `nu`.
-#[pyclass(module = "koopfast._core", name = "DeconvolvedAccumulator", frozen)]
+#[pyclass(module = "koopfast._core", name = "DeconvolvedAccumulatorCore", frozen)]
 pub struct PyDeconvolvedAccumulator {
     inner: Mutex<DeconvolvedAccumulator>,
 }

@@ -518,7 +518,7 @@ impl PyDeltaKoopman {
 
 /// Mergeable sums of a fit over chunks of a data set; safe to share between threads.
 /// The core accumulator holds its dictionary, `nx` and `nu`.
-#[pyclass(module = "koopfast._core", name = "GramAccumulator", frozen)]
+#[pyclass(module = "koopfast._core", name = "GramAccumulatorCore", frozen)]
 pub struct PyGramAccumulator {
     inner: Mutex<GramAccumulator>,
 }

@@ -15,7 +15,7 @@ use crate::model::PyFittedModel;
 use crate::noise::PyNoiseModel;
 
 /// An estimate of `dK = K_fitted - K_clean` from a noise model, with its band (immutable).
-#[pyclass(module = "koopfast._core", name = "NoiseSensitivity", frozen)]
+#[pyclass(module = "koopfast._core", name = "NoiseSensitivityCore", frozen)]
 pub struct PyNoiseSensitivity {
     inner: NoiseSensitivity,
 }

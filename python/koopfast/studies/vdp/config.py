@@ -153,16 +153,10 @@ def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
     """The grid, M-major then c then trial."""
     return [
         TrialSpec(
+            config=cfg,
             n_pairs=int(M),
             c=float(c),
             trial=t,
-            seed=cfg.seed,
-            n_test=cfg.n_test,
-            n_samples=cfg.n_samples,
-            degree=cfg.degree,
-            chunk_pairs=cfg.chunk_pairs,
-            coverage_k=cfg.coverage_k,
-            n_blocks=cfg.n_blocks,
             misspecification=_misspecified(cfg, M, c),
         )
         for M in cfg.pairs

@@ -6,7 +6,8 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -18,6 +19,9 @@ from ...noise_estimate import estimate_noise
 from ...sensitivity import NoiseSensitivity, delta_koopman
 from ...systems import collect_vanderpol
 from ..executors import task_seed
+
+if TYPE_CHECKING:
+    from .config import StudyConfig
 
 __all__ = [
     "BAND",
@@ -90,33 +94,24 @@ STATES = ("x1", "x2")
 
 @dataclass(frozen=True)
 class TrialSpec:
-    """Everything one trial depends on (it pickles; the trial is a pure function of it).
+    """One trial: its cell and index under the study's settings (it pickles; the trial is a pure
+    function of it). The settings are the study's own :class:`StudyConfig`, not a copy of its
+    fields.
 
     Parameters
     ----------
+    config : StudyConfig, the study's settings (``seed``, ``n_test``, ``n_samples``, ``degree``,
+        ``chunk_pairs``, ``coverage_k``, ``n_blocks``; the grid fields are not read)
     n_pairs : int, ``M``
     c : float, noise level
     trial : int, trial index
-    seed : int, root seed of the study
-    n_test : int, test steps
-    n_samples : int, ensemble draws of the second-order estimator (0: no band)
-    degree : int, polynomial degree of the dictionary
-    chunk_pairs : int or None, pairs per chunk for chunked fitting
-    coverage_k : float, band half-width in standard deviations
-    n_blocks : int, contiguous blocks of pairs of the deconvolved estimator's jackknife
     misspecification : bool, also score the misspecified noise models (:data:`MISSPECIFIED`)
     """
 
+    config: StudyConfig
     n_pairs: int
     c: float
     trial: int
-    seed: int = 0
-    n_test: int = 50
-    n_samples: int = 32
-    degree: int = 3
-    chunk_pairs: int | None = None
-    coverage_k: float = 2.0
-    n_blocks: int = 20
     misspecification: bool = False
 
 
@@ -151,10 +146,12 @@ def noise_key(c: float) -> int:
 def make_data(spec: TrialSpec) -> TrialData:
     """Simulate the trial's training trajectory and test run and draw its noise (seeded by the
     spec alone)."""
-    traj_ss, test_ss = task_seed(spec.seed, spec.n_pairs, spec.trial).spawn(2)
-    noise_ss, ens_ss = task_seed(spec.seed, spec.n_pairs, spec.trial, noise_key(spec.c)).spawn(2)
+    traj_ss, test_ss = task_seed(spec.config.seed, spec.n_pairs, spec.trial).spawn(2)
+    noise_ss, ens_ss = task_seed(
+        spec.config.seed, spec.n_pairs, spec.trial, noise_key(spec.c)
+    ).spawn(2)
     X, U = collect_vanderpol(spec.n_pairs, np.random.default_rng(traj_ss))
-    Xt, Ut = collect_vanderpol(spec.n_test, np.random.default_rng(test_ss))
+    Xt, Ut = collect_vanderpol(spec.config.n_test, np.random.default_rng(test_ss))
     noise = paper_uniform(spec.c, np.abs(X[0]))
     Xn, dX = add_noise(X, noise, np.random.default_rng(noise_ss), return_noise=True)
     seed = int(ens_ss.generate_state(1, np.uint32)[0])
@@ -173,7 +170,7 @@ def _aligned_data(d: TrialData) -> TrialData:
 
 
 def _template(spec: TrialSpec) -> EDMDc:
-    return EDMDc(dictionary=Polynomial(degree=spec.degree))
+    return EDMDc(dictionary=Polynomial(degree=spec.config.degree))
 
 
 def chunk_bounds(n_pairs: int, chunk_pairs: int) -> list[tuple[int, int]]:
@@ -191,7 +188,7 @@ FITS = ("clean", "noisy", "deconvolved")
 
 
 def _deconvolved_template(spec: TrialSpec, noise) -> DeconvolvedEDMDc:
-    return DeconvolvedEDMDc(_template(spec).dictionary, noise, n_blocks=spec.n_blocks)
+    return DeconvolvedEDMDc(_template(spec).dictionary, noise, n_blocks=spec.config.n_blocks)
 
 
 def _accumulator(spec: TrialSpec, which: str, noise, nx: int, nu: int):
@@ -207,9 +204,9 @@ def accumulate_chunk(data: TrialData, which: str, k: int, spec: TrialSpec):
     if which not in FITS:
         raise ValueError(f"which must be one of {', '.join(FITS)}, got {which!r}")
     X = data.X if which == "clean" else data.Xn
-    if spec.chunk_pairs is None:
+    if spec.config.chunk_pairs is None:
         raise ValueError("accumulate_chunk needs a spec with chunk_pairs")
-    start, stop = chunk_bounds(spec.n_pairs, spec.chunk_pairs)[k]
+    start, stop = chunk_bounds(spec.n_pairs, spec.config.chunk_pairs)[k]
     acc = _accumulator(spec, which, data.noise, X.shape[1], data.U.shape[1])
     return acc.add(_aligned(X[start:stop]), _aligned(data.U[start:stop]))
 
@@ -239,7 +236,9 @@ def _deconvolved(spec, data, noisy, xt, ut, accs) -> tuple[np.ndarray, np.ndarra
     """The deconvolved estimate at the test points, its jackknife std and the number of
     non-positive eigenvalues of ``G_dec`` dropped."""
     if accs is None:
-        s = NoiseSensitivity(noisy, data.noise, n_blocks=spec.n_blocks)  # the library default
+        s = NoiseSensitivity(
+            noisy, data.noise, n_blocks=spec.config.n_blocks
+        )  # the library default
         if s.estimator_ != DEFAULT:
             raise RuntimeError(f"NoiseSensitivity used {s.estimator_}: {s.fallback_reason_}")
         return s.prediction_error(xt, ut), s.prediction_std(xt, ut), s.n_dropped_
@@ -253,8 +252,8 @@ def _estimated(spec, data, noisy, xt, ut) -> tuple[dict, np.ndarray, dict]:
     from the full trajectory, also in chunked trials), the zero-mean one's band, and the noise
     estimate's figures."""
     given_mean = estimate_noise(data.Xn, data.U, mean=data.noise.mean)
-    s_mean = NoiseSensitivity(noisy, given_mean, n_blocks=spec.n_blocks, noise_tolerance=0.0)
-    s = NoiseSensitivity(noisy, "estimate", n_blocks=spec.n_blocks)
+    s_mean = NoiseSensitivity(noisy, given_mean, n_blocks=spec.config.n_blocks, noise_tolerance=0.0)
+    s = NoiseSensitivity(noisy, "estimate", n_blocks=spec.config.n_blocks)
     est = {
         "deconvolved_estimated_mean": s_mean.prediction_error(xt, ut),
         "deconvolved_estimated": s.prediction_error(xt, ut),
@@ -275,14 +274,14 @@ def _misspecified(spec, data, noisy, xt, ut, true) -> dict:
     out = {}
     for name, make in MISSPECIFIED.items():
         given = make(data.noise)
-        base = NoiseSensitivity(noisy, given, n_blocks=spec.n_blocks)
+        base = NoiseSensitivity(noisy, given, n_blocks=spec.config.n_blocks)
         wide = base.with_noise_tolerance(MISSPECIFICATION_TOLERANCE)
         row = {}
         for tag, s in (("without", base), ("with", wide)):
             e, sd = s.prediction_error(xt, ut), s.prediction_std(xt, ut)
             row[tag] = {
                 "ratio": _scores(e, true),
-                "band": band_scores(e, sd, true, spec.coverage_k),
+                "band": band_scores(e, sd, true, spec.config.coverage_k),
             }
         out[name] = row
     return out
@@ -351,7 +350,7 @@ def finish_trial(
             noisy,
             data.noise,
             estimator="second_order",
-            n_samples=spec.n_samples,
+            n_samples=spec.config.n_samples,
             random_state=data.ensemble_seed,
         )
         est["second_order"] = s2.prediction_error(xt, ut)
@@ -368,13 +367,14 @@ def finish_trial(
     for w in caught:
         counts[w.category.__name__] = counts.get(w.category.__name__, 0) + 1
     return {
-        "spec": asdict(spec),
+        # The cell; the settings are written once, in the results' "config".
+        "spec": {f.name: getattr(spec, f.name) for f in fields(spec) if f.name != "config"},
         "metrics": {name: _scores(e, true) for name, e in est.items()},
         "bands": {
-            BAND: band_scores(est["second_order"], std, true, spec.coverage_k),
-            JACKKNIFE: band_scores(est["deconvolved"], jk_std, true, spec.coverage_k),
+            BAND: band_scores(est["second_order"], std, true, spec.config.coverage_k),
+            JACKKNIFE: band_scores(est["deconvolved"], jk_std, true, spec.config.coverage_k),
             ESTIMATED_BAND: band_scores(
-                est["deconvolved_estimated"], est_std, true, spec.coverage_k
+                est["deconvolved_estimated"], est_std, true, spec.config.coverage_k
             ),
         },
         "noise_estimate": noise_info,
@@ -406,8 +406,8 @@ def run_trial(spec: TrialSpec) -> dict:
     t0 = time.perf_counter()
     data = make_data(spec)
     accs: tuple = (None, None)
-    if spec.chunk_pairs is not None:
-        n = len(chunk_bounds(spec.n_pairs, spec.chunk_pairs))
+    if spec.config.chunk_pairs is not None:
+        n = len(chunk_bounds(spec.n_pairs, spec.config.chunk_pairs))
         accs = tuple([accumulate_chunk(data, w, k, spec) for k in range(n)] for w in FITS)
     res = finish_trial(spec, data, *accs)
     res["seconds"] = time.perf_counter() - t0
@@ -417,10 +417,10 @@ def run_trial(spec: TrialSpec) -> dict:
 def dask_submit(client, spec: TrialSpec):
     """The trial as a Dask graph: one task for an unchunked trial; with chunks, the data, one
     task per chunk and fit (merged in chunk order in the last task), and the last task."""
-    if spec.chunk_pairs is None:
+    if spec.config.chunk_pairs is None:
         return client.submit(run_trial, spec, pure=False)
     data = client.submit(make_data, spec, pure=False)
-    n = len(chunk_bounds(spec.n_pairs, spec.chunk_pairs))
+    n = len(chunk_bounds(spec.n_pairs, spec.config.chunk_pairs))
     accs = [
         [client.submit(accumulate_chunk, data, w, k, spec, pure=False) for k in range(n)]
         for w in FITS
