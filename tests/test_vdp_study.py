@@ -632,7 +632,7 @@ def test_dask_cluster_gives_the_local_numbers(tmp_path):
     want = next(
         r
         for r, s in zip(local, specs, strict=True)
-        if (s.n_pairs, s.c, s.chunk_pairs) == (150, 0.3, 70)
+        if (s.n_pairs, s.c, s.config.chunk_pairs) == (150, 0.3, 70)
     )
     assert doc["trials"][0]["metrics"]["second_order"]["x2"]["ratio"] == pytest.approx(
         want["metrics"]["second_order"]["x2"]["ratio"], rel=1e-12
