@@ -135,3 +135,96 @@ def test_reference_polynomial_derivatives_are_right():
     np.testing.assert_allclose(
         ref.polynomial_hessian(Z, 3), ref.fd_hessian(f, Z), rtol=1e-5, atol=1e-5
     )
+
+
+# -- one description per dictionary, owned by the core (issue 17) ---------------------------------
+def _value_of_name(name: str, env: dict[str, float]) -> float:
+    """The value a feature name describes: "1", a product of coordinate names, sin(.)/cos(.)."""
+    if name == "1":
+        return 1.0
+    v = 1.0
+    for f in name.split(" "):
+        if f.startswith(("sin(", "cos(")):
+            v *= (np.sin if f.startswith("sin") else np.cos)(env[f[4:-1]])
+        else:
+            v *= env[f]
+    return v
+
+
+@pytest.mark.parametrize(
+    "d",
+    [
+        kf.Polynomial(3),
+        kf.Trigonometric(angles=[0, 2], multipliers=[1, 0]),
+        kf.Concat(kf.Polynomial(2), kf.Trigonometric([1], [2])),
+    ],
+)
+def test_core_feature_names_name_the_features(d):
+    """The names come from the core; each names the value the core computes at its position."""
+    names = ["a", "b", "c"]
+    got = d.feature_names(names)
+    z = np.random.default_rng(4).normal(size=(1, 3))
+    values = d.build(3).evaluate(z).values[0]
+    assert len(got) == len(values) == len(set(got))
+    env = dict(zip(names, z[0], strict=True))
+    np.testing.assert_allclose([_value_of_name(n, env) for n in got], values, rtol=1e-13)
+
+
+def test_rbf_feature_names():
+    d = kf.Concat(kf.Polynomial(1), kf.RadialBasis(np.zeros((2, 2)), kind="gaussian"))
+    assert d.feature_names(["p", "q"]) == ["1", "p", "q", "rbf0", "rbf1"]
+    with pytest.raises(kf.KoopfastError, match="no feature names"):
+        kf.CustomDictionary(lambda z: (z, z)).feature_names(["p"])
+
+
+@pytest.mark.parametrize(
+    "d",
+    [
+        kf.Polynomial(3),
+        kf.Trigonometric(angles=[0, 2], multipliers=[1]),
+        kf.RadialBasis(np.arange(6.0).reshape(2, 3), kind="gaussian", epsilon=0.5),
+        kf.Concat(kf.Polynomial(2), kf.RadialBasis(np.zeros((1, 3)))),
+    ],
+)
+def test_core_dictionary_pickles_and_fingerprints_through_its_spec(d):
+    import pickle
+
+    built = d.build(3)
+    kind, params = built.spec
+    again = pickle.loads(pickle.dumps(built))
+    rebuilt = kf._core.Dictionary.from_spec(kind, params)
+    assert again.fingerprint == rebuilt.fingerprint == built.fingerprint
+    assert again.spec[0] == kind and again.n_features == built.n_features
+    z = np.random.default_rng(5).normal(size=(4, 3))
+    np.testing.assert_array_equal(again.evaluate(z).values, built.evaluate(z).values)
+
+
+def test_fingerprints_tell_dictionaries_apart():
+    fps = {
+        kf.Polynomial(2).build(3).fingerprint,
+        kf.Polynomial(3).build(3).fingerprint,
+        kf.Polynomial(2).build(2).fingerprint,
+        kf.Trigonometric([0]).build(3).fingerprint,
+        kf.Trigonometric([1]).build(3).fingerprint,
+        kf.RadialBasis(np.zeros((1, 3)), kind="gaussian", epsilon=1.0).build(3).fingerprint,
+        kf.RadialBasis(np.zeros((1, 3)), kind="gaussian", epsilon=2.0).build(3).fingerprint,
+        kf.RadialBasis(np.zeros((1, 3))).build(3).fingerprint,
+    }
+    assert len(fps) == 8
+
+
+@pytest.mark.parametrize(
+    ("kind", "params", "match"),
+    [
+        ("polynomial", {"nz": 2, "degree": 0}, "degree must be >= 1"),
+        ("polynomial", {"nz": 2}, "needs the parameter degree"),
+        ("polynomial", {"nz": 2, "degree": 2, "order": 1}, 'no parameter "order"'),
+        ("trigonometric", {"nz": 2, "angles": [0, 0], "multipliers": []}, "angles contains 0"),
+        ("radial_basis", {"centers": np.zeros((1, 2)), "kind": "cubic", "epsilon": 1.0}, "kind"),
+        ("concat", {"parts": []}, "at least one dictionary"),
+        ("spline", {}, "unknown dictionary kind"),
+    ],
+)
+def test_core_dictionary_spec_errors_name_the_argument(kind, params, match):
+    with pytest.raises(kf.KoopfastError, match=match):
+        kf._core.Dictionary.from_spec(kind, params)

@@ -159,3 +159,70 @@ def test_models_are_frozen():
         u.high[0] = 5.0  # read-only array
     with pytest.raises(ValueError, match="non-negative"):
         u.sample(-1, 0)
+
+
+# -- one description per noise model, owned by the core (issue 17) --------------------------------
+def _models():
+    rng = np.random.default_rng(8)
+    return [
+        N.UniformNoise([0.0, -1.0], [1.0, 2.0]),
+        N.GaussianNoise(0.5, [0.1, 0.2]),
+        N.SampledNoise(rng.normal(size=(50, 2))),
+        N.paper_uniform(0.2, [1.0, 0.5]),
+    ]
+
+
+@pytest.mark.parametrize("model", _models(), ids=["uniform", "gaussian", "samples", "paper"])
+def test_noise_pickles_and_fingerprints_through_the_core_spec(model):
+    import pickle
+
+    again = pickle.loads(pickle.dumps(model))
+    assert type(again) is type(model)
+    kind, params = model.core.spec
+    assert again.core.spec[0] == kind
+    for name, value in params.items():
+        np.testing.assert_array_equal(again.core.spec[1][name], value)
+        np.testing.assert_array_equal(getattr(model, name), value)  # attributes read the spec
+    assert again.fingerprint == model.fingerprint
+    np.testing.assert_array_equal(again.sample(7, 3), model.sample(7, 3))
+    np.testing.assert_array_equal(again.covariance, model.covariance)
+    twice = pickle.loads(pickle.dumps(model.core))
+    assert twice.fingerprint == model.fingerprint
+
+
+def test_noise_fingerprints_tell_models_apart():
+    fps = {
+        N.UniformNoise(0.0, 1.0).fingerprint,
+        N.UniformNoise(0.0, 2.0).fingerprint,
+        N.UniformNoise([0.0, 0.0], 1.0).fingerprint,
+        N.GaussianNoise(0.0, 1.0).fingerprint,
+        N.SampledNoise([0.0, 1.0]).fingerprint,
+    }
+    assert len(fps) == 5
+    assert N.UniformNoise(0.0, 1.0).fingerprint == N.UniformNoise(0, [1.0]).fingerprint
+
+
+def test_sampling_is_the_cores_and_reproducible():
+    """sample draws through the core's stream keyed by one integer taken from rng: the same seed
+    (or a generator in the same state) gives the same draws; each call advances a generator."""
+    u = N.UniformNoise([0.0, -1.0], [1.0, 2.0])
+    np.testing.assert_array_equal(u.sample(5, 7), u.sample(5, 7))
+    seed = int(np.random.default_rng(7).integers(0, 2**64, dtype=np.uint64))
+    np.testing.assert_array_equal(u.sample((5,), 7), u.core.sample([5], seed))
+    g1, g2 = np.random.default_rng(3), np.random.default_rng(3)
+    a, b = u.sample(4, g1), u.sample(4, g2)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(u.sample(4, g1), a)
+    X = np.zeros((6, 2))
+    np.testing.assert_array_equal(N.add_noise(X, u, 11), N.add_noise(X, u, 11))
+    assert u.sample(3, 0).flags.writeable
+
+
+def test_expand_is_the_cores():
+    g = N.GaussianNoise(1.0, 0.5).expand(3)
+    assert isinstance(g, N.GaussianNoise) and g.nx == 3
+    np.testing.assert_array_equal(g.std, [0.5, 0.5, 0.5])
+    with pytest.raises(ValueError, match="one column per state"):
+        N.SampledNoise([0.0, 1.0]).expand(2)
+    with pytest.raises(ValueError, match="cannot expand"):
+        N.UniformNoise([0.0, 0.0], 1.0).expand(0)

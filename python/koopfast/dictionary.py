@@ -9,7 +9,6 @@ scikit-learn expects), so models pickle and ``clone`` / ``GridSearchCV`` work on
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from itertools import combinations_with_replacement
 from typing import NamedTuple
 
 import numpy as np
@@ -19,27 +18,26 @@ from ._params import Params
 from ._validation import as_real_array, real
 
 
-def _count(value, name: str, minimum: int) -> int:
-    """An integer hyperparameter >= minimum, or a KoopfastError naming it."""
+def _integer(value, name: str) -> int:
+    """An integer hyperparameter (type coercion only: the core checks its range)."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name} must be an integer, got {value!r}")
-    if value < minimum:
-        raise _core.KoopfastError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    if value > 2**31:
-        raise _core.KoopfastError(f"{name} must be an integer <= 2**31, got {value!r}")
     return int(value)
 
 
-def _indices(values, name: str, nz: int) -> list[int]:
+def _count(value, name: str, minimum: int) -> int:
+    """An integer >= minimum, or a KoopfastError naming it (for values the core takes as given,
+    like a custom dictionary's selection)."""
+    value = _integer(value, name)
+    if value < minimum:
+        raise _core.KoopfastError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _indices(values, name: str) -> list[int]:
     if isinstance(values, (str, bytes)) or not isinstance(values, Sequence):
         raise TypeError(f"{name} must be a sequence of coordinate indices, got {values!r}")
-    out = [_count(v, f"{name}[{k}]", 0) for k, v in enumerate(values)]
-    for k, v in enumerate(out):
-        if v >= nz:
-            raise _core.KoopfastError(f"{name}[{k}] = {v} is out of range for nz = {nz}")
-        if v in out[:k]:
-            raise _core.KoopfastError(f"{name} contains {v} twice")
-    return out
+    return [_integer(v, f"{name}[{k}]") for k, v in enumerate(values)]
 
 
 def coordinate_names(nx: int, nu: int) -> list[str]:
@@ -54,11 +52,9 @@ class Dictionary(Params):
         raise NotImplementedError
 
     def feature_names(self, names: Sequence[str]) -> list[str]:
-        """Names of the features for coordinates named ``names`` (len nz)."""
-        return ["1", *names, *self._extra_names(list(names))]
-
-    def _extra_names(self, names: list[str]) -> list[str]:
-        raise NotImplementedError
+        """Names of the features for coordinates named ``names`` (len nz), from the core."""
+        names = [str(n) for n in names]
+        return self.build(len(names)).feature_names(names)
 
     def __eq__(self, other) -> bool:
         return type(self) is type(other) and repr(self) == repr(other)
@@ -77,14 +73,8 @@ class Polynomial(Dictionary):
         self.degree = degree
 
     def build(self, nz: int) -> _core.Dictionary:
-        return _core.Dictionary.polynomial(nz, _count(self.degree, "degree", 1))
-
-    def _extra_names(self, names: list[str]) -> list[str]:
-        out = []
-        for d in range(2, _count(self.degree, "degree", 1) + 1):
-            for combo in combinations_with_replacement(range(len(names)), d):
-                out.append(" ".join(names[i] for i in combo))
-        return out
+        degree = _integer(self.degree, "degree")
+        return _core.Dictionary.from_spec("polynomial", {"nz": nz, "degree": degree})
 
 
 class Trigonometric(Dictionary):
@@ -99,18 +89,10 @@ class Trigonometric(Dictionary):
         self.multipliers = multipliers
 
     def build(self, nz: int) -> _core.Dictionary:
-        angles = _indices(self.angles, "angles", nz)
-        multipliers = _indices(self.multipliers, "multipliers", nz)
-        return _core.Dictionary.trigonometric(nz, angles, multipliers)
-
-    def _extra_names(self, names: list[str]) -> list[str]:
-        out = []
-        for a in self.angles:
-            out += [f"sin({names[a]})", f"cos({names[a]})"]
-        for a in self.angles:
-            for i in self.multipliers:
-                out += [f"sin({names[a]}) {names[i]}", f"cos({names[a]}) {names[i]}"]
-        return out
+        angles = _indices(self.angles, "angles")
+        multipliers = _indices(self.multipliers, "multipliers")
+        params = {"nz": nz, "angles": angles, "multipliers": multipliers}
+        return _core.Dictionary.from_spec("trigonometric", params)
 
 
 class RadialBasis(Dictionary):
@@ -130,18 +112,11 @@ class RadialBasis(Dictionary):
             raise _core.ShapeError(f"centers must be (n_centers, {nz}), got shape {c.shape}")
         if not isinstance(self.kind, str):
             raise TypeError(f"kind must be 'thin_plate' or 'gaussian', got {self.kind!r}")
-        if self.kind not in ("thin_plate", "gaussian"):
-            raise _core.KoopfastError(
-                f"unknown RBF kind {self.kind!r}: use 'thin_plate' or 'gaussian'"
-            )
         eps = self.epsilon
         if isinstance(eps, bool) or not isinstance(eps, (int, float, np.integer, np.floating)):
             raise TypeError(f"epsilon must be a real number, got {eps!r}")
-        return _core.Dictionary.radial_basis(c, self.kind, real(eps))
-
-    def _extra_names(self, names: list[str]) -> list[str]:
-        n = np.atleast_2d(np.asarray(self.centers)).shape[0]
-        return [f"rbf{k}" for k in range(n)]
+        params = {"centers": c, "kind": self.kind, "epsilon": real(eps)}
+        return _core.Dictionary.from_spec("radial_basis", params)
 
 
 class Concat(Dictionary):
@@ -156,15 +131,12 @@ class Concat(Dictionary):
         self.parts = args if parts is None else parts
 
     def build(self, nz: int) -> _core.Dictionary:
-        if not self.parts:
-            raise _core.KoopfastError("Concat needs at least one dictionary")
         for p in self.parts:
             if not isinstance(p, Dictionary) or isinstance(p, CustomDictionary):
                 raise _core.KoopfastError(f"Concat takes built-in dictionaries, got {p!r}")
-        return _core.Dictionary.concat([p.build(nz) for p in self.parts])
-
-    def _extra_names(self, names: list[str]) -> list[str]:
-        return [n for p in self.parts for n in p._extra_names(names)]
+        return _core.Dictionary.from_spec(
+            "concat", {"parts": [p.build(nz).spec for p in self.parts]}
+        )
 
     def __repr__(self) -> str:
         return f"Concat({', '.join(repr(p) for p in self.parts)})"
@@ -248,5 +220,5 @@ class CustomDictionary(Dictionary):
     def build(self, nz: int):
         return self
 
-    def _extra_names(self, names: list[str]) -> list[str]:
+    def feature_names(self, names: Sequence[str]) -> list[str]:
         raise _core.KoopfastError("a CustomDictionary has no feature names")

@@ -18,9 +18,9 @@ equivalent ``nx``-state model (e.g. to pass its moments to an estimator).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -53,47 +53,15 @@ def as_rng(rng) -> np.random.Generator:
     return np.random.default_rng(rng)
 
 
-def _vector(name: str, value: ArrayLike) -> np.ndarray:
-    arr = np.atleast_1d(as_real_array(value, name))
-    if arr.ndim != 1 or arr.size == 0:
-        raise _core.ShapeError(f"{name} must be a scalar or a 1-D array, got shape {arr.shape}")
-    return arr
+def _coerced(value: ArrayLike, name: str) -> np.ndarray:
+    """A parameter as a float64 array (type coercion only: the core validates it)."""
+    return np.array(as_real_array(value, name), dtype=np.float64)
 
 
-def _pair(name_a: str, a: ArrayLike, name_b: str, b: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-    va, vb = _vector(name_a, a), _vector(name_b, b)
-    try:
-        va, vb = np.broadcast_arrays(va, vb)
-    except ValueError:
-        raise _core.ShapeError(
-            f"{name_a} (length {va.size}) and {name_b} (length {vb.size}) do not broadcast"
-        ) from None
-    return va.copy(), vb.copy()
-
-
-def _sample_shape(shape_or_n: int | Sequence[int]) -> tuple[int, ...]:
+def _sample_shape(shape_or_n: int | Sequence[int]) -> list[int]:
     if isinstance(shape_or_n, (int, np.integer)):
-        shape: tuple[int, ...] = (int(shape_or_n),)
-    else:
-        shape = tuple(int(s) for s in shape_or_n)
-    if any(s < 0 for s in shape):
-        raise _core.KoopfastError(f"sample shape must be non-negative, got {shape_or_n!r}")
-    return shape
-
-
-def _finite_moments(core: _core.NoiseModel, what: str) -> _core.NoiseModel:
-    """``core``, or an error when its mean or covariance overflows (finite but huge parameters):
-    every estimator would otherwise work with infinite moments."""
-    if not (np.all(np.isfinite(core.mean)) and np.all(np.isfinite(core.covariance))):
-        raise _core.NonFiniteError(
-            f"the noise's mean or covariance overflows: {what} too large for float64"
-        )
-    return core
-
-
-def _freeze(arr: np.ndarray) -> np.ndarray:
-    arr.setflags(write=False)
-    return arr
+        return [int(shape_or_n)]
+    return [int(s) for s in shape_or_n]
 
 
 @runtime_checkable
@@ -116,8 +84,92 @@ class NoiseModel(Protocol):
     def expand(self, nx: int) -> NoiseModel: ...
 
 
-@dataclass(frozen=True, eq=False)
-class UniformNoise:
+class _CoreNoise:
+    """A noise model held by the core: built from the core's one description of it (its spec),
+    which also pickles, fingerprints and samples it. Its parameters are read-only attributes
+    (read from the spec); subclasses only name the kind and write the public signature."""
+
+    __slots__ = ("core",)
+    _kind: ClassVar[str]
+    core: _core.NoiseModel
+
+    def _build(self, **params: np.ndarray) -> None:
+        object.__setattr__(self, "core", _core.NoiseModel.from_spec(self._kind, params))
+
+    @classmethod
+    def _from_core(cls, core: _core.NoiseModel):
+        out = object.__new__(cls)
+        object.__setattr__(out, "core", core)
+        return out
+
+    def __getattr__(self, name: str):
+        if name != "core" and not name.startswith("__"):
+            params = self.core.spec[1]
+            if name in params:
+                return params[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def __setattr__(self, name: str, value) -> None:
+        raise dataclasses.FrozenInstanceError(f"cannot assign to field {name!r}")
+
+    def __delattr__(self, name: str) -> None:
+        raise dataclasses.FrozenInstanceError(f"cannot delete field {name!r}")
+
+    def __reduce__(self):
+        return (type(self)._from_core, (self.core,))
+
+    def __repr__(self) -> str:
+        params = ", ".join(f"{k}={v!r}" for k, v in self.core.spec[1].items())
+        return f"{type(self).__name__}({params})"
+
+    @property
+    def nx(self) -> int:
+        """Number of states."""
+        return int(self.core.n)
+
+    @property
+    def mean(self) -> np.ndarray:
+        """Noise mean ``E[dx]``, shape (nx,)."""
+        return self.core.mean
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Noise covariance ``Cov[dx]``, shape (nx, nx)."""
+        return self.core.covariance
+
+    @property
+    def fingerprint(self) -> int:
+        """The core's fingerprint of the kind and parameters (the same in every process)."""
+        return int(self.core.fingerprint)
+
+    def sample(
+        self, shape_or_n: int | Sequence[int], rng: np.random.Generator | int | None = None
+    ) -> np.ndarray:
+        """Draw i.i.d. noise vectors (in the core).
+
+        Parameters
+        ----------
+        shape_or_n : int or tuple of int
+            Number of draws ``n`` (or a batch shape).
+        rng : numpy.random.Generator or int or None
+            Random generator or seed. The draws come from the core's counter-based stream
+            keyed by one 64-bit integer taken from ``rng``: the same seed (or a generator in
+            the same state) gives the same draws, and each call advances a generator once.
+
+        Returns
+        -------
+        ndarray, shape (n, nx) or shape + (nx,)
+        """
+        shape = _sample_shape(shape_or_n)
+        seed = int(as_rng(rng).integers(0, 2**64, dtype=np.uint64))
+        return self.core.sample(shape, seed)
+
+    def expand(self, nx: int):
+        """Same model on ``nx`` states (only from ``nx == 1`` or the same ``nx``)."""
+        return type(self)._from_core(self.core.expand(nx))
+
+
+class UniformNoise(_CoreNoise):
     """Independent per-state uniform noise ``dx_i ~ U[low_i, high_i]``.
 
     Parameters
@@ -128,65 +180,22 @@ class UniformNoise:
 
     Attributes
     ----------
+    low, high : ndarray, shape (nx,)
+        The bounds (read-only).
     mean : ndarray, shape (nx,)
         ``(low + high) / 2``.
     covariance : ndarray, shape (nx, nx)
         ``diag((high - low)^2 / 12)``.
     """
 
-    low: np.ndarray
-    high: np.ndarray
-    core: _core.NoiseModel = field(init=False, repr=False, compare=False)
+    __slots__ = ()
+    _kind = "uniform"
 
-    def __post_init__(self) -> None:
-        low, high = _pair("low", self.low, "high", self.high)
-        core = _finite_moments(_core.NoiseModel.uniform(low, high), "low and high are")
-        object.__setattr__(self, "core", core)
-        object.__setattr__(self, "low", _freeze(low))
-        object.__setattr__(self, "high", _freeze(high))
-
-    @property
-    def nx(self) -> int:
-        """Number of states."""
-        return int(self.low.size)
-
-    @property
-    def mean(self) -> np.ndarray:
-        """Noise mean, shape (nx,)."""
-        return self.core.mean
-
-    @property
-    def covariance(self) -> np.ndarray:
-        """Noise covariance, shape (nx, nx)."""
-        return self.core.covariance
-
-    def sample(
-        self, shape_or_n: int | Sequence[int], rng: np.random.Generator | int | None = None
-    ) -> np.ndarray:
-        """Draw i.i.d. noise vectors.
-
-        Parameters
-        ----------
-        shape_or_n : int or tuple of int
-            Number of draws ``n`` (or a batch shape).
-        rng : numpy.random.Generator or int or None
-            Random generator or seed.
-
-        Returns
-        -------
-        ndarray, shape (n, nx) or shape + (nx,)
-        """
-        shape = _sample_shape(shape_or_n)
-        return as_rng(rng).uniform(self.low, self.high, size=(*shape, self.nx))
-
-    def expand(self, nx: int) -> UniformNoise:
-        """Same model on ``nx`` states (only from ``nx == 1`` or the same ``nx``)."""
-        _check_expand(self.nx, nx)
-        return UniformNoise(np.broadcast_to(self.low, (nx,)), np.broadcast_to(self.high, (nx,)))
+    def __init__(self, low: ArrayLike, high: ArrayLike):
+        self._build(low=_coerced(low, "low"), high=_coerced(high, "high"))
 
 
-@dataclass(frozen=True, eq=False)
-class GaussianNoise:
+class GaussianNoise(_CoreNoise):
     """Independent per-state Gaussian noise ``dx_i ~ N(mean_i, std_i^2)``.
 
     Parameters
@@ -198,46 +207,20 @@ class GaussianNoise:
 
     Attributes
     ----------
+    std : ndarray, shape (nx,)
+        The standard deviations (read-only).
     covariance : ndarray, shape (nx, nx)
         ``diag(std^2)``.
     """
 
-    mean: np.ndarray
-    std: np.ndarray
-    core: _core.NoiseModel = field(init=False, repr=False, compare=False)
+    __slots__ = ()
+    _kind = "gaussian"
 
-    def __post_init__(self) -> None:
-        mean, std = _pair("mean", self.mean, "std", self.std)
-        core = _finite_moments(_core.NoiseModel.gaussian(mean, std), "mean and std are")
-        object.__setattr__(self, "core", core)
-        object.__setattr__(self, "mean", _freeze(mean))
-        object.__setattr__(self, "std", _freeze(std))
-
-    @property
-    def nx(self) -> int:
-        """Number of states."""
-        return int(self.mean.size)
-
-    @property
-    def covariance(self) -> np.ndarray:
-        """Noise covariance, shape (nx, nx)."""
-        return self.core.covariance
-
-    def sample(
-        self, shape_or_n: int | Sequence[int], rng: np.random.Generator | int | None = None
-    ) -> np.ndarray:
-        """Draw i.i.d. noise vectors, shape ``(n, nx)`` or ``shape + (nx,)``."""
-        shape = _sample_shape(shape_or_n)
-        return as_rng(rng).normal(self.mean, self.std, size=(*shape, self.nx))
-
-    def expand(self, nx: int) -> GaussianNoise:
-        """Same model on ``nx`` states (only from ``nx == 1`` or the same ``nx``)."""
-        _check_expand(self.nx, nx)
-        return GaussianNoise(np.broadcast_to(self.mean, (nx,)), np.broadcast_to(self.std, (nx,)))
+    def __init__(self, mean: ArrayLike, std: ArrayLike):
+        self._build(mean=_coerced(mean, "mean"), std=_coerced(std, "std"))
 
 
-@dataclass(frozen=True, eq=False)
-class SampledNoise:
+class SampledNoise(_CoreNoise):
     """Empirical noise model given by explicit samples.
 
     Use it for user-supplied noise samples or for the exact realized noise of a
@@ -251,6 +234,8 @@ class SampledNoise:
 
     Attributes
     ----------
+    samples : ndarray, shape (S, nx)
+        The samples (read-only).
     mean : ndarray, shape (nx,)
         Sample mean.
     covariance : ndarray, shape (nx, nx)
@@ -258,52 +243,11 @@ class SampledNoise:
         distribution, which is exactly what :meth:`sample` draws from).
     """
 
-    samples: np.ndarray
-    mean: np.ndarray = field(init=False, repr=False)
-    covariance: np.ndarray = field(init=False, repr=False)
-    core: _core.NoiseModel = field(init=False, repr=False, compare=False)
+    __slots__ = ()
+    _kind = "samples"
 
-    def __post_init__(self) -> None:
-        s = as_real_array(self.samples, "samples")
-        if s.ndim == 1:
-            s = s[:, None]
-        if s.ndim != 2 or s.shape[0] == 0 or s.shape[1] == 0:
-            raise _core.ShapeError(
-                f"samples must have shape (S, nx) with S, nx >= 1, got {s.shape}"
-            )
-        s = _freeze(s.copy())
-        core = _finite_moments(_core.NoiseModel.samples(s), "samples are")
-        object.__setattr__(self, "samples", s)
-        object.__setattr__(self, "core", core)
-        object.__setattr__(self, "mean", core.mean)
-        object.__setattr__(self, "covariance", core.covariance)
-
-    @property
-    def nx(self) -> int:
-        """Number of states."""
-        return int(self.samples.shape[1])
-
-    def sample(
-        self, shape_or_n: int | Sequence[int], rng: np.random.Generator | int | None = None
-    ) -> np.ndarray:
-        """Draw rows of ``samples`` with replacement, shape ``(n, nx)`` or ``shape + (nx,)``."""
-        shape = _sample_shape(shape_or_n)
-        idx = as_rng(rng).integers(0, self.samples.shape[0], size=shape)
-        return self.samples[idx]
-
-    def expand(self, nx: int) -> SampledNoise:
-        """Only the identity expansion is defined for sampled noise."""
-        if nx != self.nx:
-            raise _core.ShapeError(
-                f"SampledNoise has {self.nx} states and cannot be expanded to {nx}; "
-                "give samples with one column per state"
-            )
-        return self
-
-
-def _check_expand(have: int, want: int) -> None:
-    if want < 1 or (have != 1 and have != want):
-        raise _core.ShapeError(f"cannot expand a noise model with {have} states to {want} states")
+    def __init__(self, samples: ArrayLike):
+        self._build(samples=_coerced(samples, "samples"))
 
 
 def paper_uniform(c: float, scale: ArrayLike) -> UniformNoise:
@@ -324,20 +268,8 @@ def paper_uniform(c: float, scale: ArrayLike) -> UniformNoise:
         ``low = 0``, ``high = c * scale``; mean ``c scale / 2``, variance
         ``(c scale)^2 / 12`` per state.
     """
-    c_arr = as_real_array(c, "c")
-    if c_arr.ndim != 0 or not np.isfinite(c_arr) or c_arr < 0:
-        raise _core.KoopfastError(f"c must be a finite scalar >= 0, got {c!r}")
-    s = _vector("scale", scale)
-    if not np.all(np.isfinite(s)) or np.any(s < 0):
-        raise _core.KoopfastError(f"scale must be finite and >= 0 (use |x(0)|), got {s}")
-    with np.errstate(over="ignore"):
-        high = float(c_arr) * s
-    try:
-        return UniformNoise(np.zeros_like(s), high)
-    except _core.NonFiniteError:
-        raise _core.NonFiniteError(
-            f"c * scale is too large: the noise bounds or moments overflow (c = {c!r})"
-        ) from None
+    params = {"c": _coerced(c, "c"), "scale": _coerced(scale, "scale")}
+    return UniformNoise._from_core(_core.NoiseModel.from_spec("paper_uniform", params))
 
 
 def _noise_for(X: np.ndarray, noise: NoiseModel, rng: np.random.Generator) -> np.ndarray:
@@ -419,13 +351,15 @@ def core_noise(noise, n: int) -> _core.NoiseModel:
 
     if isinstance(noise, EstimatedNoise):
         noise = noise.model
-    if not isinstance(noise, (UniformNoise, GaussianNoise, SampledNoise)):
+    if not isinstance(noise, _CoreNoise):
         raise TypeError(
-            "noise must be a koopfast.noise model (UniformNoise, GaussianNoise, SampledNoise), "
+            f"noise must be a koopfast.noise model ({', '.join(_MODELS)}), "
             f"got {type(noise).__name__}"
         )
     try:
-        noise = noise.expand(n)
+        return noise.core.expand(n)
     except _core.ShapeError as e:
         raise _core.ShapeError(f"the noise model does not fit {n} noisy coordinates: {e}") from e
-    return noise.core
+
+
+_MODELS = [name for name in __all__ if name.endswith("Noise")]

@@ -4,6 +4,46 @@
 use faer::{c64, Mat, Side};
 
 use crate::error::{check_finite, KoopError, Result};
+use crate::identity::{Spec, SpecValue};
+
+/// A per-coordinate parameter: a scalar or a 1-D array (a scalar is a length-1 vector).
+fn coordinate_vector(spec: &Spec, name: &str) -> Result<Vec<f64>> {
+    let (shape, data) = spec.array(name)?;
+    if shape.len() > 1 || data.is_empty() {
+        return Err(KoopError::Shape(format!(
+            "{name} must be a scalar or a 1-D array, got shape {shape:?}"
+        )));
+    }
+    check_finite(name, data.iter().copied())?;
+    Ok(data)
+}
+
+/// The per-coordinate parameters `names` of `spec`, broadcast to one length (a length-1 one is
+/// repeated); the only parameters `spec` may have.
+fn per_coordinate<const N: usize>(
+    spec: &Spec,
+    what: &str,
+    names: [&str; N],
+) -> Result<[Vec<f64>; N]> {
+    spec.check_names(what, &names)?;
+    let mut vs: [Vec<f64>; N] = std::array::from_fn(|_| Vec::new());
+    for (v, name) in vs.iter_mut().zip(names) {
+        *v = coordinate_vector(spec, name)?;
+    }
+    let n = vs.iter().map(Vec::len).max().unwrap_or(1);
+    for (v, name) in vs.iter_mut().zip(names) {
+        if v.len() == 1 {
+            *v = vec![v[0]; n];
+        } else if v.len() != n {
+            return Err(KoopError::Shape(format!(
+                "{} (length {n}) and {name} (length {}) do not broadcast",
+                names[0],
+                v.len()
+            )));
+        }
+    }
+    Ok(vs)
+}
 
 /// Noise on the `nx` states, independent across snapshots.
 #[derive(Clone, Debug)]
@@ -17,6 +57,203 @@ pub enum NoiseModel {
 }
 
 impl NoiseModel {
+    /// The model a [`Spec`] describes, every parameter validated (the messages name it). Kinds:
+    /// `uniform` (`low`, `high`), `gaussian` (`mean`, `std`), `samples` (`samples`, (S, n) or
+    /// (S,)), and `paper_uniform` (`c`, `scale`: the paper's uniform on `[0, c scale]`).
+    /// Per-coordinate parameters are scalars or 1-D arrays, a length-1 one broadcast to the
+    /// others' length.
+    pub fn from_spec(spec: &Spec) -> Result<NoiseModel> {
+        let model = match spec.kind.as_str() {
+            "uniform" => {
+                let [low, high] = per_coordinate(spec, "uniform noise", ["low", "high"])?;
+                if let Some(i) = (0..low.len()).find(|&i| high[i] < low[i]) {
+                    return Err(KoopError::InvalidArgument(format!(
+                        "uniform noise needs high >= low for every state, got high[{i}] = {} < \
+                         low[{i}] = {}",
+                        high[i], low[i]
+                    )));
+                }
+                NoiseModel::Uniform { low, high }
+            }
+            "gaussian" => {
+                let [mean, std] = per_coordinate(spec, "gaussian noise", ["mean", "std"])?;
+                if let Some(i) = std.iter().position(|&s| s < 0.0) {
+                    return Err(KoopError::InvalidArgument(format!(
+                        "gaussian noise needs std >= 0, got std[{i}] = {}",
+                        std[i]
+                    )));
+                }
+                NoiseModel::Gaussian { mean, std }
+            }
+            "samples" => {
+                spec.check_names("sampled noise", &["samples"])?;
+                let (shape, rows) = spec.array("samples")?;
+                let (s, n) = match shape[..] {
+                    [s] => (s, 1),
+                    [s, n] => (s, n),
+                    _ => (0, 0),
+                };
+                if s == 0 || n == 0 {
+                    return Err(KoopError::Shape(format!(
+                        "samples must have shape (S, nx) with S, nx >= 1, got {shape:?}"
+                    )));
+                }
+                check_finite("samples", rows.iter().copied())?;
+                NoiseModel::Samples { rows, nx: n }
+            }
+            "paper_uniform" => {
+                spec.check_names("paper_uniform", &["c", "scale"])?;
+                let c = spec.real("c")?;
+                if !(c.is_finite() && c >= 0.0) {
+                    return Err(KoopError::InvalidArgument(format!(
+                        "c must be a finite scalar >= 0, got {c}"
+                    )));
+                }
+                let scale = coordinate_vector(spec, "scale")?;
+                if scale.iter().any(|s| !(s.is_finite() && *s >= 0.0)) {
+                    return Err(KoopError::InvalidArgument(format!(
+                        "scale must be finite and >= 0 (use |x(0)|), got {scale:?}"
+                    )));
+                }
+                let high: Vec<f64> = scale.iter().map(|s| c * s).collect();
+                if high.iter().any(|h| !h.is_finite()) {
+                    return Err(KoopError::NonFinite(format!(
+                        "c * scale is too large: the noise bounds overflow (c = {c})"
+                    )));
+                }
+                NoiseModel::Uniform {
+                    low: vec![0.0; high.len()],
+                    high,
+                }
+            }
+            other => {
+                return Err(KoopError::InvalidArgument(format!(
+                    "unknown noise model kind {other:?}"
+                )))
+            }
+        };
+        model.validate(model.nx())?;
+        let cov = model.covariance();
+        if model
+            .mean()
+            .iter()
+            .chain(cov.col_iter().flat_map(|c| c.iter()))
+            .any(|v| !v.is_finite())
+        {
+            return Err(KoopError::NonFinite(format!(
+                "the noise's mean or covariance overflows: the {} noise's parameters are too \
+                 large for float64",
+                spec.kind
+            )));
+        }
+        Ok(model)
+    }
+
+    /// The one description of this model ([`NoiseModel::from_spec`] rebuilds it); pickling and
+    /// fingerprints go through it.
+    pub fn spec(&self) -> Spec {
+        let v = Spec::vector;
+        match self {
+            NoiseModel::Uniform { low, high } => {
+                Spec::new("uniform", vec![("low", v(low)), ("high", v(high))])
+            }
+            NoiseModel::Gaussian { mean, std } => {
+                Spec::new("gaussian", vec![("mean", v(mean)), ("std", v(std))])
+            }
+            NoiseModel::Samples { rows, nx } => Spec::new(
+                "samples",
+                vec![(
+                    "samples",
+                    SpecValue::Array {
+                        shape: vec![rows.len() / nx, *nx],
+                        data: rows.clone(),
+                    },
+                )],
+            ),
+        }
+    }
+
+    /// The same model on `n` coordinates: itself when `n == nx()`, and a one-coordinate model
+    /// with per-coordinate parameters repeated (independent coordinates with the same law).
+    pub fn expand(&self, n: usize) -> Result<NoiseModel> {
+        let have = self.nx();
+        if n == have {
+            return Ok(self.clone());
+        }
+        let mut spec = self.spec();
+        let per_coordinate = spec
+            .params
+            .iter()
+            .all(|(_, v)| matches!(v, SpecValue::Array { shape, .. } if shape[..] == [1]));
+        if n == 0 || have != 1 || !per_coordinate {
+            let hint = if matches!(self, NoiseModel::Samples { .. }) && n > 0 {
+                "; give samples with one column per state"
+            } else {
+                ""
+            };
+            return Err(KoopError::Shape(format!(
+                "cannot expand a noise model with {have} states to {n} states{hint}"
+            )));
+        }
+        for (_, v) in spec.params.iter_mut() {
+            if let SpecValue::Array { shape, data } = v {
+                *shape = vec![n];
+                *data = vec![data[0]; n];
+            }
+        }
+        NoiseModel::from_spec(&spec)
+    }
+
+    /// The noise `f e` (`f > 0`): every draw scaled by `f`. Every parameter of a noise model is
+    /// in the units of the noise, so each is scaled by `f`.
+    pub fn scaled(&self, f: f64) -> Result<NoiseModel> {
+        if !(f.is_finite() && f > 0.0) {
+            return Err(KoopError::InvalidArgument(format!(
+                "the noise scale factor must be finite and > 0, got {f}"
+            )));
+        }
+        let mut spec = self.spec();
+        for (_, v) in spec.params.iter_mut() {
+            if let SpecValue::Array { data, .. } = v {
+                data.iter_mut().for_each(|x| *x *= f);
+            }
+        }
+        NoiseModel::from_spec(&spec)
+    }
+
+    /// `prod(shape)` independent draws (each of `nx()` values) from the stream keyed by `seed`:
+    /// returns the shape of the result (`shape + [nx]`) and its row-major values. The same seed
+    /// gives the same draws.
+    pub fn sample(&self, shape: &[i64], seed: u64) -> Result<(Vec<usize>, Vec<f64>)> {
+        if shape.iter().any(|&s| s < 0) {
+            return Err(KoopError::InvalidArgument(format!(
+                "sample shape must be non-negative, got {shape:?}"
+            )));
+        }
+        let nx = self.nx();
+        let mut dims: Vec<usize> = shape.iter().map(|&s| s as usize).collect();
+        dims.push(nx);
+        let len = dims
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .ok_or_else(|| {
+                KoopError::ResourceLimit(format!("sample shape {shape:?} is too large"))
+            })?;
+        crate::guard::check(
+            "the noise draws",
+            crate::guard::f64_bytes(&[len]),
+            "the sample shape",
+            "",
+        )?;
+        let mut out = crate::guard::try_vec(len, 0.0, "the noise draws")?;
+        let zero = vec![0.0; nx];
+        let mut rng = Stream::new(seed, &[]);
+        for row in out.chunks_exact_mut(nx.max(1)) {
+            self.centered_draw(&mut rng, &zero, row);
+        }
+        Ok((dims, out))
+    }
+
     pub fn validate(&self, nx: usize) -> Result<()> {
         let fail = |m: String| Err(KoopError::InvalidArgument(m));
         match self {
@@ -55,7 +292,6 @@ impl NoiseModel {
         }
         Ok(())
     }
-
     /// Refuses (`Unsupported`) sampled noise whose columns are visibly correlated: the
     /// deconvolved estimator needs noise independent across coordinates (it uses each column's
     /// marginal). A sample correlation counts as visible above `max(0.05, 4 / sqrt(S))`, four
@@ -138,7 +374,8 @@ impl NoiseModel {
         }
     }
 
-    /// Writes one draw minus the mean (nx values) from the stream `rng`.
+    /// Writes one draw minus `mu` (nx values) from the stream `rng` (`mu` the mean: a centered
+    /// draw; `mu = 0`: a draw).
     pub fn centered_draw(&self, rng: &mut Stream, mu: &[f64], out: &mut [f64]) {
         match self {
             NoiseModel::Uniform { low, high } => {
@@ -146,13 +383,14 @@ impl NoiseModel {
                     out[i] = low[i] + (high[i] - low[i]) * rng.uniform() - mu[i];
                 }
             }
-            NoiseModel::Gaussian { std, .. } => {
+            NoiseModel::Gaussian { mean, std } => {
+                // (mean - mu) is exactly 0 for a centered draw.
                 let mut i = 0;
                 while i < out.len() {
                     let (a, b) = rng.normal_pair();
-                    out[i] = std[i] * a;
+                    out[i] = (mean[i] - mu[i]) + std[i] * a;
                     if i + 1 < out.len() {
-                        out[i + 1] = std[i + 1] * b;
+                        out[i + 1] = (mean[i + 1] - mu[i + 1]) + std[i + 1] * b;
                     }
                     i += 2;
                 }
@@ -295,6 +533,15 @@ impl NoiseModel {
 }
 
 impl Marginal {
+    /// The law's name, for messages ("uniform", "Gaussian", ...).
+    pub fn describe(&self) -> &'static str {
+        match self {
+            Marginal::Uniform { .. } => "uniform",
+            Marginal::Gaussian { .. } => "Gaussian",
+            Marginal::Samples { .. } => "given by samples",
+        }
+    }
+
     /// `E[e]`.
     pub fn mean(&self) -> f64 {
         match self {

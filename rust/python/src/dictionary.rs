@@ -1,16 +1,16 @@
 //! Dictionaries: the built-in ones held in Rust, and features a Python dictionary evaluated.
 
-use koopfast::dictionary::{
-    AnyDictionary, Concat, Dictionary, Polynomial, RadialBasis, RbfKind, Trigonometric,
-};
+use koopfast::dictionary::{AnyDictionary, Dictionary};
 use koopfast::features::{evaluate_rows, Precomputed};
+use koopfast::identity::dictionary_fingerprint;
 use koopfast::model::Features;
-use numpy::{PyReadonlyArray2, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
-use pyo3::types::PyTuple;
+use pyo3::types::{PyDict, PyTuple};
 
-use crate::convert::{matrix, npd, slice2, Points, Rows2};
-use crate::errors::{run, to_py, KoopfastError, ShapeError};
+use crate::convert::{npd, slice2, Points, Rows2};
+use crate::errors::{run, to_py, ShapeError};
+use crate::spec::{spec_from_py, spec_to_py};
 
 /// A built-in dictionary held in Rust (immutable).
 #[pyclass(module = "koopfast._core", name = "Dictionary", frozen, from_py_object)]
@@ -19,141 +19,41 @@ pub struct PyDictionary {
     pub inner: AnyDictionary,
 }
 
-fn rbf_kind(kind: &str) -> PyResult<RbfKind> {
-    match kind {
-        "thin_plate" => Ok(RbfKind::ThinPlate),
-        "gaussian" => Ok(RbfKind::Gaussian),
-        _ => Err(KoopfastError::new_err(format!(
-            "unknown RBF kind {kind:?}: use 'thin_plate' or 'gaussian'"
-        ))),
-    }
-}
-
-/// The constructor call that rebuilds `d` (for pickling): a nested tuple.
-fn spec<'py>(py: Python<'py>, d: &AnyDictionary) -> PyResult<Bound<'py, PyTuple>> {
-    match d {
-        AnyDictionary::Polynomial(p) => ("polynomial", p.dim_z(), p.degree()).into_pyobject(py),
-        AnyDictionary::Trigonometric(t) => (
-            "trigonometric",
-            t.dim_z(),
-            t.angles().to_vec(),
-            t.multipliers().to_vec(),
-        )
-            .into_pyobject(py),
-        AnyDictionary::RadialBasis(r) => {
-            let kind = match r.kind() {
-                RbfKind::ThinPlate => "thin_plate",
-                RbfKind::Gaussian => "gaussian",
-            };
-            let c = npd(py, &[r.n_centers(), r.dim_z()], r.centers().to_vec())?;
-            ("radial_basis", c, kind, r.epsilon()).into_pyobject(py)
-        }
-        AnyDictionary::Concat(c) => {
-            let parts = c
-                .parts()
-                .iter()
-                .map(|p| spec(py, p))
-                .collect::<PyResult<Vec<_>>>()?;
-            ("concat", parts).into_pyobject(py)
-        }
-    }
-}
-
-fn from_spec(spec: &Bound<'_, PyTuple>) -> PyResult<AnyDictionary> {
-    let kind: String = spec.get_item(0)?.extract()?;
-    let d: AnyDictionary = match kind.as_str() {
-        "polynomial" => Polynomial::new(spec.get_item(1)?.extract()?, spec.get_item(2)?.extract()?)
-            .map_err(to_py)?
-            .into(),
-        "trigonometric" => Trigonometric::new(
-            spec.get_item(1)?.extract()?,
-            spec.get_item(2)?.extract()?,
-            spec.get_item(3)?.extract()?,
-        )
-        .map_err(to_py)?
-        .into(),
-        "radial_basis" => {
-            let c = matrix(&spec.get_item(1)?, "centers")?;
-            let (n, nz) = (c.nrows(), c.ncols());
-            let flat = (0..n)
-                .flat_map(|i| (0..nz).map(move |j| (i, j)))
-                .map(|(i, j)| c[(i, j)])
-                .collect();
-            let kind: String = spec.get_item(2)?.extract()?;
-            RadialBasis::new(nz, flat, n, rbf_kind(&kind)?, spec.get_item(3)?.extract()?)
-                .map_err(to_py)?
-                .into()
-        }
-        "concat" => {
-            let parts: Vec<Bound<'_, PyTuple>> = spec.get_item(1)?.extract()?;
-            Concat::new(parts.iter().map(from_spec).collect::<PyResult<_>>()?)
-                .map_err(to_py)?
-                .into()
-        }
-        other => {
-            return Err(KoopfastError::new_err(format!(
-                "unknown dictionary kind {other:?}"
-            )))
-        }
-    };
-    Ok(d)
-}
-
 #[pymethods]
 impl PyDictionary {
+    /// The dictionary of kind `kind` with parameters `params` (a dict), every parameter
+    /// validated in the core (see `koopfast::dictionary::AnyDictionary::from_spec`).
     #[staticmethod]
-    fn polynomial(nz: usize, degree: usize) -> PyResult<Self> {
+    fn from_spec(kind: &str, params: &Bound<'_, PyDict>) -> PyResult<Self> {
+        let spec = spec_from_py(kind, params)?;
         Ok(PyDictionary {
-            inner: Polynomial::new(nz, degree).map_err(to_py)?.into(),
+            inner: AnyDictionary::from_spec(&spec).map_err(to_py)?,
         })
     }
 
-    #[staticmethod]
-    fn trigonometric(nz: usize, angles: Vec<usize>, multipliers: Vec<usize>) -> PyResult<Self> {
-        Ok(PyDictionary {
-            inner: Trigonometric::new(nz, angles, multipliers)
-                .map_err(to_py)?
-                .into(),
-        })
+    /// `(kind, {name: value})`: the description the dictionary is built from.
+    #[getter]
+    fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyTuple>> {
+        spec_to_py(py, &self.inner.spec())
     }
 
-    #[staticmethod]
-    fn radial_basis(
-        centers: PyReadonlyArray2<'_, f64>,
-        kind: &str,
-        epsilon: f64,
-    ) -> PyResult<Self> {
-        let s = centers.shape();
-        let c = slice2(&centers, "centers")?.to_vec();
-        Ok(PyDictionary {
-            inner: RadialBasis::new(s[1], c, s[0], rbf_kind(kind)?, epsilon)
-                .map_err(to_py)?
-                .into(),
-        })
+    /// A fingerprint of the family and hyperparameters (the same in every process).
+    #[getter]
+    fn fingerprint(&self) -> u64 {
+        dictionary_fingerprint(&self.inner)
     }
 
-    #[staticmethod]
-    fn concat(parts: Vec<PyDictionary>) -> PyResult<Self> {
-        Ok(PyDictionary {
-            inner: Concat::new(parts.into_iter().map(|p| p.inner).collect())
-                .map_err(to_py)?
-                .into(),
-        })
-    }
-
-    #[staticmethod]
-    fn _from_spec(spec: &Bound<'_, PyTuple>) -> PyResult<Self> {
-        Ok(PyDictionary {
-            inner: from_spec(spec)?,
-        })
+    /// The names of the `Q` features for coordinates of `z` named `names` (len nz).
+    fn feature_names(&self, names: Vec<String>) -> PyResult<Vec<String>> {
+        self.inner.feature_names(&names).map_err(to_py)
     }
 
     fn __reduce__<'py>(
         &self,
         py: Python<'py>,
     ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
-        let ctor = py.get_type::<PyDictionary>().getattr("_from_spec")?;
-        Ok((ctor, PyTuple::new(py, [spec(py, &self.inner)?])?))
+        let ctor = py.get_type::<PyDictionary>().getattr("from_spec")?;
+        Ok((ctor, spec_to_py(py, &self.inner.spec())?))
     }
 
     #[getter]

@@ -12,6 +12,7 @@ mod noise;
 mod noise_estimate;
 mod sensitivity;
 mod shared;
+mod spec;
 
 use pyo3::prelude::*;
 

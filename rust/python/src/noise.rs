@@ -1,11 +1,14 @@
-//! Noise models: parameters validated once in the core, moments computed there.
+//! Noise models: built, validated, pickled, fingerprinted and sampled in the core, through its
+//! one description of each model (`koopfast::identity::Spec`).
 
+use koopfast::identity::noise_fingerprint;
 use koopfast::noise::NoiseModel;
 use pyo3::prelude::*;
-use pyo3::types::PyTuple;
+use pyo3::types::{PyDict, PyTuple};
 
-use crate::convert::{matrix, np1, np2, npd, vector};
-use crate::errors::{to_py, KoopfastError};
+use crate::convert::{np1, np2};
+use crate::errors::{run, to_py};
+use crate::spec::{spec_from_py, spec_to_py};
 
 /// The noise on the leading coordinates of `z` (the states, or states and inputs),
 /// independent across snapshots.
@@ -14,48 +17,28 @@ pub struct PyNoiseModel {
     pub inner: NoiseModel,
 }
 
-fn checked(m: NoiseModel) -> PyResult<PyNoiseModel> {
-    m.validate(m.nx()).map_err(to_py)?;
-    Ok(PyNoiseModel { inner: m })
-}
-
 #[pymethods]
 impl PyNoiseModel {
-    /// Per coordinate uniform on `[low_i, high_i]`.
+    /// The model of kind `kind` with parameters `params` (a dict), every parameter validated
+    /// in the core (see `koopfast::noise::NoiseModel::from_spec` for the kinds).
     #[staticmethod]
-    fn uniform(low: &Bound<'_, PyAny>, high: &Bound<'_, PyAny>) -> PyResult<Self> {
-        checked(NoiseModel::Uniform {
-            low: vector(low, "low")?,
-            high: vector(high, "high")?,
+    fn from_spec(kind: &str, params: &Bound<'_, PyDict>) -> PyResult<Self> {
+        let spec = spec_from_py(kind, params)?;
+        Ok(PyNoiseModel {
+            inner: NoiseModel::from_spec(&spec).map_err(to_py)?,
         })
     }
 
-    /// Per coordinate Gaussian with `mean_i` and standard deviation `std_i`.
-    #[staticmethod]
-    fn gaussian(mean: &Bound<'_, PyAny>, std: &Bound<'_, PyAny>) -> PyResult<Self> {
-        checked(NoiseModel::Gaussian {
-            mean: vector(mean, "mean")?,
-            std: vector(std, "std")?,
-        })
+    /// `(kind, {name: value})`: the description the model is built from.
+    #[getter]
+    fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyTuple>> {
+        spec_to_py(py, &self.inner.spec())
     }
 
-    /// The empirical distribution of `samples` (S, n): draws pick rows.
-    #[staticmethod]
-    fn samples(samples: &Bound<'_, PyAny>) -> PyResult<Self> {
-        let m = matrix(samples, "samples")?;
-        let (s, n) = (m.nrows(), m.ncols());
-        if s == 0 || n == 0 {
-            return Err(KoopfastError::new_err(format!(
-                "samples must have shape (S, n) with S, n >= 1, got ({s}, {n})"
-            )));
-        }
-        let rows = (0..s)
-            .flat_map(|i| (0..n).map(move |j| (i, j)))
-            .map(|(i, j)| m[(i, j)]);
-        checked(NoiseModel::Samples {
-            rows: rows.collect(),
-            nx: n,
-        })
+    /// A fingerprint of the kind and parameters (the same in every process).
+    #[getter]
+    fn fingerprint(&self) -> u64 {
+        noise_fingerprint(&self.inner)
     }
 
     /// Number of noisy coordinates.
@@ -76,34 +59,41 @@ impl PyNoiseModel {
         np2(py, self.inner.covariance().as_ref())
     }
 
+    /// The same model on `n` coordinates (from one coordinate, or the same `n`).
+    fn expand(&self, n: usize) -> PyResult<Self> {
+        Ok(PyNoiseModel {
+            inner: self.inner.expand(n).map_err(to_py)?,
+        })
+    }
+
+    /// Independent draws, shape `shape + (n,)`, from the core's stream keyed by `seed`.
+    fn sample<'py>(
+        &self,
+        py: Python<'py>,
+        shape: Vec<i64>,
+        seed: u64,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let m = &self.inner;
+        let (dims, values) = run(py, || m.sample(&shape, seed))?;
+        // Writable, as numpy's own draws are.
+        let a = numpy::ndarray::ArrayD::from_shape_vec(numpy::ndarray::IxDyn(&dims), values)
+            .map_err(|e| {
+                crate::errors::ShapeError::new_err(format!("internal shape error: {e}"))
+            })?;
+        Ok(numpy::IntoPyArray::into_pyarray(a, py).into_any())
+    }
+
     fn __reduce__<'py>(
         &self,
         py: Python<'py>,
     ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
-        let t = py.get_type::<PyNoiseModel>();
-        Ok(match &self.inner {
-            NoiseModel::Uniform { low, high } => (
-                t.getattr("uniform")?,
-                (np1(py, low.clone()), np1(py, high.clone())).into_pyobject(py)?,
-            ),
-            NoiseModel::Gaussian { mean, std } => (
-                t.getattr("gaussian")?,
-                (np1(py, mean.clone()), np1(py, std.clone())).into_pyobject(py)?,
-            ),
-            NoiseModel::Samples { rows, nx } => (
-                t.getattr("samples")?,
-                (npd(py, &[rows.len() / nx, *nx], rows.clone())?,).into_pyobject(py)?,
-            ),
-        })
+        let ctor = py.get_type::<PyNoiseModel>().getattr("from_spec")?;
+        Ok((ctor, spec_to_py(py, &self.inner.spec())?))
     }
 
     fn __repr__(&self) -> String {
-        match &self.inner {
-            NoiseModel::Uniform { low, high } => format!("NoiseModel.uniform({low:?}, {high:?})"),
-            NoiseModel::Gaussian { mean, std } => format!("NoiseModel.gaussian({mean:?}, {std:?})"),
-            NoiseModel::Samples { rows, nx } => {
-                format!("NoiseModel.samples(<{} x {nx}>)", rows.len() / nx)
-            }
-        }
+        let s = self.inner.spec();
+        let params: Vec<String> = s.params.iter().map(|(n, v)| format!("{n}={v:?}")).collect();
+        format!("NoiseModel.from_spec({:?}, {})", s.kind, params.join(", "))
     }
 }

@@ -75,14 +75,6 @@ pub struct CoordinateNoise {
     pub centered: Option<Marginal>,
 }
 
-fn describe(m: &Marginal) -> &'static str {
-    match m {
-        Marginal::Uniform { .. } => "uniform",
-        Marginal::Gaussian { .. } => "Gaussian",
-        Marginal::Samples { .. } => "given by samples",
-    }
-}
-
 impl CoordinateNoise {
     pub fn noise_free() -> Self {
         CoordinateNoise {
@@ -153,7 +145,7 @@ impl CoordinateNoise {
                     return Err(format!(
                         "Gaussian RBF features have an unbiased estimator only under Gaussian \
                          noise, and the noise on coordinate {coord} is {}",
-                        describe(noise)
+                        noise.describe()
                     ));
                 };
                 let s2 = std * std;

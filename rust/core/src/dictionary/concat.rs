@@ -46,6 +46,13 @@ impl Concat {
 }
 
 impl Extras for Concat {
+    fn extra_names(&self, names: &[String]) -> Vec<String> {
+        self.parts
+            .iter()
+            .flat_map(|p| p.extra_names(names))
+            .collect()
+    }
+
     fn n_extras(&self) -> usize {
         self.n_extras
     }

@@ -6,6 +6,7 @@
 //! by its own extra features. `Concat` keeps `[1, z]` once and appends the extras of every part.
 
 use crate::error::{KoopError, Result};
+use crate::identity::{Spec, SpecValue};
 
 /// The methods every built-in dictionary shares: `[1, z]` and then its extras (the `Extras`
 /// trait), on a type with an `nz` field. Used inside each `impl Dictionary for ...`.
@@ -162,6 +163,8 @@ trait Extras {
     /// The extras as products of atoms ([`Dictionary::separable`]); `offset` is the index of the
     /// first extra in the outermost dictionary (for error messages).
     fn separable_extras(&self, offset: usize) -> Result<Vec<Term>>;
+    /// The names of the extras, for coordinates named `names` (len `nz`).
+    fn extra_names(&self, names: &[String]) -> Vec<String>;
 }
 
 /// `[1, z_0, ..., z_{nz-1}]` and the extras, as products of atoms.
@@ -292,6 +295,116 @@ impl Extras for AnyDictionary {
     }
     fn derivative_extras(&self, offset: usize, ops: &mut DerivativeOperators) -> bool {
         delegate!(self, d => d.derivative_extras(offset, ops))
+    }
+    fn extra_names(&self, names: &[String]) -> Vec<String> {
+        delegate!(self, d => d.extra_names(names))
+    }
+}
+
+impl AnyDictionary {
+    /// The names of the `Q` features for coordinates of `z` named `names` (len `nz`): `"1"`,
+    /// the names themselves, then the extras' (`"x0 x1"` for a product, `"sin(x2)"`, `"rbf3"`).
+    pub fn feature_names(&self, names: &[String]) -> Result<Vec<String>> {
+        let nz = self.dim_z();
+        if names.len() != nz {
+            return Err(KoopError::Shape(format!(
+                "names must have one entry per coordinate of z ({nz}), got {}",
+                names.len()
+            )));
+        }
+        let mut out = vec!["1".to_string()];
+        out.extend(names.iter().cloned());
+        out.extend(self.extra_names(names));
+        Ok(out)
+    }
+
+    /// The one description of this dictionary ([`AnyDictionary::from_spec`] rebuilds it);
+    /// pickling and fingerprints go through it.
+    pub fn spec(&self) -> Spec {
+        match self {
+            AnyDictionary::Polynomial(p) => Spec::new(
+                "polynomial",
+                vec![
+                    ("nz", SpecValue::Int(p.dim_z())),
+                    ("degree", SpecValue::Int(p.degree())),
+                ],
+            ),
+            AnyDictionary::Trigonometric(t) => Spec::new(
+                "trigonometric",
+                vec![
+                    ("nz", SpecValue::Int(t.dim_z())),
+                    ("angles", SpecValue::Ints(t.angles().to_vec())),
+                    ("multipliers", SpecValue::Ints(t.multipliers().to_vec())),
+                ],
+            ),
+            AnyDictionary::RadialBasis(r) => Spec::new(
+                "radial_basis",
+                vec![
+                    (
+                        "centers",
+                        SpecValue::Array {
+                            shape: vec![r.n_centers(), r.dim_z()],
+                            data: r.centers().to_vec(),
+                        },
+                    ),
+                    ("kind", SpecValue::Text(r.kind().name().to_string())),
+                    ("epsilon", SpecValue::Real(r.epsilon())),
+                ],
+            ),
+            AnyDictionary::Concat(c) => Spec::new(
+                "concat",
+                vec![(
+                    "parts",
+                    SpecValue::List(c.parts().iter().map(AnyDictionary::spec).collect()),
+                )],
+            ),
+        }
+    }
+
+    /// The dictionary a [`Spec`] describes (kinds `polynomial` (`nz`, `degree`), `trigonometric`
+    /// (`nz`, `angles`, `multipliers`), `radial_basis` (`centers` (n, nz), `kind`, `epsilon`),
+    /// `concat` (`parts`)), every parameter validated.
+    pub fn from_spec(spec: &Spec) -> Result<AnyDictionary> {
+        Ok(match spec.kind.as_str() {
+            "polynomial" => {
+                spec.check_names("Polynomial", &["nz", "degree"])?;
+                Polynomial::new(spec.int("nz")?, spec.int("degree")?)?.into()
+            }
+            "trigonometric" => {
+                spec.check_names("Trigonometric", &["nz", "angles", "multipliers"])?;
+                Trigonometric::new(
+                    spec.int("nz")?,
+                    spec.ints("angles")?,
+                    spec.ints("multipliers")?,
+                )?
+                .into()
+            }
+            "radial_basis" => {
+                spec.check_names("RadialBasis", &["centers", "kind", "epsilon"])?;
+                let (shape, centers) = spec.array("centers")?;
+                let kind = RbfKind::parse(spec.text("kind")?)?;
+                let &[n, nz] = &shape[..] else {
+                    return Err(KoopError::Shape(format!(
+                        "centers must be a 2-D array (n_centers, nz), got shape {shape:?}"
+                    )));
+                };
+                RadialBasis::new(nz, centers, n, kind, spec.real("epsilon")?)?.into()
+            }
+            "concat" => {
+                spec.check_names("Concat", &["parts"])?;
+                let parts = spec
+                    .list("parts")?
+                    .iter()
+                    .map(AnyDictionary::from_spec)
+                    .collect::<Result<Vec<_>>>()?;
+                Concat::new(parts)?.into()
+            }
+            other => {
+                return Err(KoopError::InvalidArgument(format!(
+                    "unknown dictionary kind {other:?}"
+                )))
+            }
+        })
     }
 }
 

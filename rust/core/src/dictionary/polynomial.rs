@@ -198,6 +198,21 @@ impl Polynomial {
 }
 
 impl Extras for Polynomial {
+    /// A monomial's name is its factors' names joined by spaces (`"x0 x0 u1"`).
+    fn extra_names(&self, names: &[String]) -> Vec<String> {
+        self.exponents[1 + self.nz..]
+            .iter()
+            .map(|e| {
+                let factors: Vec<&str> = e
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(i, &k)| std::iter::repeat_n(names[i].as_str(), k as usize))
+                    .collect();
+                factors.join(" ")
+            })
+            .collect()
+    }
+
     fn n_extras(&self) -> usize {
         self.recipe.len()
     }

@@ -12,6 +12,26 @@ pub enum RbfKind {
     Gaussian,
 }
 
+impl RbfKind {
+    /// `"thin_plate"` or `"gaussian"`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            RbfKind::ThinPlate => "thin_plate",
+            RbfKind::Gaussian => "gaussian",
+        }
+    }
+
+    pub fn parse(kind: &str) -> Result<RbfKind> {
+        match kind {
+            "thin_plate" => Ok(RbfKind::ThinPlate),
+            "gaussian" => Ok(RbfKind::Gaussian),
+            _ => Err(KoopError::InvalidArgument(format!(
+                "unknown RBF kind {kind:?}: use 'thin_plate' or 'gaussian'"
+            ))),
+        }
+    }
+}
+
 /// Radial basis functions around fixed centers.
 ///
 /// Feature order: `[1, z_0, ..., z_{nz-1}, phi(||z - c_0||), ..., phi(||z - c_{n-1}||)]`,
@@ -120,6 +140,11 @@ fn dist_and_log(z: &[f64], c: &[f64]) -> (f64, f64) {
 }
 
 impl Extras for RadialBasis {
+    /// `rbf0`, `rbf1`, ... (one per center).
+    fn extra_names(&self, _names: &[String]) -> Vec<String> {
+        (0..self.n_centers).map(|k| format!("rbf{k}")).collect()
+    }
+
     fn n_extras(&self) -> usize {
         self.n_centers
     }

@@ -62,6 +62,22 @@ impl Trigonometric {
 }
 
 impl Extras for Trigonometric {
+    /// `sin(a)`, `cos(a)` per angle, then `sin(a) i`, `cos(a) i` per angle and multiplier.
+    fn extra_names(&self, names: &[String]) -> Vec<String> {
+        let mut out = Vec::with_capacity(self.n_extras());
+        for &a in &self.angles {
+            out.push(format!("sin({})", names[a]));
+            out.push(format!("cos({})", names[a]));
+        }
+        for &a in &self.angles {
+            for &i in &self.multipliers {
+                out.push(format!("sin({}) {}", names[a], names[i]));
+                out.push(format!("cos({}) {}", names[a], names[i]));
+            }
+        }
+        out
+    }
+
     fn n_extras(&self) -> usize {
         2 * self.angles.len() * (1 + self.multipliers.len())
     }

@@ -16,33 +16,6 @@ use crate::noise::NoiseModel;
 /// the step only needs to stay well above rounding.
 pub const SCALE_STEP: f64 = 0.05;
 
-/// The noise `f e`: every draw scaled by `f` (mean by `f`, std by `|f|`).
-pub fn scaled_noise(noise: &NoiseModel, f: f64) -> Result<NoiseModel> {
-    if !(f.is_finite() && f > 0.0) {
-        return Err(KoopError::InvalidArgument(format!(
-            "the noise scale factor must be finite and > 0, got {f}"
-        )));
-    }
-    #[allow(unreachable_patterns)]
-    match noise {
-        NoiseModel::Uniform { low, high } => Ok(NoiseModel::Uniform {
-            low: low.iter().map(|v| v * f).collect(),
-            high: high.iter().map(|v| v * f).collect(),
-        }),
-        NoiseModel::Gaussian { mean, std } => Ok(NoiseModel::Gaussian {
-            mean: mean.iter().map(|v| v * f).collect(),
-            std: std.iter().map(|v| v * f).collect(),
-        }),
-        NoiseModel::Samples { rows, nx } => Ok(NoiseModel::Samples {
-            rows: rows.iter().map(|v| v * f).collect(),
-            nx: *nx,
-        }),
-        _ => Err(KoopError::Unsupported(
-            "noise_tolerance is not implemented for this noise model".into(),
-        )),
-    }
-}
-
 impl NoiseSensitivity {
     /// `d dK / d log(scale)` (Q x Q) of this estimate's estimator on its model's training data.
     pub fn noise_scale_derivative(&self, noise: &NoiseModel) -> Result<Mat<f64>> {
@@ -54,9 +27,7 @@ impl NoiseSensitivity {
             gap_tol: self.gap_tol,
         };
         let at = |f: f64| -> Result<Mat<f64>> {
-            let s = self
-                .model
-                .noise_sensitivity(&scaled_noise(noise, f)?, &opts)?;
+            let s = self.model.noise_sensitivity(&noise.scaled(f)?, &opts)?;
             if s.estimator != self.estimator {
                 return Err(KoopError::Numerical(format!(
                     "the {} estimator is not available at a noise scale of {f}",
