@@ -355,8 +355,8 @@ def test_ensemble_seeding(vdp_trajs):
 TABLE_ORDER2 = {(0.1, 2000): 0.25, (0.1, 20000): 0.08, (0.2, 2000): 0.29, (0.2, 20000): 0.11}
 
 
-def _vdp_ratio(M, c, seed):
-    """MSE(estimated - true) / MSE(true) of the one-step x2 error over 50 test steps, for
+def _vdp_errors(M, c, seed):
+    """(MSE(estimated - true), MSE(true)) of the one-step x2 error over 50 test steps, for
     order 1 and order 2 (method.md's Van der Pol setting)."""
     rng = np.random.default_rng(seed)
     X, U = collect_vanderpol(M, rng)
@@ -373,21 +373,26 @@ def _vdp_ratio(M, c, seed):
             warnings.simplefilter("ignore", kf.RankChangeWarning)
             sens = kf.NoiseSensitivity(noisy, noise, estimator=_EST[order], n_samples=0)
             est = sens.prediction_error(Xt, Ut)
-        out[order] = np.mean((est[:, 1] - true) ** 2) / np.mean(true**2)
+        out[order] = (np.mean((est[:, 1] - true) ** 2), np.mean(true**2))
     return out
 
 
-N_SEEDS = 20  # the per-trial ratio is heavy-tailed (test states off the limit cycle): 5 seeds
-# estimate its mean poorly, so the test averages over more trials than the method.md table.
+N_SEEDS = 20
+# The per-trial ratio MSE(est - true) / MSE(true) is heavy-tailed: a trial whose noisy model
+# happens to lie close to the clean one has a tiny MSE(true), and one such trial dominates a mean
+# over 20 seeds (with the core's noise stream of issue 17, seed 1 at c = 0.2, M = 20000 gives
+# 14.4, and numpy's uniform draws on the same test states give 13.9). So the test pools the
+# trials: the ratio of the summed MSEs over the 20 x 50 test steps.
 
 
 def test_vanderpol_reduced_grid():
     rows, failures = [], []
     for c in (0.1, 0.2):
         for M in (2000, 20000):
-            r = [_vdp_ratio(M, c, seed) for seed in range(N_SEEDS)]
-            r1, r2 = np.mean([x[1] for x in r]), np.mean([x[2] for x in r])
-            rows.append((c, M, r1, r2, float(np.median([x[2] for x in r]))))
+            r = [_vdp_errors(M, c, seed) for seed in range(N_SEEDS)]
+            pooled = {o: sum(x[o][0] for x in r) / sum(x[o][1] for x in r) for o in (1, 2)}
+            r1, r2 = pooled[1], pooled[2]
+            rows.append((c, M, r1, r2, float(np.median([x[2][0] / x[2][1] for x in r]))))
             if r2 > 1.25 * TABLE_ORDER2[(c, M)] + 0.02:
                 failures.append(
                     f"order 2, c={c}, M={M}: {r2:.3f} > 1.25 x {TABLE_ORDER2[(c, M)]} + 0.02"
@@ -396,7 +401,7 @@ def test_vanderpol_reduced_grid():
                 failures.append(f"order 1, c={c}, M={M}: {r1:.3f} not in [0.4, 1.6]")
             if not r2 < r1:
                 failures.append(f"c={c}, M={M}: order 2 ({r2:.3f}) not better than order 1")
-    print("\n   c       M   order1   order2   (table order2)   order2 median")
+    print("\n   c       M   order1   order2 (pooled)   (table order2)   order2 median ratio")
     for c, M, r1, r2, med in rows:
         print(f"{c:4.1f} {M:7d} {r1:8.3f} {r2:8.3f}   ({TABLE_ORDER2[(c, M)]:.2f})   {med:.3f}")
     assert not failures, "; ".join(failures)

@@ -7,6 +7,7 @@
 """
 
 from . import _core
+from . import noise as _noise
 from ._core import (
     KoopfastError,
     NearRepeatedEigenvaluesError,
@@ -22,7 +23,7 @@ from ._core import (
 from .deconvolution import DeconvolvedAccumulator, DeconvolvedEDMDc
 from .dictionary import Concat, CustomDictionary, Dictionary, Polynomial, RadialBasis, Trigonometric
 from .edmd import EDMDc, GramAccumulator, NotFittedError, RankWarning
-from .noise import GaussianNoise, SampledNoise, UniformNoise, add_noise, paper_uniform
+from .noise import *  # noqa: F403  (every noise model, through noise.__all__)
 from .noise_estimate import EstimatedNoise, NoiseAccumulator, WhiteNoiseWarning, estimate_noise
 from .sensitivity import (
     DeconvolutionWarning,
@@ -44,7 +45,6 @@ __all__ = [
     "Dictionary",
     "EDMDc",
     "EstimatedNoise",
-    "GaussianNoise",
     "GramAccumulator",
     "KoopfastError",
     "ModalFallbackWarning",
@@ -61,16 +61,13 @@ __all__ = [
     "RankChangeWarning",
     "RankWarning",
     "ResourceLimitError",
-    "SampledNoise",
     "ShapeError",
     "Trigonometric",
-    "UniformNoise",
     "UnsupportedError",
     "WhiteNoiseWarning",
-    "add_noise",
     "delta_koopman",
     "estimate_noise",
     "memory_limit",
-    "paper_uniform",
     "set_memory_limit",
+    *_noise.__all__,
 ]
