@@ -193,8 +193,20 @@ _CENTERS = np.array([[0.1, -0.2, 0.3], [-0.4, 0.5, 0.0]])
             kf.GaussianNoise([0.01, 0.0], [0.06, 0.04]),
             False,
         ),
+        (
+            kf.Polynomial(3),
+            lambda: rd.polynomial_features(3, 3),
+            kf.LaplaceNoise([0.01, -0.02], [0.04, 0.03]),
+            False,
+        ),
     ],
-    ids=["poly3-uniform", "poly2-gauss-inputs", "trig-gauss", "concat-rbf"],
+    ids=[
+        "poly3-uniform",
+        "poly2-gauss-inputs",
+        "trig-gauss",
+        "concat-rbf",
+        "poly3-laplace",
+    ],
 )
 def test_moments_equal_the_numpy_transcription(dictionary, features, noise, on_inputs):
     """G_dec, A_dec and K_dec of the library equal method.md written in numpy, on several
@@ -209,11 +221,12 @@ def test_moments_equal_the_numpy_transcription(dictionary, features, noise, on_i
         us = [u + d[:, 2:] for u, d in zip(us, dz, strict=True)]
     m = kf.DeconvolvedEDMDc(dictionary, noise, n_blocks=1, on_inputs=on_inputs).fit(xs, us)
     e = noise.expand(n)
-    spec = (
-        {"kind": "uniform", "low": e.low, "high": e.high}
-        if isinstance(e, kf.UniformNoise)
-        else {"kind": "gaussian", "mean": e.mean, "std": e.std}
-    )
+    if isinstance(e, kf.UniformNoise):
+        spec = {"kind": "uniform", "low": e.low, "high": e.high}
+    elif isinstance(e, kf.LaplaceNoise):
+        spec = {"kind": "laplace", "mean": e.mean, "scale": e.scale}
+    else:
+        spec = {"kind": "gaussian", "mean": e.mean, "std": e.std}
     G, A, M = rd.deconvolved_gram(features(), spec, xs, us)
     K, _ = rd.deconvolved_koopman(G, A)
     assert m.n_pairs_ == M
@@ -221,3 +234,54 @@ def test_moments_equal_the_numpy_transcription(dictionary, features, noise, on_i
     np.testing.assert_allclose(m.gram_, G, rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(m.cross_, A, rtol=0, atol=1e-12 * np.abs(A).max())
     np.testing.assert_allclose(m.koopman_operator_, K, rtol=0, atol=1e-8 * np.abs(K).max())
+
+
+# -- Laplace noise (issue 17: a noise model added through the core's one description) ------------
+def test_laplace_deconvolved_gram_is_unbiased():
+    """The mean over many noise draws of the deconvolved Gram approaches the clean Gram (written
+    in numpy), within five standard errors per entry; the plain noisy Gram does not."""
+    X, U = collect_vanderpol(300, rng=4)
+    noise = kf.LaplaceNoise([0.02, -0.01], [0.08, 0.06])
+    feats = rd.polynomial_features(3, 2)
+    Z = np.hstack([X, U])[:-1]
+    P = np.stack([rd.feature_values(f, Z) for f in feats], axis=1)
+    clean = P.T @ P / len(Z)
+    rng = np.random.default_rng(9)
+    dec, plain = [], []
+    for _ in range(300):
+        Xn = kf.add_noise(X, noise, rng)
+        dec.append(kf.DeconvolvedEDMDc(kf.Polynomial(2), noise, n_blocks=1).fit(Xn, U).gram_)
+        Zn = np.hstack([Xn, U])[:-1]
+        Pn = np.stack([rd.feature_values(f, Zn) for f in feats], axis=1)
+        plain.append(Pn.T @ Pn / len(Zn))
+    dec, plain = np.array(dec), np.array(plain)
+    se = dec.std(axis=0, ddof=1) / np.sqrt(len(dec)) + 1e-15
+    z = np.abs(dec.mean(axis=0) - clean) / se
+    assert z.max() < 5.0, z.max()
+    z_plain = np.abs(plain.mean(axis=0) - clean) / (
+        plain.std(axis=0, ddof=1) / np.sqrt(300) + 1e-15
+    )
+    assert z_plain.max() > 20.0  # the noise bias is visible at this number of draws
+
+
+def test_laplace_noise_works_wherever_a_noise_model_does(case):
+    X, U, Xn, _, clean, noisy = case
+    noise = kf.LaplaceNoise(0.0, 0.02 * np.abs(X).max(axis=0))
+    for est in ("deconvolved", "first_order", "second_order"):
+        s = kf.NoiseSensitivity(noisy, noise, estimator=est, n_samples=4, random_state=1)
+        assert s.estimator_ == est and np.all(np.isfinite(s.delta_koopman_))
+    m = kf.DeconvolvedEDMDc(kf.Polynomial(3), noise).fit(Xn, U)
+    assert pickle.loads(pickle.dumps(m)).koopman_operator_.tolist() == m.koopman_operator_.tolist()
+    # Gaussian RBF features need Gaussian noise: refused by the fit, as for uniform noise, and the
+    # sensitivity falls back to the second-order expansion with a warning naming the law.
+    rbf = kf.RadialBasis(np.zeros((2, 3)), kind="gaussian")
+    with pytest.raises(kf.UnsupportedError, match="Laplace"):
+        kf.DeconvolvedEDMDc(rbf, noise).fit(Xn, U)
+    with pytest.raises(kf.UnsupportedError, match="uniform"):
+        kf.DeconvolvedEDMDc(rbf, kf.UniformNoise(0.0, 0.01)).fit(Xn, U)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kf.RankWarning)
+        fitted = kf.EDMDc(rbf).fit(Xn, U)
+    with pytest.warns(kf.DeconvolutionWarning, match="Laplace"):
+        s = kf.NoiseSensitivity(fitted, noise)
+    assert s.estimator_ == "second_order"

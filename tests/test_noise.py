@@ -226,3 +226,66 @@ def test_expand_is_the_cores():
         N.SampledNoise([0.0, 1.0]).expand(2)
     with pytest.raises(ValueError, match="cannot expand"):
         N.UniformNoise([0.0, 0.0], 1.0).expand(0)
+
+
+# -- Laplace noise ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_laplace_draws_follow_the_laplace_law(seed):
+    """Sample moments of the core's draws against the Laplace law: mean, variance 2 b^2,
+    E|e - m| = b, kurtosis 6, odd central moments 0, and the CDF (Kolmogorov-Smirnov)."""
+    mean, b = np.array([0.3, -1.0]), np.array([0.5, 2.0])
+    noise = N.LaplaceNoise(mean, b)
+    np.testing.assert_allclose(noise.covariance, np.diag(2 * b**2))
+    n = N_DRAWS
+    x = noise.sample(n, seed)
+    d = (x - mean) / b  # standard Laplace: E d^2 = 2, E d^4 = 24, E|d| = 1, E d^3 = 0
+    se = lambda v: 5 * np.sqrt(v / n)  # noqa: E731  (five standard errors of a mean)
+    assert np.all(np.abs(d.mean(0)) < se(2.0))
+    assert np.all(np.abs((d**2).mean(0) - 2.0) < se(24.0 - 4.0))
+    assert np.all(np.abs(np.abs(d).mean(0) - 1.0) < se(1.0))
+    assert np.all(np.abs((d**3).mean(0)) < se(720.0))
+    kurt = (d**4).mean(0) / (d**2).mean(0) ** 2
+    assert np.all(np.abs(kurt - 6.0) < 0.35), kurt
+    for c in range(2):
+        s = np.sort(d[:, c])
+        cdf = np.where(s < 0, 0.5 * np.exp(np.minimum(s, 0)), 1 - 0.5 * np.exp(-np.maximum(s, 0)))
+        ks = np.max(np.abs(cdf - (np.arange(1, n + 1) - 0.5) / n))
+        assert ks < 1.63 / np.sqrt(n) + 0.5 / n  # the 1 % critical value
+    np.testing.assert_array_equal(noise.sample(5, seed), noise.sample(5, seed))
+
+
+def test_laplace_pickles_broadcasts_and_expands():
+    import pickle
+
+    lap = N.LaplaceNoise(0.0, [0.1, 0.2])
+    np.testing.assert_array_equal(lap.mean, [0.0, 0.0])
+    np.testing.assert_array_equal(lap.scale, [0.1, 0.2])
+    again = pickle.loads(pickle.dumps(lap))
+    assert isinstance(again, N.LaplaceNoise) and again.fingerprint == lap.fingerprint
+    np.testing.assert_array_equal(again.sample(9, 4), lap.sample(9, 4))
+    assert N.LaplaceNoise(0.0, 0.1).fingerprint != N.GaussianNoise(0.0, 0.1).fingerprint
+    e = N.LaplaceNoise(0.5, 0.1).expand(3)
+    assert isinstance(e, N.LaplaceNoise) and e.nx == 3
+    np.testing.assert_allclose(e.covariance, 0.02 * np.eye(3))
+    assert "LaplaceNoise" in repr(lap)
+    import koopfast as kf
+
+    assert kf.LaplaceNoise is N.LaplaceNoise
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        ((0.0, 0.0), r"scale > 0, got scale\[0\] = 0"),
+        ((0.0, [0.1, -1.0]), r"scale > 0, got scale\[1\] = -1"),
+        ((0.0, np.nan), "scale has a NaN"),
+        ((np.nan, 1.0), "mean has a NaN"),
+        ((np.zeros((2, 2)), 1.0), "mean must be a scalar or a 1-D array"),
+        (([0.0, 0.0], [1.0, 1.0, 1.0]), r"mean \(length 2\) and scale \(length 3\)"),
+    ],
+)
+def test_laplace_bad_parameters_name_the_argument(args, match):
+    with pytest.raises(N._core.KoopfastError, match=match):
+        N.LaplaceNoise(*args)
+    with pytest.raises(TypeError, match="scale"):
+        N.LaplaceNoise(0.0, "wide")

@@ -33,6 +33,7 @@ __all__ = [
     "UniformNoise",
     "GaussianNoise",
     "SampledNoise",
+    "LaplaceNoise",
     "paper_uniform",
     "add_noise",
 ]
@@ -218,6 +219,38 @@ class GaussianNoise(_CoreNoise):
 
     def __init__(self, mean: ArrayLike, std: ArrayLike):
         self._build(mean=_coerced(mean, "mean"), std=_coerced(std, "std"))
+
+
+class LaplaceNoise(_CoreNoise):
+    """Independent per-state Laplace noise (heavy-tailed sensor noise), density
+    ``exp(-|dx_i - mean_i| / scale_i) / (2 scale_i)``.
+
+    Its characteristic function ``exp(i k mean) / (1 + scale^2 k^2)`` has no zeros, so
+    :class:`DeconvolvedEDMDc` covers it for polynomial and trigonometric dictionaries (Gaussian
+    RBF features need Gaussian noise: the deconvolved fit refuses them, and the sensitivity
+    falls back to the second-order expansion, as for uniform noise).
+
+    Parameters
+    ----------
+    mean : float or array_like, shape (nx,)
+        Mean per state.
+    scale : float or array_like, shape (nx,)
+        Scale ``b`` per state, ``> 0``; broadcast against ``mean``.
+
+    Attributes
+    ----------
+    scale : ndarray, shape (nx,)
+        The scales (read-only).
+    covariance : ndarray, shape (nx, nx)
+        ``diag(2 scale^2)``; the centered moments are ``E[e^n] = n! scale^n`` for even ``n``
+        and 0 for odd ``n``.
+    """
+
+    __slots__ = ()
+    _kind = "laplace"
+
+    def __init__(self, mean: ArrayLike, scale: ArrayLike):
+        self._build(mean=_coerced(mean, "mean"), scale=_coerced(scale, "scale"))
 
 
 class SampledNoise(_CoreNoise):

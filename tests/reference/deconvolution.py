@@ -19,7 +19,8 @@ estimators are:
 trajectories); ``K_dec = pinv(G_dec+) A_dec``, the non-positive eigenvalues of ``G_dec`` dropped.
 
 Noise models are dicts: ``{"kind": "uniform", "low": [...], "high": [...]}``,
-``{"kind": "gaussian", "mean": [...], "std": [...]}`` or ``{"kind": "samples", "rows": (S, n)}``,
+``{"kind": "gaussian", "mean": [...], "std": [...]}``, ``{"kind": "laplace", "mean": [...],
+"scale": [...]}`` or ``{"kind": "samples", "rows": (S, n)}``,
 with ``n = nx`` (states) or ``nx + nu`` (inputs too) entries. Mixed moments come from quadrature
 (Gauss-Legendre for uniform, Gauss-Hermite for Gaussian) or the sample mean.
 """
@@ -149,6 +150,8 @@ def _marginal(noise: dict, c: int) -> dict:
         return {"kind": kind, "low": noise["low"][c], "high": noise["high"][c]}
     if kind == "gaussian":
         return {"kind": kind, "mean": noise["mean"][c], "std": noise["std"][c]}
+    if kind == "laplace":
+        return {"kind": kind, "mean": noise["mean"][c], "scale": noise["scale"][c]}
     return {"kind": kind, "values": np.asarray(noise["rows"], float)[:, c]}
 
 
@@ -167,6 +170,11 @@ def mixed_moments(m: dict, n: int, kappa: float) -> np.ndarray:
     elif m["kind"] == "gaussian":
         t, w = np.polynomial.hermite_e.hermegauss(120)
         e, w = m["mean"] + m["std"] * t, w / np.sqrt(2 * np.pi)
+    elif m["kind"] == "laplace":
+        # Gauss-Laguerre on each half-line: E[g(e)] = (1/2) int_0^inf (g(m + b t) + g(m - b t)) e^-t
+        t, w = np.polynomial.laguerre.laggauss(80)
+        e = np.concatenate([m["mean"] + m["scale"] * t, m["mean"] - m["scale"] * t])
+        w = np.concatenate([w, w]) / 2
     else:
         e = m["values"]
         w = np.full(len(e), 1.0 / len(e))

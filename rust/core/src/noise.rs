@@ -30,14 +30,18 @@ fn per_coordinate<const N: usize>(
     for (v, name) in vs.iter_mut().zip(names) {
         *v = coordinate_vector(spec, name)?;
     }
-    let n = vs.iter().map(Vec::len).max().unwrap_or(1);
+    let (longest, n) = names
+        .iter()
+        .zip(&vs)
+        .map(|(name, v)| (*name, v.len()))
+        .max_by_key(|&(_, len)| len)
+        .unwrap_or(("", 1));
     for (v, name) in vs.iter_mut().zip(names) {
         if v.len() == 1 {
             *v = vec![v[0]; n];
         } else if v.len() != n {
             return Err(KoopError::Shape(format!(
-                "{} (length {n}) and {name} (length {}) do not broadcast",
-                names[0],
+                "{name} (length {}) and {longest} (length {n}) do not broadcast",
                 v.len()
             )));
         }
@@ -54,12 +58,16 @@ pub enum NoiseModel {
     Gaussian { mean: Vec<f64>, std: Vec<f64> },
     /// Explicit samples (`n` rows of `nx`, row-major); draws pick rows uniformly with replacement.
     Samples { rows: Vec<f64>, nx: usize },
+    /// Per state Laplace with `mean_i` and scale `scale_i > 0`: density
+    /// `exp(-|e - mean| / scale) / (2 scale)`, variance `2 scale^2` (heavy-tailed sensor noise).
+    Laplace { mean: Vec<f64>, scale: Vec<f64> },
 }
 
 impl NoiseModel {
     /// The model a [`Spec`] describes, every parameter validated (the messages name it). Kinds:
     /// `uniform` (`low`, `high`), `gaussian` (`mean`, `std`), `samples` (`samples`, (S, n) or
-    /// (S,)), and `paper_uniform` (`c`, `scale`: the paper's uniform on `[0, c scale]`).
+    /// (S,)), `laplace` (`mean`, `scale`), and `paper_uniform` (`c`, `scale`: the paper's
+    /// uniform on `[0, c scale]`).
     /// Per-coordinate parameters are scalars or 1-D arrays, a length-1 one broadcast to the
     /// others' length.
     pub fn from_spec(spec: &Spec) -> Result<NoiseModel> {
@@ -84,6 +92,16 @@ impl NoiseModel {
                     )));
                 }
                 NoiseModel::Gaussian { mean, std }
+            }
+            "laplace" => {
+                let [mean, scale] = per_coordinate(spec, "laplace noise", ["mean", "scale"])?;
+                if let Some(i) = scale.iter().position(|&b| b <= 0.0) {
+                    return Err(KoopError::InvalidArgument(format!(
+                        "laplace noise needs scale > 0, got scale[{i}] = {}",
+                        scale[i]
+                    )));
+                }
+                NoiseModel::Laplace { mean, scale }
             }
             "samples" => {
                 spec.check_names("sampled noise", &["samples"])?;
@@ -159,6 +177,9 @@ impl NoiseModel {
             }
             NoiseModel::Gaussian { mean, std } => {
                 Spec::new("gaussian", vec![("mean", v(mean)), ("std", v(std))])
+            }
+            NoiseModel::Laplace { mean, scale } => {
+                Spec::new("laplace", vec![("mean", v(mean)), ("scale", v(scale))])
             }
             NoiseModel::Samples { rows, nx } => Spec::new(
                 "samples",
@@ -281,6 +302,18 @@ impl NoiseModel {
                     return fail("gaussian noise needs std >= 0".into());
                 }
             }
+            NoiseModel::Laplace { mean, scale } => {
+                if mean.len() != nx || scale.len() != nx {
+                    return fail(format!(
+                        "laplace noise needs mean and scale of length nx = {nx}"
+                    ));
+                }
+                check_finite("noise mean", mean.iter().copied())?;
+                check_finite("noise scale", scale.iter().copied())?;
+                if scale.iter().any(|&b| b <= 0.0) {
+                    return fail("laplace noise needs scale > 0".into());
+                }
+            }
             NoiseModel::Samples { rows, nx: n } => {
                 if *n != nx || rows.is_empty() || rows.len() % nx != 0 {
                     return fail(format!(
@@ -323,7 +356,7 @@ impl NoiseModel {
     pub fn nx(&self) -> usize {
         match self {
             NoiseModel::Uniform { low, .. } => low.len(),
-            NoiseModel::Gaussian { mean, .. } => mean.len(),
+            NoiseModel::Gaussian { mean, .. } | NoiseModel::Laplace { mean, .. } => mean.len(),
             NoiseModel::Samples { nx, .. } => *nx,
         }
     }
@@ -336,7 +369,7 @@ impl NoiseModel {
                 .zip(high)
                 .map(|(l, h)| 0.5 * l + 0.5 * h)
                 .collect(),
-            NoiseModel::Gaussian { mean, .. } => mean.clone(),
+            NoiseModel::Gaussian { mean, .. } | NoiseModel::Laplace { mean, .. } => mean.clone(),
             NoiseModel::Samples { rows, nx } => {
                 let n = rows.len() / nx;
                 (0..*nx)
@@ -360,6 +393,13 @@ impl NoiseModel {
             NoiseModel::Gaussian { std, .. } => {
                 Mat::from_fn(nx, nx, |i, j| if i == j { std[i] * std[i] } else { 0.0 })
             }
+            NoiseModel::Laplace { scale, .. } => Mat::from_fn(nx, nx, |i, j| {
+                if i == j {
+                    2.0 * scale[i] * scale[i]
+                } else {
+                    0.0
+                }
+            }),
             NoiseModel::Samples { rows, .. } => {
                 let n = rows.len() / nx;
                 let mu = self.mean();
@@ -393,6 +433,13 @@ impl NoiseModel {
                         out[i + 1] = (mean[i + 1] - mu[i + 1]) + std[i + 1] * b;
                     }
                     i += 2;
+                }
+            }
+            NoiseModel::Laplace { mean, scale } => {
+                // The difference of two independent unit exponentials -ln(1 - u), u in [0, 1).
+                for i in 0..out.len() {
+                    let (a, b) = (rng.uniform(), rng.uniform());
+                    out[i] = (mean[i] - mu[i]) + scale[i] * ((-b).ln_1p() - (-a).ln_1p());
                 }
             }
             NoiseModel::Samples { rows, nx } => {
@@ -498,6 +545,8 @@ pub enum Marginal {
     Gaussian { mean: f64, std: f64 },
     /// The empirical distribution of `values` (each with weight `1 / len`).
     Samples { values: Vec<f64> },
+    /// Laplace with mean `mean` and scale `scale`.
+    Laplace { mean: f64, scale: f64 },
 }
 
 impl NoiseModel {
@@ -521,6 +570,10 @@ impl NoiseModel {
             NoiseModel::Samples { rows, nx } => Marginal::Samples {
                 values: rows.iter().skip(i).step_by(*nx).copied().collect(),
             },
+            NoiseModel::Laplace { mean, scale } => Marginal::Laplace {
+                mean: mean[i],
+                scale: scale[i],
+            },
         })
     }
 
@@ -539,6 +592,7 @@ impl Marginal {
             Marginal::Uniform { .. } => "uniform",
             Marginal::Gaussian { .. } => "Gaussian",
             Marginal::Samples { .. } => "given by samples",
+            Marginal::Laplace { .. } => "Laplace",
         }
     }
 
@@ -546,7 +600,7 @@ impl Marginal {
     pub fn mean(&self) -> f64 {
         match self {
             Marginal::Uniform { low, high } => low + 0.5 * (high - low),
-            Marginal::Gaussian { mean, .. } => *mean,
+            Marginal::Gaussian { mean, .. } | Marginal::Laplace { mean, .. } => *mean,
             Marginal::Samples { values } => values.iter().sum::<f64>() / values.len() as f64,
         }
     }
@@ -568,6 +622,10 @@ impl Marginal {
                     values: values.iter().map(|v| v - m).collect(),
                 }
             }
+            Marginal::Laplace { scale, .. } => Marginal::Laplace {
+                mean: 0.0,
+                scale: *scale,
+            },
         }
     }
 
@@ -591,32 +649,23 @@ impl Marginal {
     /// Gauss-Legendre quadrature otherwise. Gaussian `N(m, s^2)`: `e^{ike}` tilts the law to
     /// `N(m + i k s^2, s^2)`, so `E[e^j e^{ike}] = phi(k) M_j` with `M_j = mu M_{j-1} + (j - 1)
     /// s^2 M_{j-2}`, `mu = m + i k s^2`, `phi(k) = exp(i k m - k^2 s^2 / 2)`. Samples: the
-    /// empirical means.
+    /// empirical means. Laplace, `e = m + x` with `x` of density `exp(-|x| / b) / (2 b)`:
+    /// `E[x^i e^{ikx}] = (i! b^i / 2) ((1 - i k b)^-(i+1) + (-1)^i (1 + i k b)^-(i+1))` (the two
+    /// half-lines), so `phi(k) = e^{ikm} / (1 + b^2 k^2)`, raw centered moments `i! b^i` for even
+    /// `i` and 0 for odd; then the binomial expansion around `m`.
     pub fn mixed_moments(&self, n: usize, k: f64) -> Vec<c64> {
         match self {
             Marginal::Uniform { low, high } => {
                 let d = 0.5 * (high - low);
                 let c = low + d;
-                let unit = unit_uniform_moments(n, k * d);
-                let shift = c64::new((k * c).cos(), (k * c).sin());
                 // d^i U_i, then the binomial expansion around the midpoint.
-                let mut scaled = unit;
+                let mut scaled = unit_uniform_moments(n, k * d);
                 let mut p = 1.0;
                 for u in scaled.iter_mut() {
                     *u *= p;
                     p *= d;
                 }
-                (0..=n)
-                    .map(|j| {
-                        let mut s = c64::new(0.0, 0.0);
-                        let mut binom = 1.0;
-                        for i in 0..=j {
-                            s += scaled[i] * (binom * c.powi((j - i) as i32));
-                            binom = binom * (j - i) as f64 / (i + 1) as f64;
-                        }
-                        shift * s
-                    })
-                    .collect()
+                shifted_moments(&scaled, c, k)
             }
             Marginal::Gaussian { mean, std } => {
                 let s2 = std * std;
@@ -632,6 +681,24 @@ impl Marginal {
                 }
                 m.into_iter().map(|v| phi * v).collect()
             }
+            Marginal::Laplace { mean, scale } => {
+                let one = c64::new(1.0, 0.0);
+                let (minus, plus) = (
+                    one / c64::new(1.0, -k * scale),
+                    one / c64::new(1.0, k * scale),
+                );
+                // x-moments: (i! b^i / 2) (minus^(i+1) + (-1)^i plus^(i+1)).
+                let mut centered = Vec::with_capacity(n + 1);
+                let (mut pm, mut pp, mut f) = (minus, plus, 0.5);
+                for i in 0..=n {
+                    let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+                    centered.push((pm + pp * sign) * f);
+                    pm *= minus;
+                    pp *= plus;
+                    f *= (i + 1) as f64 * scale;
+                }
+                shifted_moments(&centered, *mean, k)
+            }
             Marginal::Samples { values } => {
                 let mut m = vec![c64::new(0.0, 0.0); n + 1];
                 for &v in values {
@@ -646,6 +713,23 @@ impl Marginal {
             }
         }
     }
+}
+
+/// `E[(c + x)^j e^{ik(c + x)}]`, `j = 0..=n`, from `centered[i] = E[x^i e^{ikx}]`, by the
+/// binomial expansion around `c`.
+fn shifted_moments(centered: &[c64], c: f64, k: f64) -> Vec<c64> {
+    let shift = c64::new((k * c).cos(), (k * c).sin());
+    (0..centered.len())
+        .map(|j| {
+            let mut s = c64::new(0.0, 0.0);
+            let mut binom = 1.0;
+            for (i, &x) in centered.iter().enumerate().take(j + 1) {
+                s += x * (binom * c.powi((j - i) as i32));
+                binom = binom * (j - i) as f64 / (i + 1) as f64;
+            }
+            shift * s
+        })
+        .collect()
 }
 
 /// Quadrature nodes used for the unit-uniform moments where neither the series nor the

@@ -46,11 +46,6 @@ fn random_traj(len: usize, nx: usize, nu: usize, amp: f64, rng: &mut Lcg) -> Tra
 fn draw(noise: &NoiseModel, st: &mut Stream, out: &mut [f64]) {
     let zero = vec![0.0; out.len()];
     noise.centered_draw(st, &zero, out);
-    if let NoiseModel::Gaussian { mean, .. } = noise {
-        for (o, m) in out.iter_mut().zip(mean) {
-            *o += m;
-        }
-    }
 }
 
 /// `trajs` with the noise added to the leading `noise.nx()` coordinates of every snapshot.
@@ -136,6 +131,13 @@ fn expect(m: &Marginal, g: impl Fn(f64) -> f64) -> f64 {
         Marginal::Samples { values } => {
             values.iter().map(|&v| g(v)).sum::<f64>() / values.len() as f64
         }
+        Marginal::Laplace { mean, scale } => {
+            // Each half-line separately (the density has a kink at the mean).
+            let dens = |e: f64| (-(e - mean).abs() / scale).exp() / (2.0 * scale);
+            let f = |e: f64| g(e) * dens(e);
+            simpson(f, mean - 70.0 * scale, *mean, 40_000)
+                + simpson(f, *mean, mean + 70.0 * scale, 40_000)
+        }
     }
 }
 
@@ -161,6 +163,14 @@ fn marginals_for_tests() -> Vec<Marginal> {
             std: 0.03,
         },
         Marginal::Samples { values },
+        Marginal::Laplace {
+            mean: 0.05,
+            scale: 0.08,
+        },
+        Marginal::Laplace {
+            mean: -0.1,
+            scale: 0.02,
+        },
     ]
 }
 
@@ -371,6 +381,10 @@ fn atom_estimators_unbiased_monte_carlo() {
             Marginal::Samples { values } => NoiseModel::Samples {
                 rows: values.clone(),
                 nx: 1,
+            },
+            Marginal::Laplace { mean, scale } => NoiseModel::Laplace {
+                mean: vec![*mean],
+                scale: vec![*scale],
             },
         };
         let mut st = Stream::new(1234 + mi as u64, &[]);
