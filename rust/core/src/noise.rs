@@ -158,10 +158,10 @@ impl NoiseModel {
             .chain(cov.col_iter().flat_map(|c| c.iter()))
             .any(|v| !v.is_finite())
         {
+            let names: Vec<&str> = spec.params.iter().map(|(n, _)| n.as_str()).collect();
             return Err(KoopError::NonFinite(format!(
-                "the noise's mean or covariance overflows: the {} noise's parameters are too \
-                 large for float64",
-                spec.kind
+                "the noise's mean or covariance overflows: {} too large for float64",
+                names.join(" and ")
             )));
         }
         Ok(model)
