@@ -159,3 +159,133 @@ def test_models_are_frozen():
         u.high[0] = 5.0  # read-only array
     with pytest.raises(ValueError, match="non-negative"):
         u.sample(-1, 0)
+
+
+# -- one description per noise model, owned by the core (issue 17) --------------------------------
+def _models():
+    rng = np.random.default_rng(8)
+    return [
+        N.UniformNoise([0.0, -1.0], [1.0, 2.0]),
+        N.GaussianNoise(0.5, [0.1, 0.2]),
+        N.SampledNoise(rng.normal(size=(50, 2))),
+        N.paper_uniform(0.2, [1.0, 0.5]),
+    ]
+
+
+@pytest.mark.parametrize("model", _models(), ids=["uniform", "gaussian", "samples", "paper"])
+def test_noise_pickles_and_fingerprints_through_the_core_spec(model):
+    import pickle
+
+    again = pickle.loads(pickle.dumps(model))
+    assert type(again) is type(model)
+    kind, params = model.core.spec
+    assert again.core.spec[0] == kind
+    for name, value in params.items():
+        np.testing.assert_array_equal(again.core.spec[1][name], value)
+        np.testing.assert_array_equal(getattr(model, name), value)  # attributes read the spec
+    assert again.fingerprint == model.fingerprint
+    np.testing.assert_array_equal(again.sample(7, 3), model.sample(7, 3))
+    np.testing.assert_array_equal(again.covariance, model.covariance)
+    twice = pickle.loads(pickle.dumps(model.core))
+    assert twice.fingerprint == model.fingerprint
+
+
+def test_noise_fingerprints_tell_models_apart():
+    fps = {
+        N.UniformNoise(0.0, 1.0).fingerprint,
+        N.UniformNoise(0.0, 2.0).fingerprint,
+        N.UniformNoise([0.0, 0.0], 1.0).fingerprint,
+        N.GaussianNoise(0.0, 1.0).fingerprint,
+        N.SampledNoise([0.0, 1.0]).fingerprint,
+    }
+    assert len(fps) == 5
+    assert N.UniformNoise(0.0, 1.0).fingerprint == N.UniformNoise(0, [1.0]).fingerprint
+
+
+def test_sampling_is_the_cores_and_reproducible():
+    """sample draws through the core's stream keyed by one integer taken from rng: the same seed
+    (or a generator in the same state) gives the same draws; each call advances a generator."""
+    u = N.UniformNoise([0.0, -1.0], [1.0, 2.0])
+    np.testing.assert_array_equal(u.sample(5, 7), u.sample(5, 7))
+    seed = int(np.random.default_rng(7).integers(0, 2**64, dtype=np.uint64))
+    np.testing.assert_array_equal(u.sample((5,), 7), u.core.sample([5], seed))
+    g1, g2 = np.random.default_rng(3), np.random.default_rng(3)
+    a, b = u.sample(4, g1), u.sample(4, g2)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(u.sample(4, g1), a)
+    X = np.zeros((6, 2))
+    np.testing.assert_array_equal(N.add_noise(X, u, 11), N.add_noise(X, u, 11))
+    assert u.sample(3, 0).flags.writeable
+
+
+def test_expand_is_the_cores():
+    g = N.GaussianNoise(1.0, 0.5).expand(3)
+    assert isinstance(g, N.GaussianNoise) and g.nx == 3
+    np.testing.assert_array_equal(g.std, [0.5, 0.5, 0.5])
+    with pytest.raises(ValueError, match="one column per state"):
+        N.SampledNoise([0.0, 1.0]).expand(2)
+    with pytest.raises(ValueError, match="cannot expand"):
+        N.UniformNoise([0.0, 0.0], 1.0).expand(0)
+
+
+# -- Laplace noise ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_laplace_draws_follow_the_laplace_law(seed):
+    """Sample moments of the core's draws against the Laplace law: mean, variance 2 b^2,
+    E|e - m| = b, kurtosis 6, odd central moments 0, and the CDF (Kolmogorov-Smirnov)."""
+    mean, b = np.array([0.3, -1.0]), np.array([0.5, 2.0])
+    noise = N.LaplaceNoise(mean, b)
+    np.testing.assert_allclose(noise.covariance, np.diag(2 * b**2))
+    n = N_DRAWS
+    x = noise.sample(n, seed)
+    d = (x - mean) / b  # standard Laplace: E d^2 = 2, E d^4 = 24, E|d| = 1, E d^3 = 0
+    se = lambda v: 5 * np.sqrt(v / n)  # noqa: E731  (five standard errors of a mean)
+    assert np.all(np.abs(d.mean(0)) < se(2.0))
+    assert np.all(np.abs((d**2).mean(0) - 2.0) < se(24.0 - 4.0))
+    assert np.all(np.abs(np.abs(d).mean(0) - 1.0) < se(1.0))
+    assert np.all(np.abs((d**3).mean(0)) < se(720.0))
+    kurt = (d**4).mean(0) / (d**2).mean(0) ** 2
+    assert np.all(np.abs(kurt - 6.0) < 0.35), kurt
+    for c in range(2):
+        s = np.sort(d[:, c])
+        cdf = np.where(s < 0, 0.5 * np.exp(np.minimum(s, 0)), 1 - 0.5 * np.exp(-np.maximum(s, 0)))
+        ks = np.max(np.abs(cdf - (np.arange(1, n + 1) - 0.5) / n))
+        assert ks < 1.63 / np.sqrt(n) + 0.5 / n  # the 1 % critical value
+    np.testing.assert_array_equal(noise.sample(5, seed), noise.sample(5, seed))
+
+
+def test_laplace_pickles_broadcasts_and_expands():
+    import pickle
+
+    lap = N.LaplaceNoise(0.0, [0.1, 0.2])
+    np.testing.assert_array_equal(lap.mean, [0.0, 0.0])
+    np.testing.assert_array_equal(lap.scale, [0.1, 0.2])
+    again = pickle.loads(pickle.dumps(lap))
+    assert isinstance(again, N.LaplaceNoise) and again.fingerprint == lap.fingerprint
+    np.testing.assert_array_equal(again.sample(9, 4), lap.sample(9, 4))
+    assert N.LaplaceNoise(0.0, 0.1).fingerprint != N.GaussianNoise(0.0, 0.1).fingerprint
+    e = N.LaplaceNoise(0.5, 0.1).expand(3)
+    assert isinstance(e, N.LaplaceNoise) and e.nx == 3
+    np.testing.assert_allclose(e.covariance, 0.02 * np.eye(3))
+    assert "LaplaceNoise" in repr(lap)
+    import koopfast as kf
+
+    assert kf.LaplaceNoise is N.LaplaceNoise
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        ((0.0, 0.0), r"scale > 0, got scale\[0\] = 0"),
+        ((0.0, [0.1, -1.0]), r"scale > 0, got scale\[1\] = -1"),
+        ((0.0, np.nan), "scale has a NaN"),
+        ((np.nan, 1.0), "mean has a NaN"),
+        ((np.zeros((2, 2)), 1.0), "mean must be a scalar or a 1-D array"),
+        (([0.0, 0.0], [1.0, 1.0, 1.0]), r"mean \(length 2\) and scale \(length 3\)"),
+    ],
+)
+def test_laplace_bad_parameters_name_the_argument(args, match):
+    with pytest.raises(N._core.KoopfastError, match=match):
+        N.LaplaceNoise(*args)
+    with pytest.raises(TypeError, match="scale"):
+        N.LaplaceNoise(0.0, "wide")

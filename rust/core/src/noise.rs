@@ -4,6 +4,50 @@
 use faer::{c64, Mat, Side};
 
 use crate::error::{check_finite, KoopError, Result};
+use crate::identity::{Spec, SpecValue};
+
+/// A per-coordinate parameter: a scalar or a 1-D array (a scalar is a length-1 vector).
+fn coordinate_vector(spec: &Spec, name: &str) -> Result<Vec<f64>> {
+    let (shape, data) = spec.array(name)?;
+    if shape.len() > 1 || data.is_empty() {
+        return Err(KoopError::Shape(format!(
+            "{name} must be a scalar or a 1-D array, got shape {shape:?}"
+        )));
+    }
+    check_finite(name, data.iter().copied())?;
+    Ok(data)
+}
+
+/// The per-coordinate parameters `names` of `spec`, broadcast to one length (a length-1 one is
+/// repeated); the only parameters `spec` may have.
+fn per_coordinate<const N: usize>(
+    spec: &Spec,
+    what: &str,
+    names: [&str; N],
+) -> Result<[Vec<f64>; N]> {
+    spec.check_names(what, &names)?;
+    let mut vs: [Vec<f64>; N] = std::array::from_fn(|_| Vec::new());
+    for (v, name) in vs.iter_mut().zip(names) {
+        *v = coordinate_vector(spec, name)?;
+    }
+    let (longest, n) = names
+        .iter()
+        .zip(&vs)
+        .map(|(name, v)| (*name, v.len()))
+        .max_by_key(|&(_, len)| len)
+        .unwrap_or(("", 1));
+    for (v, name) in vs.iter_mut().zip(names) {
+        if v.len() == 1 {
+            *v = vec![v[0]; n];
+        } else if v.len() != n {
+            return Err(KoopError::Shape(format!(
+                "{name} (length {}) and {longest} (length {n}) do not broadcast",
+                v.len()
+            )));
+        }
+    }
+    Ok(vs)
+}
 
 /// Noise on the `nx` states, independent across snapshots.
 #[derive(Clone, Debug)]
@@ -14,9 +58,223 @@ pub enum NoiseModel {
     Gaussian { mean: Vec<f64>, std: Vec<f64> },
     /// Explicit samples (`n` rows of `nx`, row-major); draws pick rows uniformly with replacement.
     Samples { rows: Vec<f64>, nx: usize },
+    /// Per state Laplace with `mean_i` and scale `scale_i > 0`: density
+    /// `exp(-|e - mean| / scale) / (2 scale)`, variance `2 scale^2` (heavy-tailed sensor noise).
+    Laplace { mean: Vec<f64>, scale: Vec<f64> },
 }
 
 impl NoiseModel {
+    /// The model a [`Spec`] describes, every parameter validated (the messages name it). Kinds:
+    /// `uniform` (`low`, `high`), `gaussian` (`mean`, `std`), `samples` (`samples`, (S, n) or
+    /// (S,)), `laplace` (`mean`, `scale`), and `paper_uniform` (`c`, `scale`: the paper's
+    /// uniform on `[0, c scale]`).
+    /// Per-coordinate parameters are scalars or 1-D arrays, a length-1 one broadcast to the
+    /// others' length.
+    pub fn from_spec(spec: &Spec) -> Result<NoiseModel> {
+        let model = match spec.kind.as_str() {
+            "uniform" => {
+                let [low, high] = per_coordinate(spec, "uniform noise", ["low", "high"])?;
+                if let Some(i) = (0..low.len()).find(|&i| high[i] < low[i]) {
+                    return Err(KoopError::InvalidArgument(format!(
+                        "uniform noise needs high >= low for every state, got high[{i}] = {} < \
+                         low[{i}] = {}",
+                        high[i], low[i]
+                    )));
+                }
+                NoiseModel::Uniform { low, high }
+            }
+            "gaussian" => {
+                let [mean, std] = per_coordinate(spec, "gaussian noise", ["mean", "std"])?;
+                if let Some(i) = std.iter().position(|&s| s < 0.0) {
+                    return Err(KoopError::InvalidArgument(format!(
+                        "gaussian noise needs std >= 0, got std[{i}] = {}",
+                        std[i]
+                    )));
+                }
+                NoiseModel::Gaussian { mean, std }
+            }
+            "laplace" => {
+                let [mean, scale] = per_coordinate(spec, "laplace noise", ["mean", "scale"])?;
+                if let Some(i) = scale.iter().position(|&b| b <= 0.0) {
+                    return Err(KoopError::InvalidArgument(format!(
+                        "laplace noise needs scale > 0, got scale[{i}] = {}",
+                        scale[i]
+                    )));
+                }
+                NoiseModel::Laplace { mean, scale }
+            }
+            "samples" => {
+                spec.check_names("sampled noise", &["samples"])?;
+                let (shape, rows) = spec.array("samples")?;
+                let (s, n) = match shape[..] {
+                    [s] => (s, 1),
+                    [s, n] => (s, n),
+                    _ => (0, 0),
+                };
+                if s == 0 || n == 0 {
+                    return Err(KoopError::Shape(format!(
+                        "samples must have shape (S, nx) with S, nx >= 1, got {shape:?}"
+                    )));
+                }
+                check_finite("samples", rows.iter().copied())?;
+                NoiseModel::Samples { rows, nx: n }
+            }
+            "paper_uniform" => {
+                spec.check_names("paper_uniform", &["c", "scale"])?;
+                let c = spec.real("c")?;
+                if !(c.is_finite() && c >= 0.0) {
+                    return Err(KoopError::InvalidArgument(format!(
+                        "c must be a finite scalar >= 0, got {c}"
+                    )));
+                }
+                let scale = coordinate_vector(spec, "scale")?;
+                if scale.iter().any(|s| !(s.is_finite() && *s >= 0.0)) {
+                    return Err(KoopError::InvalidArgument(format!(
+                        "scale must be finite and >= 0 (use |x(0)|), got {scale:?}"
+                    )));
+                }
+                let high: Vec<f64> = scale.iter().map(|s| c * s).collect();
+                if high.iter().any(|h| !h.is_finite()) {
+                    return Err(KoopError::NonFinite(format!(
+                        "c * scale is too large: the noise bounds overflow (c = {c})"
+                    )));
+                }
+                NoiseModel::Uniform {
+                    low: vec![0.0; high.len()],
+                    high,
+                }
+            }
+            other => {
+                return Err(KoopError::InvalidArgument(format!(
+                    "unknown noise model kind {other:?}"
+                )))
+            }
+        };
+        model.validate(model.nx())?;
+        let cov = model.covariance();
+        if model
+            .mean()
+            .iter()
+            .chain(cov.col_iter().flat_map(|c| c.iter()))
+            .any(|v| !v.is_finite())
+        {
+            let names: Vec<&str> = spec.params.iter().map(|(n, _)| n.as_str()).collect();
+            return Err(KoopError::NonFinite(format!(
+                "the noise's mean or covariance overflows: {} too large for float64",
+                names.join(" and ")
+            )));
+        }
+        Ok(model)
+    }
+
+    /// The one description of this model ([`NoiseModel::from_spec`] rebuilds it); pickling and
+    /// fingerprints go through it.
+    pub fn spec(&self) -> Spec {
+        let v = Spec::vector;
+        match self {
+            NoiseModel::Uniform { low, high } => {
+                Spec::new("uniform", vec![("low", v(low)), ("high", v(high))])
+            }
+            NoiseModel::Gaussian { mean, std } => {
+                Spec::new("gaussian", vec![("mean", v(mean)), ("std", v(std))])
+            }
+            NoiseModel::Laplace { mean, scale } => {
+                Spec::new("laplace", vec![("mean", v(mean)), ("scale", v(scale))])
+            }
+            NoiseModel::Samples { rows, nx } => Spec::new(
+                "samples",
+                vec![(
+                    "samples",
+                    SpecValue::Array {
+                        shape: vec![rows.len() / nx, *nx],
+                        data: rows.clone(),
+                    },
+                )],
+            ),
+        }
+    }
+
+    /// The same model on `n` coordinates: itself when `n == nx()`, and a one-coordinate model
+    /// with per-coordinate parameters repeated (independent coordinates with the same law).
+    pub fn expand(&self, n: usize) -> Result<NoiseModel> {
+        let have = self.nx();
+        if n == have {
+            return Ok(self.clone());
+        }
+        let mut spec = self.spec();
+        let per_coordinate = spec
+            .params
+            .iter()
+            .all(|(_, v)| matches!(v, SpecValue::Array { shape, .. } if shape[..] == [1]));
+        if n == 0 || have != 1 || !per_coordinate {
+            let hint = if matches!(self, NoiseModel::Samples { .. }) && n > 0 {
+                "; give samples with one column per state"
+            } else {
+                ""
+            };
+            return Err(KoopError::Shape(format!(
+                "cannot expand a noise model with {have} states to {n} states{hint}"
+            )));
+        }
+        for (_, v) in spec.params.iter_mut() {
+            if let SpecValue::Array { shape, data } = v {
+                *shape = vec![n];
+                *data = vec![data[0]; n];
+            }
+        }
+        NoiseModel::from_spec(&spec)
+    }
+
+    /// The noise `f e` (`f > 0`): every draw scaled by `f`. Every parameter of a noise model is
+    /// in the units of the noise, so each is scaled by `f`.
+    pub fn scaled(&self, f: f64) -> Result<NoiseModel> {
+        if !(f.is_finite() && f > 0.0) {
+            return Err(KoopError::InvalidArgument(format!(
+                "the noise scale factor must be finite and > 0, got {f}"
+            )));
+        }
+        let mut spec = self.spec();
+        for (_, v) in spec.params.iter_mut() {
+            if let SpecValue::Array { data, .. } = v {
+                data.iter_mut().for_each(|x| *x *= f);
+            }
+        }
+        NoiseModel::from_spec(&spec)
+    }
+
+    /// `prod(shape)` independent draws (each of `nx()` values) from the stream keyed by `seed`:
+    /// returns the shape of the result (`shape + [nx]`) and its row-major values. The same seed
+    /// gives the same draws.
+    pub fn sample(&self, shape: &[i64], seed: u64) -> Result<(Vec<usize>, Vec<f64>)> {
+        if shape.iter().any(|&s| s < 0) {
+            return Err(KoopError::InvalidArgument(format!(
+                "sample shape must be non-negative, got {shape:?}"
+            )));
+        }
+        let nx = self.nx();
+        let mut dims: Vec<usize> = shape.iter().map(|&s| s as usize).collect();
+        dims.push(nx);
+        let len = dims
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .ok_or_else(|| {
+                KoopError::ResourceLimit(format!("sample shape {shape:?} is too large"))
+            })?;
+        crate::guard::check(
+            "the noise draws",
+            crate::guard::f64_bytes(&[len]),
+            "the sample shape",
+            "",
+        )?;
+        let mut out = crate::guard::try_vec(len, 0.0, "the noise draws")?;
+        let zero = vec![0.0; nx];
+        let mut rng = Stream::new(seed, &[]);
+        for row in out.chunks_exact_mut(nx.max(1)) {
+            self.centered_draw(&mut rng, &zero, row);
+        }
+        Ok((dims, out))
+    }
+
     pub fn validate(&self, nx: usize) -> Result<()> {
         let fail = |m: String| Err(KoopError::InvalidArgument(m));
         match self {
@@ -44,6 +302,18 @@ impl NoiseModel {
                     return fail("gaussian noise needs std >= 0".into());
                 }
             }
+            NoiseModel::Laplace { mean, scale } => {
+                if mean.len() != nx || scale.len() != nx {
+                    return fail(format!(
+                        "laplace noise needs mean and scale of length nx = {nx}"
+                    ));
+                }
+                check_finite("noise mean", mean.iter().copied())?;
+                check_finite("noise scale", scale.iter().copied())?;
+                if scale.iter().any(|&b| b <= 0.0) {
+                    return fail("laplace noise needs scale > 0".into());
+                }
+            }
             NoiseModel::Samples { rows, nx: n } => {
                 if *n != nx || rows.is_empty() || rows.len() % nx != 0 {
                     return fail(format!(
@@ -55,7 +325,6 @@ impl NoiseModel {
         }
         Ok(())
     }
-
     /// Refuses (`Unsupported`) sampled noise whose columns are visibly correlated: the
     /// deconvolved estimator needs noise independent across coordinates (it uses each column's
     /// marginal). A sample correlation counts as visible above `max(0.05, 4 / sqrt(S))`, four
@@ -87,7 +356,7 @@ impl NoiseModel {
     pub fn nx(&self) -> usize {
         match self {
             NoiseModel::Uniform { low, .. } => low.len(),
-            NoiseModel::Gaussian { mean, .. } => mean.len(),
+            NoiseModel::Gaussian { mean, .. } | NoiseModel::Laplace { mean, .. } => mean.len(),
             NoiseModel::Samples { nx, .. } => *nx,
         }
     }
@@ -100,7 +369,7 @@ impl NoiseModel {
                 .zip(high)
                 .map(|(l, h)| 0.5 * l + 0.5 * h)
                 .collect(),
-            NoiseModel::Gaussian { mean, .. } => mean.clone(),
+            NoiseModel::Gaussian { mean, .. } | NoiseModel::Laplace { mean, .. } => mean.clone(),
             NoiseModel::Samples { rows, nx } => {
                 let n = rows.len() / nx;
                 (0..*nx)
@@ -124,6 +393,13 @@ impl NoiseModel {
             NoiseModel::Gaussian { std, .. } => {
                 Mat::from_fn(nx, nx, |i, j| if i == j { std[i] * std[i] } else { 0.0 })
             }
+            NoiseModel::Laplace { scale, .. } => Mat::from_fn(nx, nx, |i, j| {
+                if i == j {
+                    2.0 * scale[i] * scale[i]
+                } else {
+                    0.0
+                }
+            }),
             NoiseModel::Samples { rows, .. } => {
                 let n = rows.len() / nx;
                 let mu = self.mean();
@@ -138,7 +414,8 @@ impl NoiseModel {
         }
     }
 
-    /// Writes one draw minus the mean (nx values) from the stream `rng`.
+    /// Writes one draw minus `mu` (nx values) from the stream `rng` (`mu` the mean: a centered
+    /// draw; `mu = 0`: a draw).
     pub fn centered_draw(&self, rng: &mut Stream, mu: &[f64], out: &mut [f64]) {
         match self {
             NoiseModel::Uniform { low, high } => {
@@ -146,15 +423,23 @@ impl NoiseModel {
                     out[i] = low[i] + (high[i] - low[i]) * rng.uniform() - mu[i];
                 }
             }
-            NoiseModel::Gaussian { std, .. } => {
+            NoiseModel::Gaussian { mean, std } => {
+                // (mean - mu) is exactly 0 for a centered draw.
                 let mut i = 0;
                 while i < out.len() {
                     let (a, b) = rng.normal_pair();
-                    out[i] = std[i] * a;
+                    out[i] = (mean[i] - mu[i]) + std[i] * a;
                     if i + 1 < out.len() {
-                        out[i + 1] = std[i + 1] * b;
+                        out[i + 1] = (mean[i + 1] - mu[i + 1]) + std[i + 1] * b;
                     }
                     i += 2;
+                }
+            }
+            NoiseModel::Laplace { mean, scale } => {
+                // The difference of two independent unit exponentials -ln(1 - u), u in [0, 1).
+                for i in 0..out.len() {
+                    let (a, b) = (rng.uniform(), rng.uniform());
+                    out[i] = (mean[i] - mu[i]) + scale[i] * ((-b).ln_1p() - (-a).ln_1p());
                 }
             }
             NoiseModel::Samples { rows, nx } => {
@@ -260,6 +545,8 @@ pub enum Marginal {
     Gaussian { mean: f64, std: f64 },
     /// The empirical distribution of `values` (each with weight `1 / len`).
     Samples { values: Vec<f64> },
+    /// Laplace with mean `mean` and scale `scale`.
+    Laplace { mean: f64, scale: f64 },
 }
 
 impl NoiseModel {
@@ -283,6 +570,10 @@ impl NoiseModel {
             NoiseModel::Samples { rows, nx } => Marginal::Samples {
                 values: rows.iter().skip(i).step_by(*nx).copied().collect(),
             },
+            NoiseModel::Laplace { mean, scale } => Marginal::Laplace {
+                mean: mean[i],
+                scale: scale[i],
+            },
         })
     }
 
@@ -295,11 +586,21 @@ impl NoiseModel {
 }
 
 impl Marginal {
+    /// The law's name, for messages ("uniform", "Gaussian", ...).
+    pub fn describe(&self) -> &'static str {
+        match self {
+            Marginal::Uniform { .. } => "uniform",
+            Marginal::Gaussian { .. } => "Gaussian",
+            Marginal::Samples { .. } => "given by samples",
+            Marginal::Laplace { .. } => "Laplace",
+        }
+    }
+
     /// `E[e]`.
     pub fn mean(&self) -> f64 {
         match self {
             Marginal::Uniform { low, high } => low + 0.5 * (high - low),
-            Marginal::Gaussian { mean, .. } => *mean,
+            Marginal::Gaussian { mean, .. } | Marginal::Laplace { mean, .. } => *mean,
             Marginal::Samples { values } => values.iter().sum::<f64>() / values.len() as f64,
         }
     }
@@ -321,6 +622,10 @@ impl Marginal {
                     values: values.iter().map(|v| v - m).collect(),
                 }
             }
+            Marginal::Laplace { scale, .. } => Marginal::Laplace {
+                mean: 0.0,
+                scale: *scale,
+            },
         }
     }
 
@@ -344,32 +649,23 @@ impl Marginal {
     /// Gauss-Legendre quadrature otherwise. Gaussian `N(m, s^2)`: `e^{ike}` tilts the law to
     /// `N(m + i k s^2, s^2)`, so `E[e^j e^{ike}] = phi(k) M_j` with `M_j = mu M_{j-1} + (j - 1)
     /// s^2 M_{j-2}`, `mu = m + i k s^2`, `phi(k) = exp(i k m - k^2 s^2 / 2)`. Samples: the
-    /// empirical means.
+    /// empirical means. Laplace, `e = m + x` with `x` of density `exp(-|x| / b) / (2 b)`:
+    /// `E[x^i e^{ikx}] = (i! b^i / 2) ((1 - i k b)^-(i+1) + (-1)^i (1 + i k b)^-(i+1))` (the two
+    /// half-lines), so `phi(k) = e^{ikm} / (1 + b^2 k^2)`, raw centered moments `i! b^i` for even
+    /// `i` and 0 for odd; then the binomial expansion around `m`.
     pub fn mixed_moments(&self, n: usize, k: f64) -> Vec<c64> {
         match self {
             Marginal::Uniform { low, high } => {
                 let d = 0.5 * (high - low);
                 let c = low + d;
-                let unit = unit_uniform_moments(n, k * d);
-                let shift = c64::new((k * c).cos(), (k * c).sin());
                 // d^i U_i, then the binomial expansion around the midpoint.
-                let mut scaled = unit;
+                let mut scaled = unit_uniform_moments(n, k * d);
                 let mut p = 1.0;
                 for u in scaled.iter_mut() {
                     *u *= p;
                     p *= d;
                 }
-                (0..=n)
-                    .map(|j| {
-                        let mut s = c64::new(0.0, 0.0);
-                        let mut binom = 1.0;
-                        for i in 0..=j {
-                            s += scaled[i] * (binom * c.powi((j - i) as i32));
-                            binom = binom * (j - i) as f64 / (i + 1) as f64;
-                        }
-                        shift * s
-                    })
-                    .collect()
+                shifted_moments(&scaled, c, k)
             }
             Marginal::Gaussian { mean, std } => {
                 let s2 = std * std;
@@ -385,6 +681,24 @@ impl Marginal {
                 }
                 m.into_iter().map(|v| phi * v).collect()
             }
+            Marginal::Laplace { mean, scale } => {
+                let one = c64::new(1.0, 0.0);
+                let (minus, plus) = (
+                    one / c64::new(1.0, -k * scale),
+                    one / c64::new(1.0, k * scale),
+                );
+                // x-moments: (i! b^i / 2) (minus^(i+1) + (-1)^i plus^(i+1)).
+                let mut centered = Vec::with_capacity(n + 1);
+                let (mut pm, mut pp, mut f) = (minus, plus, 0.5);
+                for i in 0..=n {
+                    let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+                    centered.push((pm + pp * sign) * f);
+                    pm *= minus;
+                    pp *= plus;
+                    f *= (i + 1) as f64 * scale;
+                }
+                shifted_moments(&centered, *mean, k)
+            }
             Marginal::Samples { values } => {
                 let mut m = vec![c64::new(0.0, 0.0); n + 1];
                 for &v in values {
@@ -399,6 +713,23 @@ impl Marginal {
             }
         }
     }
+}
+
+/// `E[(c + x)^j e^{ik(c + x)}]`, `j = 0..=n`, from `centered[i] = E[x^i e^{ikx}]`, by the
+/// binomial expansion around `c`.
+fn shifted_moments(centered: &[c64], c: f64, k: f64) -> Vec<c64> {
+    let shift = c64::new((k * c).cos(), (k * c).sin());
+    (0..centered.len())
+        .map(|j| {
+            let mut s = c64::new(0.0, 0.0);
+            let mut binom = 1.0;
+            for (i, &x) in centered.iter().enumerate().take(j + 1) {
+                s += x * (binom * c.powi((j - i) as i32));
+                binom = binom * (j - i) as f64 / (i + 1) as f64;
+            }
+            shift * s
+        })
+        .collect()
 }
 
 /// Quadrature nodes used for the unit-uniform moments where neither the series nor the
