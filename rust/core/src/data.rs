@@ -22,8 +22,13 @@ pub struct Data<'a> {
 /// Snapshot pairs per block. Blocks never cross a trajectory boundary, and partial sums are
 /// formed per fixed group of blocks and added in order, so results do not depend on thread count.
 pub const BLOCK_PAIRS: usize = 512;
-/// Blocks per parallel work item.
-pub const BLOCKS_PER_TASK: usize = 16;
+/// Blocks per parallel work item, at most (long trajectories: tasks of this many full blocks).
+pub const BLOCKS_PER_TASK: usize = 8;
+/// Snapshot pairs per parallel work item, at most: blocks are grouped by pairs, not by count, so
+/// that short trajectories (blocks of a few pairs) still make tasks of substantial work: every
+/// task allocates, and is added into the total, its own accumulator (two `Q x Q` sums in the
+/// fit), which at large `Q` costs as much as a few hundred rows of its products.
+pub const TASK_PAIRS: usize = BLOCKS_PER_TASK * BLOCK_PAIRS;
 
 /// A block of consecutive snapshot pairs `(z_m, z_m+1)`, `m = start .. start + pairs`, in one trajectory.
 #[derive(Clone, Copy, Debug)]
@@ -89,7 +94,8 @@ impl<'a> Data<'a> {
             .sum()
     }
 
-    /// The fixed list of blocks, grouped into tasks of `BLOCKS_PER_TASK`.
+    /// The fixed list of blocks, grouped in order into tasks of at most [`TASK_PAIRS`] pairs (a
+    /// task closes when the next block would not fit).
     pub fn tasks(&self) -> Vec<Vec<Block>> {
         let mut blocks = Vec::new();
         for (k, t) in self.trajectories.iter().enumerate() {
@@ -105,7 +111,19 @@ impl<'a> Data<'a> {
                 s += n;
             }
         }
-        blocks.chunks(BLOCKS_PER_TASK).map(|c| c.to_vec()).collect()
+        let mut tasks: Vec<Vec<Block>> = Vec::new();
+        let mut pairs = 0;
+        for b in blocks {
+            match tasks.last_mut() {
+                Some(t) if pairs + b.pairs <= TASK_PAIRS => t.push(b),
+                _ => {
+                    pairs = 0;
+                    tasks.push(vec![b]);
+                }
+            }
+            pairs += b.pairs;
+        }
+        tasks
     }
 
     /// Writes rows `start ..= start + pairs` of trajectory `k` as `z = [x, u]` into `z` (row-major).
@@ -124,5 +142,49 @@ impl<'a> Data<'a> {
                 z[r * nz + nx + i] = t.u[row * nu + i];
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tasks_cover_the_blocks_in_order_grouped_by_pairs() {
+        // Short trajectories (blocks of 3..60 pairs), one long one, and one without pairs.
+        let lens: Vec<usize> = (0..300)
+            .map(|k| 4 + (k * 37) % 58)
+            .chain([3 * BLOCK_PAIRS + 7, 1])
+            .collect();
+        let values: Vec<Vec<f64>> = lens.iter().map(|&n| vec![0.5; n]).collect();
+        let trajs = values
+            .iter()
+            .zip(&lens)
+            .map(|(x, &len)| Trajectory { x, u: &[], len })
+            .collect();
+        let data = Data::new(1, 0, trajs).unwrap();
+        let tasks = data.tasks();
+        let pairs = |t: &[Block]| t.iter().map(|b| b.pairs).sum::<usize>();
+        // Every pair once, in trajectory order, in blocks of at most BLOCK_PAIRS.
+        let flat: Vec<Block> = tasks.iter().flatten().copied().collect();
+        let mut next = (0, 0);
+        for b in &flat {
+            if (b.trajectory, b.start) != next {
+                assert_eq!(
+                    (b.start, b.trajectory > next.0),
+                    (0, true),
+                    "{b:?} after {next:?}"
+                );
+            }
+            assert!(b.pairs >= 1 && b.pairs <= BLOCK_PAIRS);
+            next = (b.trajectory, b.start + b.pairs);
+        }
+        assert_eq!(pairs(&flat), data.n_pairs());
+        // Tasks hold at most TASK_PAIRS pairs and close only when the next block would not fit.
+        for w in tasks.windows(2) {
+            assert!(pairs(&w[0]) <= TASK_PAIRS);
+            assert!(pairs(&w[0]) + w[1][0].pairs > TASK_PAIRS);
+        }
+        assert!(tasks.len() < flat.len() / BLOCKS_PER_TASK);
     }
 }

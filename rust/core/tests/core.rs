@@ -397,7 +397,7 @@ fn chunked_accumulation_merges_to_one_shot() {
 #[test]
 fn results_independent_of_thread_count() {
     let mut rng = Lcg(4);
-    // ~20000 pairs: three tasks of 16 blocks of 512 pairs, over three trajectories.
+    // ~20000 pairs over three trajectories: several tasks of up to TASK_PAIRS pairs.
     let trajs = vec![
         vdp_traj(9000, &mut rng),
         vdp_traj(6000, &mut rng),
