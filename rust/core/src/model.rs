@@ -412,11 +412,13 @@ impl FittedModel {
                 "coefficients must be {q} x {width} and out {rows} x {outputs}"
             )));
         }
-        let mut psi = vec![0.0; q];
-        for r in 0..rows {
-            d.eval(&z[r * nz..(r + 1) * nz], &mut psi, None, None);
-            apply_row(&psi, coef, width, &mut out[r * outputs..(r + 1) * outputs]);
-        }
+        rows_in_parallel(z, nz, out, outputs, |zc, oc| {
+            let mut psi = vec![0.0; q];
+            for (zr, or) in zc.chunks_exact(nz).zip(oc.chunks_exact_mut(outputs)) {
+                d.eval(zr, &mut psi, None, None);
+                apply_row(&psi, coef, width, or);
+            }
+        });
         check_finite(
             "the prediction (the state is too large for this model?)",
             out.iter().copied(),
@@ -474,16 +476,37 @@ impl FittedModel {
             )));
         }
         check_finite("features", psi.iter().copied())?;
-        for r in 0..rows {
-            apply_row(
-                &psi[r * q..(r + 1) * q],
-                coef,
-                width,
-                &mut out[r * outputs..(r + 1) * outputs],
-            );
-        }
+        rows_in_parallel(psi, q, out, outputs, |pc, oc| {
+            for (pr, or) in pc.chunks_exact(q).zip(oc.chunks_exact_mut(outputs)) {
+                apply_row(pr, coef, width, or);
+            }
+        });
         check_finite("the prediction", out.iter().copied())
     }
+}
+
+/// Rows per parallel work item of the bulk calls (predictions and prediction errors).
+const APPLY_CHUNK_ROWS: usize = 256;
+
+/// Runs `f` on matching chunks of input rows (`width_in` values each) and output rows
+/// (`width_out` each): on the calling thread for at most [`APPLY_CHUNK_ROWS`] rows (a single point
+/// must not pay for a trip through the thread pool), in parallel on rayon's pool above. Every row
+/// is computed the same way either way.
+fn rows_in_parallel<F>(input: &[f64], width_in: usize, out: &mut [f64], width_out: usize, f: F)
+where
+    F: Fn(&[f64], &mut [f64]) + Sync,
+{
+    use rayon::prelude::*;
+    if width_out == 0 || width_in == 0 {
+        return;
+    }
+    if out.len() / width_out <= APPLY_CHUNK_ROWS {
+        return f(input, out);
+    }
+    input
+        .par_chunks(APPLY_CHUNK_ROWS * width_in)
+        .zip(out.par_chunks_mut(APPLY_CHUNK_ROWS * width_out))
+        .for_each(|(i, o)| f(i, o));
 }
 
 /// `out = psi C[:, :out.len()]` for a row-major `C` of `width` columns: the online estimator's
