@@ -29,8 +29,9 @@ the unicycle data (nz = 5, 1000 trajectories, M = 50,000), Q = 26, 206, 806:
    precomputed features), target within 1.25x at Q = 806;
 7. the deconvolved fit (Gaussian noise, J = 20) against the plain fit, target within 3x at Q = 206;
 8. ``est.step_batch`` of 10,000 rows with 1 and 2 rayon threads (fresh subprocesses,
-   ``RAYON_NUM_THREADS``), and from 2 Python threads at once (the GIL is released), target
-   2 threads >= 1.6x one.
+   ``RAYON_NUM_THREADS``), and from 2 Python threads at once on the 2-thread pool (the GIL is
+   released; with a 1-thread pool both callers would queue on its one thread), target 2 threads
+   >= 1.6x one.
 """
 
 from __future__ import annotations
@@ -335,13 +336,13 @@ def large_dictionaries(reps: int) -> None:
         rbf_fit_case(n_centers, eps, reps)
     r1 = step_batch_rate(1, 1)
     r2 = step_batch_rate(2, 1)
-    r2c = step_batch_rate(1, 2)
+    r2c = step_batch_rate(2, 2)
     print(
         f"| 8. step_batch, 10,000 rows, Q=206, S=32: 2 rayon threads vs 1 (batches/s) | "
         f"{r2:.0f}/s | {r1:.0f}/s | {r2 / r1:.2f}x | >= 1.6x |"
     )
     print(
-        f"| 8b. same, 2 Python threads calling at once vs 1 (1 rayon thread each) | "
+        f"| 8b. same, 2 Python threads calling at once (2 rayon threads) vs 1 thread | "
         f"{r2c:.0f}/s | {r1:.0f}/s | {r2c / r1:.2f}x | >= 1.6x |"
     )
 
