@@ -25,8 +25,13 @@ pub struct Data<'a> {
 /// formed per fixed group of spans (a task) and added in order, so results do not depend on
 /// thread count.
 pub const SPAN_PAIRS: usize = 512;
-/// Spans per parallel work item (a task).
-pub const SPANS_PER_TASK: usize = 16;
+/// Spans per parallel work item, at most (long trajectories: tasks of this many full spans).
+pub const SPANS_PER_TASK: usize = 8;
+/// Snapshot pairs per parallel work item, at most: spans are grouped by pairs, not by count, so
+/// that short trajectories (spans of a few pairs) still make tasks of substantial work: every
+/// task allocates, and is added into the total, its own accumulator (two `Q x Q` sums in the
+/// fit), which at large `Q` costs as much as a few hundred rows of its products.
+pub const TASK_PAIRS: usize = SPANS_PER_TASK * SPAN_PAIRS;
 
 /// A span of consecutive snapshot pairs `(z_m, z_m+1)`, `m = start .. start + pairs`, in one trajectory.
 #[derive(Clone, Copy, Debug)]
@@ -92,7 +97,8 @@ impl<'a> Data<'a> {
             .sum()
     }
 
-    /// The fixed list of spans, grouped into tasks of `SPANS_PER_TASK`.
+    /// The fixed list of spans, grouped in order into tasks of at most [`TASK_PAIRS`] pairs (a
+    /// task closes when the next span would not fit).
     pub fn tasks(&self) -> Vec<Vec<Span>> {
         let mut spans = Vec::new();
         for (k, t) in self.trajectories.iter().enumerate() {
@@ -108,7 +114,19 @@ impl<'a> Data<'a> {
                 s += n;
             }
         }
-        spans.chunks(SPANS_PER_TASK).map(|c| c.to_vec()).collect()
+        let mut tasks: Vec<Vec<Span>> = Vec::new();
+        let mut pairs = 0;
+        for b in spans {
+            match tasks.last_mut() {
+                Some(t) if pairs + b.pairs <= TASK_PAIRS => t.push(b),
+                _ => {
+                    pairs = 0;
+                    tasks.push(vec![b]);
+                }
+            }
+            pairs += b.pairs;
+        }
+        tasks
     }
 
     /// Writes rows `start ..= start + pairs` of trajectory `k` as `z = [x, u]` into `z` (row-major).
@@ -127,5 +145,49 @@ impl<'a> Data<'a> {
                 z[r * nz + nx + i] = t.u[row * nu + i];
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tasks_cover_the_spans_in_order_grouped_by_pairs() {
+        // Short trajectories (spans of 3..60 pairs), one long one, and one without pairs.
+        let lens: Vec<usize> = (0..300)
+            .map(|k| 4 + (k * 37) % 58)
+            .chain([3 * SPAN_PAIRS + 7, 1])
+            .collect();
+        let values: Vec<Vec<f64>> = lens.iter().map(|&n| vec![0.5; n]).collect();
+        let trajs = values
+            .iter()
+            .zip(&lens)
+            .map(|(x, &len)| Trajectory { x, u: &[], len })
+            .collect();
+        let data = Data::new(1, 0, trajs).unwrap();
+        let tasks = data.tasks();
+        let pairs = |t: &[Span]| t.iter().map(|b| b.pairs).sum::<usize>();
+        // Every pair once, in trajectory order, in spans of at most SPAN_PAIRS.
+        let flat: Vec<Span> = tasks.iter().flatten().copied().collect();
+        let mut next = (0, 0);
+        for b in &flat {
+            if (b.trajectory, b.start) != next {
+                assert_eq!(
+                    (b.start, b.trajectory > next.0),
+                    (0, true),
+                    "{b:?} after {next:?}"
+                );
+            }
+            assert!(b.pairs >= 1 && b.pairs <= SPAN_PAIRS);
+            next = (b.trajectory, b.start + b.pairs);
+        }
+        assert_eq!(pairs(&flat), data.n_pairs());
+        // Tasks hold at most TASK_PAIRS pairs and close only when the next span would not fit.
+        for w in tasks.windows(2) {
+            assert!(pairs(&w[0]) <= TASK_PAIRS);
+            assert!(pairs(&w[0]) + w[1][0].pairs > TASK_PAIRS);
+        }
+        assert!(tasks.len() < flat.len() / SPANS_PER_TASK);
     }
 }
