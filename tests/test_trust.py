@@ -51,9 +51,14 @@ def _refiner(model, f, iters=200):
     )
 
 
+#: chi2_2(0.95) = -2 ln(0.05): the radius of the trust layer's test for two inputs.
+CRIT = -2.0 * np.log(0.05)
+
+
 def _brute_force(model, sens, data, x, u_o, target):
-    """The trust decision from its definition, with every member's refinement solved in full
-    (not one Newton step) and the support from numpy features of the training data."""
+    """The trust decision from its definition, with every jackknife member's refinement solved
+    in full (not one Newton step) on the leave-one-block-out fit itself, and the support from
+    numpy features of the training data. Returns (status, reason, u, u*, std, chi2)."""
     nx = model.nx_
     sel = model.selection_
     f = model.koopman_operator_[:, sel[:nx]] - sens.delta_koopman_[:, sel[:nx]]
@@ -68,31 +73,51 @@ def _brute_force(model, sens, data, x, u_o, target):
         inside &= bool(np.all((lo <= psi) & (psi <= hi)))
         s = psi @ f
     if not inside:
-        return "fallback", "support", u_o, u_star, None
-    members = sens.ensemble_
-    eps = 1.0 / np.sqrt(len(members) - 1)
-    dev = []
-    for m in members:
-        u_s = _refiner(model, f + eps * m[:, :nx]).refine(x, u_o, target)
-        dev.append((u_s - u_star) / eps)
-    std = np.sqrt(np.mean(np.square(dev), axis=0))
+        return "fallback", "support", u_o, u_star, None, None
+    jk = sens.deconvolution_.jackknife
+    n = len(jk)
+    delta = np.array([_refiner(model, k[:, sel[:nx]]).refine(x, u_o, target) - u_star for k in jk])
+    # jackknife variance + squared jackknife bias of u*
+    mean = delta.mean(axis=0)
+    var = (n - 1) / n * (delta - mean).T @ (delta - mean)
+    bias = (n - 1) * mean
+    mse = var + np.outer(bias, bias)
     d = u_star - u_o
-    keep = np.maximum(np.abs(d) - 2 * std, 0)
-    if np.all(keep == 0):
-        return "fallback", "band", u_o, u_star, std
-    return "shrunk", "band", u_o + np.sign(d) * keep, u_star, std
+    chi2 = float(d @ np.linalg.solve(mse, d))
+    std = np.sqrt(np.diag(mse))
+    keep = max(0.0, 1.0 - np.sqrt(CRIT / chi2))
+    if keep == 0:
+        return "fallback", "band", u_o, u_star, std, chi2
+    return "shrunk", "band", u_o + keep * d, u_star, std, chi2
+
+
+def _case(data, c):
+    X, U = data
+    noise = kf.paper_uniform(c, [1.0, 2.0, 0.0])
+    noisy = kf.EDMDc(UNICYCLE).fit(kf.add_noise(X, noise, rng=2), U)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return noisy, kf.NoiseSensitivity(noisy, noise)
 
 
 def test_trust_decision_matches_a_brute_force_reference(data, noisy_case):
-    noisy, sens = noisy_case
-    assert sens.band_ == "jackknife" and sens.n_dropped_ == 0
-    ctrl = KoopmanController(noisy, sens, weights=W, rho=RHO, bounds=BOUNDS)
-    assert ctrl.layer.n_members == len(sens.ensemble_) and ctrl.layer.model_fallback is None
+    # c = 0.1: some refinements beyond their error's radius (shrunk); c = 0.5: none (fallback)
     statuses = set()
+    compared = 0
+    for noisy, sens in (_case(data, 0.1), noisy_case):
+        assert sens.band_ == "jackknife" and sens.n_dropped_ == 0
+        ctrl = KoopmanController(noisy, sens, weights=W, rho=RHO, bounds=BOUNDS)
+        assert ctrl.layer.n_members == len(sens.ensemble_) and ctrl.layer.model_fallback is None
+        compared += _compare(ctrl, noisy, sens, data, statuses)
+    assert compared >= 20
+    assert "shrunk" in statuses and "fallback" in statuses
+
+
+def _compare(ctrl, noisy, sens, data, statuses) -> int:
     compared = 0
     for x, u_o, t in _points(noisy, sens):
         got = ctrl.layer_step(x, u_o, t)
-        status, reason, u_bf, u_star, std = _brute_force(noisy, sens, data, x, u_o, t)
+        status, reason, u_bf, u_star, std, chi2 = _brute_force(noisy, sens, data, x, u_o, t)
         np.testing.assert_allclose(got.refined, u_star, atol=1e-8)
         statuses.add(got.status)
         if std is None:
@@ -100,17 +125,28 @@ def test_trust_decision_matches_a_brute_force_reference(data, noisy_case):
             np.testing.assert_array_equal(got.u, u_o)
             continue
         # One Newton step per member against the full solve: equal to first order in the
-        # members' deviation (within 10-20 % here; a wrong scaling of the jackknife members
-        # would be off by sqrt(J - 1) = 4.4).
-        np.testing.assert_allclose(got.std, std, rtol=0.25, atol=1e-6)
-        margin = np.abs(np.abs(u_star - u_o) - 2 * std)
-        if np.all(margin > 0.5 * std + 1e-9):
-            assert (got.status, got.reason) == (status, reason), (got, status, std)
-            np.testing.assert_allclose(got.u, u_bf, atol=0.5 * float(std.max()) + 1e-9)
+        # members' deviation (within 6 % here; a wrong scaling of the jackknife spread would
+        # be off by sqrt(J - 1) = 4.4, a missing bias term by more where it matters).
+        np.testing.assert_allclose(got.std, std, rtol=0.1, atol=1e-6)
+        d = u_star - u_o
+        if got.status == "fallback":
+            np.testing.assert_array_equal(got.u, u_o)
+        else:
+            # the applied input lies on the segment from u_o to u*
+            keep = float((got.u - u_o) @ d / (d @ d))
+            np.testing.assert_allclose(got.u, u_o + keep * d, atol=1e-12)
+            assert 0 < keep <= 1
+        # Away from the radius (chi2 off by up to the std's 10 % squared), the same decision,
+        # and the share kept within what that uncertainty of chi2 allows.
+        if chi2 > 1.25 * CRIT or chi2 < CRIT / 1.25:
+            assert (got.status, got.reason) == (status, reason), (got, status, chi2)
+            if status == "shrunk":
+                lo_keep = 1 - np.sqrt(1.25 * CRIT / chi2)
+                hi_keep = 1 - np.sqrt(CRIT / (1.25 * chi2))
+                assert max(lo_keep, 0) - 1e-12 <= keep <= hi_keep + 1e-12, (keep, chi2)
             compared += 1
         assert got.converged and got.iterations < 20
-    assert compared >= 10
-    assert "shrunk" in statuses or "fallback" in statuses
+    return compared
 
 
 def test_support_and_numerical_fallbacks_apply_u_o_exactly(noisy_case):
@@ -186,9 +222,11 @@ def test_trust_equals_plain_where_the_band_is_zero():
             bare.layer_step(x, u_o, t),
         )
         assert b.status == "trusted" and b.reason is None
-        assert a.status in ("trusted", "shrunk") and a.reason in (None, "band")
-        # "Zero" is the rounding of the deconvolved moments (dK ~ 1e-9 here).
+        # "Zero" is the rounding of the deconvolved moments (dK ~ 1e-9 here): against a band of
+        # that size every refinement but one of the same size is significant.
         assert np.all(a.std < 1e-7)
+        if np.abs(b.u - u_o).max() > 1e-6:
+            assert a.status in ("trusted", "shrunk") and a.reason in (None, "band")
         np.testing.assert_allclose(a.u, b.u, atol=1e-6)
         np.testing.assert_allclose(b.u, c.u, atol=1e-6)
 

@@ -17,9 +17,11 @@ Two layers, one command per hold (0.1 s):
    second derivatives propagated through the rollout), one call per step; only the first hold
    of ``u_hat`` is applied, the next step solves again.
 3. the trust layer (``trust="band"``, the default with a ``NoiseSensitivity``) decides how much
-   of the refinement to apply: per input, the refinement ``u_hat - u_o`` is soft-thresholded at
-   two standard deviations of the band members' own refinements; the layer falls back to
-   ``u_o`` where the rollout leaves the training data's feature range, or for a deconvolved
+   of the refinement to apply: the refinement ``d = u_hat - u_o`` is measured against its error
+   from the band (the jackknife's variance plus its squared bias, from the leave-one-block-out
+   models' own refinements), ``chi2 = d^T M^+ d``, and shortened by the 95 % radius of the
+   chi-square distribution (``u = u_o + max(0, 1 - sqrt(chi2_nu(0.95) / chi2)) d``: what its own
+   error explains is not applied); the layer falls back to ``u_o`` where the rollout leaves the training data's feature range, or for a deconvolved
    estimate whose Gram matrix lost directions. Each step reports what it applied and why
    (:class:`koopfast._core.LayerStep`; :class:`Trajectory` records it).
 
@@ -96,8 +98,8 @@ class KoopmanController:
         Command hold [s] (the sampling period of the references the controller accepts).
     trust : "band" or None, default "band"
         With a ``NoiseSensitivity`` correction: ``"band"`` applies the refinement only as far as
-        the correction's uncertainty allows (soft threshold at two standard deviations of the
-        band members' refinements; fallback to ``u_o`` where the rollout leaves the training
+        the correction's uncertainty allows (the refinement shortened by the 95 % radius of its
+        error, from the band members' refinements; fallback to ``u_o`` where the rollout leaves the training
         data's feature range or where the deconvolved Gram matrix lost directions; see
         :mod:`koopfast` ``trust`` in the core); ``None`` is the paper's plain correction. Without
         a correction (or with an ``OnlineEstimator``) there is nothing to gate: the plain layer.

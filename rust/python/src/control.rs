@@ -1,7 +1,9 @@
-//! Bindings of the control refinement: `KoopmanRefiner.refine(x, u_o, target) -> u_hat`, one call
-//! per control step, allocating only the returned array. The refiner's scratch buffers sit behind
-//! a mutex, so the object is shared safely by several Python threads (each call locks it for the
-//! few microseconds of the solve, with the GIL released).
+//! Bindings of the Koopman layer: `KoopmanRefiner.refine(x, u_o, target) -> u_hat` (the plain layer
+//! of a given `F`) and `KoopmanLayer.step` (the layer built from a model and its correction), one
+//! call per control step, allocating only the returned arrays. Both wrap the core's
+//! `KoopmanLayer` in one [`Shared`] cell: its scratch buffers sit behind a mutex, so an object is
+//! shared safely by several Python threads (each call locks it for the solve, with the GIL
+//! released).
 
 use std::sync::{Mutex, MutexGuard};
 
@@ -23,11 +25,100 @@ fn vec1<'a>(a: &'a PyReadonlyArray1<'_, f64>, what: &str) -> PyResult<&'a [f64]>
 
 type StateAndJacobian<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray2<f64>>);
 
-struct State {
-    inner: KoopmanRefiner,
-    iterations: usize,
-    cost: f64,
-    converged: bool,
+/// `bounds` (nu, 2) as `[lo, hi]` rows, split into `lo` and `hi`.
+fn bound_columns(bounds: &PyReadonlyArray2<'_, f64>) -> PyResult<(Vec<f64>, Vec<f64>)> {
+    let b = bounds.shape();
+    if b[1] != 2 {
+        return Err(crate::ShapeError::new_err(format!(
+            "bounds must be (nu, 2) rows [lo, hi], got shape {b:?}"
+        )));
+    }
+    let bs = slice2(bounds, "bounds")?;
+    Ok((
+        bs.iter().step_by(2).copied().collect(),
+        bs.iter().skip(1).step_by(2).copied().collect(),
+    ))
+}
+
+/// The core layer behind both Python classes (`KoopmanRefiner` is the plain layer of a given
+/// `F`, `KoopmanLayer` the one built from a model and its correction): a mutex around the layer
+/// and its last step, and the calls both expose.
+struct Shared {
+    cell: Mutex<Cell>,
+    nx: usize,
+    nu: usize,
+    horizon: usize,
+}
+
+struct Cell {
+    layer: KoopmanLayer,
+    last: Option<LayerStep>,
+}
+
+impl Shared {
+    fn new(layer: KoopmanLayer) -> Self {
+        Shared {
+            nx: layer.nx(),
+            nu: layer.nu(),
+            horizon: layer.horizon(),
+            cell: Mutex::new(Cell { layer, last: None }),
+        }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Cell> {
+        // A panic inside a solve (a bug, reported as such by `run`) leaves only scratch buffers
+        // behind, which every call overwrites: the poisoned state is safe to reuse.
+        self.cell.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// One layer step: (applied u, refined u*, std, report), all nu.
+    fn step(
+        &self,
+        py: Python<'_>,
+        x: &PyReadonlyArray1<'_, f64>,
+        u_o: &PyReadonlyArray1<'_, f64>,
+        target: &PyReadonlyArray1<'_, f64>,
+    ) -> PyResult<PyLayerStep> {
+        let (xs, us, ts) = (vec1(x, "x")?, vec1(u_o, "u_o")?, vec1(target, "target")?);
+        let nu = self.nu;
+        let (mut u, mut refined, mut std) = (vec![0.0; nu], vec![0.0; nu], vec![0.0; nu]);
+        let step = run(py, || {
+            let mut c = self.lock();
+            let s = c.layer.step(xs, us, ts, &mut u, &mut refined, &mut std)?;
+            c.last = Some(s);
+            Ok(s)
+        })?;
+        Ok(PyLayerStep {
+            u,
+            refined,
+            std,
+            step,
+        })
+    }
+
+    /// The (corrected) model's `x^(H)` (nx) after holding `u` from `x`, with `d x^(H) / d u`
+    /// (nx x nu, row-major) if `jacobian`.
+    fn rollout(
+        &self,
+        py: Python<'_>,
+        x: &PyReadonlyArray1<'_, f64>,
+        u: &PyReadonlyArray1<'_, f64>,
+        jacobian: bool,
+    ) -> PyResult<(Vec<f64>, Vec<f64>)> {
+        let (xs, us) = (vec1(x, "x")?, vec1(u, "u")?);
+        let mut out = vec![0.0; self.nx];
+        let mut jac = vec![0.0; if jacobian { self.nx * self.nu } else { 0 }];
+        run(py, || {
+            let j = jacobian.then_some(&mut jac[..]);
+            self.lock().layer.refiner_mut().rollout(xs, us, &mut out, j)
+        })?;
+        Ok((out, jac))
+    }
+
+    /// The last step's report (by any thread), or None before the first.
+    fn last(&self) -> Option<LayerStep> {
+        self.lock().last
+    }
 }
 
 /// The Koopman layer of the hierarchical controller: the input `u`, held for `horizon` holds,
@@ -39,18 +130,7 @@ struct State {
 /// `F` (Q, nx), `weights` (nx,), `rho` (nu,), `bounds` (nu, 2) as `[lo, hi]` rows.
 #[pyclass(module = "koopfast._core", name = "KoopmanRefiner", frozen)]
 pub(crate) struct PyRefiner {
-    state: Mutex<State>,
-    nx: usize,
-    nu: usize,
-    horizon: usize,
-}
-
-impl PyRefiner {
-    fn lock(&self) -> MutexGuard<'_, State> {
-        // A panic inside a solve (a bug, reported as such by `run`) leaves only scratch buffers
-        // behind, which every call overwrites: the poisoned state is safe to reuse.
-        self.state.lock().unwrap_or_else(|e| e.into_inner())
-    }
+    shared: Shared,
 }
 
 #[pymethods]
@@ -76,15 +156,7 @@ impl PyRefiner {
             )));
         }
         let fs = slice2(&f, "F")?;
-        let b = bounds.shape();
-        if b[1] != 2 {
-            return Err(crate::ShapeError::new_err(format!(
-                "bounds must be (nu, 2) rows [lo, hi], got shape {b:?}"
-            )));
-        }
-        let bs = slice2(&bounds, "bounds")?;
-        let lo: Vec<f64> = bs.iter().step_by(2).copied().collect();
-        let hi: Vec<f64> = bs.iter().skip(1).step_by(2).copied().collect();
+        let (lo, hi) = bound_columns(&bounds)?;
         let inner = KoopmanRefiner::new(
             dictionary.inner.clone(),
             fs,
@@ -97,17 +169,8 @@ impl PyRefiner {
             iters,
         )
         .map_err(crate::to_py)?;
-        let nu = inner.nu();
         Ok(PyRefiner {
-            state: Mutex::new(State {
-                inner,
-                iterations: 0,
-                cost: f64::NAN,
-                converged: false,
-            }),
-            nx,
-            nu,
-            horizon,
+            shared: Shared::new(KoopmanLayer::plain(inner)),
         })
     }
 
@@ -119,21 +182,8 @@ impl PyRefiner {
         u_o: PyReadonlyArray1<'py, f64>,
         target: PyReadonlyArray1<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let (xs, us, ts) = (vec1(&x, "x")?, vec1(&u_o, "u_o")?, vec1(&target, "target")?);
-        let out = PyArray1::<f64>::zeros(py, self.nu, false);
-        {
-            let mut rw = out.readwrite();
-            let u = rw.as_slice_mut()?;
-            run(py, || {
-                let mut st = self.lock();
-                let info = st.inner.refine(xs, us, ts, u)?;
-                st.iterations = info.iterations;
-                st.cost = info.cost;
-                st.converged = info.converged;
-                Ok(())
-            })?;
-        }
-        Ok(out)
+        let s = self.shared.step(py, &x, &u_o, &target)?;
+        Ok(PyArray1::from_vec(py, s.u))
     }
 
     /// The model's state after holding `u` (nu,) for `horizon` holds from `x` (nx,): (nx,).
@@ -143,14 +193,8 @@ impl PyRefiner {
         x: PyReadonlyArray1<'py, f64>,
         u: PyReadonlyArray1<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let (xs, us) = (vec1(&x, "x")?, vec1(&u, "u")?);
-        let out = PyArray1::<f64>::zeros(py, self.nx, false);
-        {
-            let mut rw = out.readwrite();
-            let o = rw.as_slice_mut()?;
-            run(py, || self.lock().inner.rollout(xs, us, o, None))?;
-        }
-        Ok(out)
+        let (out, _) = self.shared.rollout(py, &x, &u, false)?;
+        Ok(PyArray1::from_vec(py, out))
     }
 
     /// The rollout `x^(H)` (nx,) and its Jacobian `d x^(H) / d u` (nx, nu).
@@ -160,50 +204,43 @@ impl PyRefiner {
         x: PyReadonlyArray1<'py, f64>,
         u: PyReadonlyArray1<'py, f64>,
     ) -> PyResult<StateAndJacobian<'py>> {
-        let (xs, us) = (vec1(&x, "x")?, vec1(&u, "u")?);
-        let out = PyArray1::<f64>::zeros(py, self.nx, false);
-        let jac = PyArray2::<f64>::zeros(py, [self.nx, self.nu], false);
-        {
-            let (mut rw, mut rj) = (out.readwrite(), jac.readwrite());
-            let o = rw.as_slice_mut()?;
-            let j = rj.as_slice_mut()?;
-            run(py, || self.lock().inner.rollout(xs, us, o, Some(j)))?;
-        }
-        Ok((out, jac))
+        let (out, jac) = self.shared.rollout(py, &x, &u, true)?;
+        let jac = PyArray1::from_vec(py, jac).reshape([self.shared.nx, self.shared.nu])?;
+        Ok((PyArray1::from_vec(py, out), jac))
     }
 
     /// Whether the last `refine` (by any thread) converged (not stopped by the iteration cap or
     /// a failed line search).
     #[getter]
     fn last_converged(&self) -> bool {
-        self.lock().converged
+        self.shared.last().is_some_and(|s| s.converged)
     }
 
     /// Newton iterations of the last `refine` (by any thread).
     #[getter]
     fn last_iterations(&self) -> usize {
-        self.lock().iterations
+        self.shared.last().map_or(0, |s| s.iterations)
     }
 
     /// Cost at the input returned by the last `refine` (by any thread).
     #[getter]
     fn last_cost(&self) -> f64 {
-        self.lock().cost
+        self.shared.last().map_or(f64::NAN, |s| s.cost)
     }
 
     #[getter]
     fn nx(&self) -> usize {
-        self.nx
+        self.shared.nx
     }
 
     #[getter]
     fn nu(&self) -> usize {
-        self.nu
+        self.shared.nu
     }
 
     #[getter]
     fn horizon(&self) -> usize {
-        self.horizon
+        self.shared.horizon
     }
 }
 
@@ -280,10 +317,7 @@ impl PyLayerStep {
 /// (`F = (K - dK) B`), with the trust checks (`trust='band'`) or without (`None`).
 #[pyclass(module = "koopfast._core", name = "KoopmanLayer", frozen)]
 pub(crate) struct PyKoopmanLayer {
-    inner: Mutex<KoopmanLayer>,
-    nx: usize,
-    nu: usize,
-    horizon: usize,
+    shared: Shared,
     trust: Trust,
     n_members: usize,
     model_fallback: Option<String>,
@@ -306,15 +340,7 @@ impl PyKoopmanLayer {
         iters: i64,
         trust: Option<&str>,
     ) -> PyResult<Self> {
-        let b = bounds.shape();
-        if b[1] != 2 {
-            return Err(crate::ShapeError::new_err(format!(
-                "bounds must be (nu, 2) rows [lo, hi], got shape {b:?}"
-            )));
-        }
-        let bs = slice2(&bounds, "bounds")?;
-        let lo: Vec<f64> = bs.iter().step_by(2).copied().collect();
-        let hi: Vec<f64> = bs.iter().skip(1).step_by(2).copied().collect();
+        let (lo, hi) = bound_columns(&bounds)?;
         let (w, r) = (vec1(&weights, "weights")?, vec1(&rho, "rho")?);
         let m = model.inner.clone();
         let corr = correction.as_ref().map(|c| c.core());
@@ -331,14 +357,11 @@ impl PyKoopmanLayer {
             KoopmanLayer::new(&m, corr, &opts)
         })?;
         Ok(PyKoopmanLayer {
-            nx: layer.nx(),
-            nu: layer.nu(),
-            horizon: layer.horizon(),
             trust: layer.trust(),
             n_members: layer.n_members(),
             model_fallback: layer.model_fallback().map(str::to_string),
             support: layer.support().map(|(a, b)| (a.to_vec(), b.to_vec())),
-            inner: Mutex::new(layer),
+            shared: Shared::new(layer),
         })
     }
 
@@ -351,19 +374,7 @@ impl PyKoopmanLayer {
         u_o: PyReadonlyArray1<'_, f64>,
         target: PyReadonlyArray1<'_, f64>,
     ) -> PyResult<PyLayerStep> {
-        let (xs, us, ts) = (vec1(&x, "x")?, vec1(&u_o, "u_o")?, vec1(&target, "target")?);
-        let nu = self.nu;
-        let (mut u, mut refined, mut std) = (vec![0.0; nu], vec![0.0; nu], vec![0.0; nu]);
-        let step = run(py, || {
-            let mut l = self.inner.lock().unwrap_or_else(|e| e.into_inner());
-            l.step(xs, us, ts, &mut u, &mut refined, &mut std)
-        })?;
-        Ok(PyLayerStep {
-            u,
-            refined,
-            std,
-            step,
-        })
+        self.shared.step(py, &x, &u_o, &target)
     }
 
     /// The (corrected) model's state after holding `u` (nu,) for `horizon` holds from `x`.
@@ -373,12 +384,7 @@ impl PyKoopmanLayer {
         x: PyReadonlyArray1<'py, f64>,
         u: PyReadonlyArray1<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let (xs, us) = (vec1(&x, "x")?, vec1(&u, "u")?);
-        let mut out = vec![0.0; self.nx];
-        run(py, || {
-            let mut l = self.inner.lock().unwrap_or_else(|e| e.into_inner());
-            l.refiner_mut().rollout(xs, us, &mut out, None)
-        })?;
+        let (out, _) = self.shared.rollout(py, &x, &u, false)?;
         Ok(PyArray1::from_vec(py, out))
     }
 
@@ -409,15 +415,15 @@ impl PyKoopmanLayer {
     }
     #[getter]
     fn nx(&self) -> usize {
-        self.nx
+        self.shared.nx
     }
     #[getter]
     fn nu(&self) -> usize {
-        self.nu
+        self.shared.nu
     }
     #[getter]
     fn horizon(&self) -> usize {
-        self.horizon
+        self.shared.horizon
     }
 }
 
