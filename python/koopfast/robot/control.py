@@ -21,8 +21,9 @@ Two layers, one command per hold (0.1 s):
    from the band (the jackknife's variance plus its squared bias, from the leave-one-block-out
    models' own refinements), ``chi2 = d^T M^+ d``, and shortened by the 95 % radius of the
    chi-square distribution (``u = u_o + max(0, 1 - sqrt(chi2_nu(0.95) / chi2)) d``: what its own
-   error explains is not applied); the layer falls back to ``u_o`` where the rollout leaves the training data's feature range, or for a deconvolved
-   estimate whose Gram matrix lost directions. Each step reports what it applied and why
+   error explains is not applied); the layer falls back to ``u_o`` where the rollout leaves the
+   training data's feature range, or for a deconvolved estimate whose Gram matrix lost
+   directions. Each step reports what it applied and why
    (:class:`koopfast._core.LayerStep`; :class:`Trajectory` records it).
 
 Defaults, and why: position-only weights ``(1, 1, 0)``, because a heading term competes with the
@@ -99,8 +100,8 @@ class KoopmanController:
     trust : "band" or None, default "band"
         With a ``NoiseSensitivity`` correction: ``"band"`` applies the refinement only as far as
         the correction's uncertainty allows (the refinement shortened by the 95 % radius of its
-        error, from the band members' refinements; fallback to ``u_o`` where the rollout leaves the training
-        data's feature range or where the deconvolved Gram matrix lost directions; see
+        error, from the band members' refinements; fallback to ``u_o`` where the rollout leaves
+        the training data's feature range or where the deconvolved Gram matrix lost directions; see
         :mod:`koopfast` ``trust`` in the core); ``None`` is the paper's plain correction. Without
         a correction (or with an ``OnlineEstimator``) there is nothing to gate: the plain layer.
     name : str, optional

@@ -605,7 +605,7 @@ fn whitened_norm2(m: &[f64], d: &[f64], ldl: &mut [f64], y: &mut [f64]) -> f64 {
             yj -= ldl[j * nu + k] * y[k];
         }
         y[j] = yj;
-        let zero = !(dj > tiny);
+        let zero = dj.is_nan() || dj <= tiny;
         ldl[j * nu + j] = if zero { 0.0 } else { dj };
         if zero {
             if yj.abs() > 1e-9 * dscale {
