@@ -361,3 +361,80 @@ def test_bag_incomplete_error_pickles():
         5,
     )
     assert str(back) == str(e)
+
+
+# -- Round 2: one home per rule, state in the core ------------------------------------------------
+def test_delta_koopman_shape_is_the_cores_rule_for_both_dictionaries(vdp):
+    """The shape of ``delta_koopman`` is checked once (``FittedModel::selected_columns``), for a
+    built-in dictionary and for a user one (whose features Python evaluates) alike."""
+    X, U = vdp
+
+    def feats(Z):
+        T, nz = Z.shape
+        jac = np.zeros((T, 1 + 2 * nz, nz))
+        for i in range(nz):
+            jac[:, 1 + i, i] = 1.0
+            jac[:, 1 + nz + i, i] = 2 * Z[:, i]
+        return np.hstack([np.ones((T, 1)), Z, Z**2]), jac
+
+    built_in = kf.EDMDc(kf.Polynomial(2)).fit(X, U)  # Q = 10
+    custom = kf.EDMDc(kf.CustomDictionary(feats, selection=[1, 2, 3])).fit(X, U)  # Q = 7
+    for m, q in ((built_in, 10), (custom, 7)):
+        with pytest.raises(
+            kf.ShapeError, match=rf"delta_koopman must be \({q}, {q}\), got \(3, 3\)"
+        ):
+            m.prediction_error(X[:2], U[:2], np.zeros((3, 3)))
+        # The right shape: Psi(z) dK B[:, :nx], against numpy.
+        dk = np.random.default_rng(0).normal(size=(q, q))
+        want = m.transform(X[:5], U[:5]) @ dk[:, m.selection_[:2]]
+        np.testing.assert_allclose(m.prediction_error(X[:5], U[:5], dk), want, rtol=1e-12)
+    # A user dictionary's own prediction goes through the same core product.
+    want = custom.transform(X[:5], U[:5]) @ custom.koopman_operator_[:, [1, 2]]
+    np.testing.assert_allclose(custom.predict(X[:5], U[:5]), want, rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [({"rcond": 1.5}, r"rcond must be in \[0, 1\)"), ({"alpha": -1.0}, "alpha must be a positive")],
+)
+def test_accumulators_refuse_a_bad_regularization_at_once(kw, match):
+    """The core's rule, called when the accumulator is built (not only at to_model)."""
+    with pytest.raises(kf.KoopfastError, match=match):
+        kf.GramAccumulator(kf.EDMDc(kf.Polynomial(2), **kw), 2, 1)
+    with pytest.raises(kf.KoopfastError, match=match):
+        kf.DeconvolvedAccumulator(kf.DeconvolvedEDMDc(kf.Polynomial(2), NOISE, **kw), 2, 1)
+    with pytest.raises(TypeError, match="rcond must be a real number"):
+        kf.EDMDc(kf.Polynomial(2), rcond=True).fit(np.zeros((5, 2)), np.zeros((5, 1)))
+
+
+def test_estimator_name_is_checked_by_the_core_before_any_work(vdp):
+    X, U = vdp
+    m = kf.EDMDc(kf.Polynomial(2)).fit(X, U)
+    with pytest.raises(kf.KoopfastError, match="estimator must be one of 'deconvolved'"):
+        _quick(lambda: kf.NoiseSensitivity(m, "estimate", estimator="third_order"), 1.0)
+    with pytest.raises(TypeError, match="estimator must be a string"):
+        kf.NoiseSensitivity(m, NOISE, estimator=2)
+
+
+def test_gram_accumulator_state_is_the_cores(vdp):
+    """The core accumulator owns its dictionary and layout; its pickled state round-trips, a
+    state without an identity (older) takes its dictionary's, one of another layout is refused."""
+    X, U = vdp
+    acc = kf.GramAccumulator(kf.EDMDc(kf.Polynomial(2)), 2, 1).add(X, U)
+    fn, args = acc._acc.__reduce__()
+    dictionary, nx, nu, g, a, n, identity = args
+    assert (nx, nu, n) == (2, 1, len(X) - 1) and identity is not None
+    back = pickle.loads(pickle.dumps(acc))
+    np.testing.assert_array_equal(
+        back.to_model().koopman_operator_, acc.to_model().koopman_operator_
+    )
+    older = fn(dictionary, nx, nu, g, a, n, None)
+    older.merge(acc._acc)
+    assert older.n_pairs == 2 * n
+    with pytest.raises(kf.KoopfastError, match="nx = 1 vs 2"):
+        fn(dictionary, 1, 2, g, a, n, identity)
+    with pytest.raises(kf.ShapeError, match=r"g_sum and a_sum must be \(10, 10\)"):
+        fn(dictionary, nx, nu, g[:3, :3], a, n, None)
+    # An empty accumulator of another layout does not merge.
+    with pytest.raises(kf.KoopfastError, match="nx = 2 vs 1"):
+        acc.merge(kf.GramAccumulator(kf.EDMDc(kf.Polynomial(2)), 1, 2))

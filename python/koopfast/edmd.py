@@ -218,10 +218,7 @@ class EDMDc(Params, _Fitted):
     def _apply(self, x, u, outputs: int, delta_koopman=None) -> np.ndarray:
         """A user dictionary: features in Python, the product ``Psi C`` in the core."""
         psi, single = self._user_features(x, u)
-        k = self.koopman_operator_ if delta_koopman is None else delta_koopman
-        if k.shape != (self.n_features_, self.n_features_):
-            raise _core.ShapeError(f"delta_koopman must be {(self.n_features_,) * 2}")
-        out = self.model_.apply_features(psi, k[:, self.selection_[:outputs]])
+        out = self.model_.apply_features(psi, outputs, delta_koopman)
         return out[0] if single else out
 
     def predict(self, x, u=None) -> np.ndarray:

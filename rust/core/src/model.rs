@@ -447,6 +447,25 @@ impl FittedModel {
         )
     }
 
+    /// `K B` (row-major Q x nz): the one-step prediction's coefficients.
+    pub fn prediction_coefficients(&self) -> &[f64] {
+        &self.kb
+    }
+
+    /// `D B` (row-major Q x nz) of a `Q x Q` change `d` of `K` (the columns of `d` at the
+    /// selected features), or a `Shape` error naming `d` as `name`.
+    pub fn selected_columns(&self, d: faer::MatRef<'_, f64>, name: &str) -> Result<Vec<f64>> {
+        let q = self.n_features();
+        if d.nrows() != q || d.ncols() != q {
+            return Err(KoopError::Shape(format!(
+                "{name} must be ({q}, {q}), got ({}, {})",
+                d.nrows(),
+                d.ncols()
+            )));
+        }
+        Ok(row_major(&select_columns(d, self.selection())))
+    }
+
     /// `Psi C` for features `psi` (rows x Q) a user dictionary evaluated: `C = K B` (the
     /// prediction) or a user's `dK B`, first `outputs` columns.
     pub fn apply_features(
@@ -459,7 +478,11 @@ impl FittedModel {
         out: &mut [f64],
     ) -> Result<()> {
         let q = self.n_features();
-        if psi.len() != rows * q || coef.len() != q * width || out.len() != rows * outputs {
+        if psi.len() != rows * q
+            || coef.len() != q * width
+            || outputs > width
+            || out.len() != rows * outputs
+        {
             return Err(KoopError::Shape(format!(
                 "features must be ({rows}, {q}) and coefficients ({q}, {width})"
             )));

@@ -7,7 +7,7 @@ use koopfast::edmd::GramAccumulator;
 use koopfast::eigen_sensitivity::paper_tensors;
 use koopfast::identity::AccumulatorIdentity;
 use koopfast::linalg::Regularization;
-use koopfast::model::{regularization, row_major, FittedModel, TrainingSet};
+use koopfast::model::{regularization, FittedModel, TrainingSet};
 use koopfast::sensitivity::{self, DeltaKoopman};
 use numpy::PyArray1;
 use pyo3::prelude::*;
@@ -356,45 +356,45 @@ impl PyFittedModel {
     ) -> PyResult<Bound<'py, PyAny>> {
         let p = self.points(x, u)?;
         let dk = matrix(delta_koopman, "delta_koopman")?;
-        let q = self.inner.n_features();
-        if dk.nrows() != q || dk.ncols() != q {
-            return Err(ShapeError::new_err(format!(
-                "delta_koopman must be ({q}, {q}), got ({}, {})",
-                dk.nrows(),
-                dk.ncols()
-            )));
-        }
-        let d = row_major(&koopfast::edmd::select_columns(
-            dk.as_ref(),
-            self.inner.selection(),
-        ));
+        let d = self
+            .inner
+            .selected_columns(dk.as_ref(), "delta_koopman")
+            .map_err(to_py)?;
         let (nx, nz) = (self.inner.nx(), self.inner.nz());
         self.on_points(py, &p, nx, |m, z, r, out| m.apply(z, r, &d, nz, nx, out))
     }
 
-    /// `Psi C` for features `psi` (n, Q) or (Q,) a user dictionary evaluated, and coefficients
-    /// `C` (Q, w) (e.g. the columns of `K B`): (n, w) or (w,).
+    /// The first `outputs` columns of the one-step prediction `Psi K B` for features `psi`
+    /// (n, Q) or (Q,) a user dictionary evaluated; with `delta_koopman` (Q, Q), of its change
+    /// `Psi dK B`: (n, outputs) or (outputs,).
+    #[pyo3(signature = (psi, outputs, delta_koopman = None))]
     fn apply_features<'py>(
         &self,
         py: Python<'py>,
         psi: &Bound<'py, PyAny>,
-        coefficients: &Bound<'py, PyAny>,
+        outputs: usize,
+        delta_koopman: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let q = self.inner.n_features();
+        let (q, nz) = (self.inner.n_features(), self.inner.nz());
         let p = Points::extract(psi, None, q, 0)?;
-        let c = matrix(coefficients, "coefficients")?;
-        if c.nrows() != q {
-            return Err(ShapeError::new_err(format!(
-                "coefficients must have Q = {q} rows, got {}",
-                c.nrows()
-            )));
-        }
-        let w = c.ncols();
-        let coef = row_major(&c);
-        let mut out = vec![0.0; p.rows * w];
         let m = &*self.inner;
-        run(py, || m.apply_features(&p.z, p.rows, &coef, w, w, &mut out))?;
-        Ok(p.output(py, out, w))
+        let own;
+        let coef: &[f64] = match delta_koopman {
+            None => m.prediction_coefficients(),
+            Some(dk) => {
+                let dk = matrix(dk, "delta_koopman")?;
+                own = m
+                    .selected_columns(dk.as_ref(), "delta_koopman")
+                    .map_err(to_py)?;
+                &own
+            }
+        };
+        // `outputs` is the Python layer's (nx or nx + nu); the core checks it against nz.
+        let mut out = vec![0.0; p.rows * outputs.min(nz)];
+        run(py, || {
+            m.apply_features(&p.z, p.rows, coef, nz, outputs, &mut out)
+        })?;
+        Ok(p.output(py, out, outputs))
     }
 
     /// Rollout from `x0` (nx,) under `U` (T, nu): (T + 1, nx).
