@@ -11,13 +11,14 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use koopfast::deconvolution::deconvolved_fit;
-use koopfast::dictionary::{AnyDictionary, Polynomial};
+use koopfast::dictionary::{AnyDictionary, Dictionary, Polynomial, RadialBasis, RbfKind};
 use koopfast::edmd;
 use koopfast::linalg::Regularization;
+use koopfast::noise::NoiseModel;
 use koopfast::sensitivity::{noise_mean_delta_koopman, Order};
 
 mod common;
-use common::{one_trajectory, paper_noise, vanderpol};
+use common::{one_trajectory, paper_noise, random_walks, vanderpol, walks_data};
 
 fn bench_deconvolution(c: &mut Criterion) {
     let (m, seed, level) = (200_000, 42, 0.2);
@@ -51,5 +52,33 @@ fn bench_deconvolution(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_deconvolution);
+/// The deconvolved Gaussian-RBF Gram as a GEMM (issue 16): 200 centres (Q = 206, epsilon = 3)
+/// on 1000 random walks of 50 pairs (M = 50,000), Gaussian noise on the 3 states, J = 20,
+/// against the plain fit of the same data (target: at most 3x).
+fn bench_deconvolution_rbf(c: &mut Criterion) {
+    let (trajs, centers) = random_walks(1000, 50, 200, 4);
+    let data = walks_data(&trajs);
+    let d: AnyDictionary = RadialBasis::new(5, centers, 200, RbfKind::Gaussian, 3.0)
+        .unwrap()
+        .into();
+    let noise = NoiseModel::Gaussian {
+        mean: vec![0.0; 3],
+        std: vec![0.05, 0.05, 0.02],
+    };
+    let reg = Regularization::Pinv { rcond: 1e-12 };
+    let (q, m) = (Dictionary::n_features(&d), data.n_pairs());
+    let mut group = c.benchmark_group("deconvolution_rbf");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(5));
+    group.bench_function(format!("plain_fit/M{m}_Q{q}"), |b| {
+        b.iter(|| black_box(edmd::fit(&d, black_box(&data), reg).unwrap()))
+    });
+    group.bench_function(format!("deconvolved_fit_J20/M{m}_Q{q}"), |b| {
+        b.iter(|| black_box(deconvolved_fit(&d, black_box(&data), &noise, reg, 20).unwrap()))
+    });
+    group.finish();
+}
+
+criterion_group!(benches, bench_deconvolution, bench_deconvolution_rbf);
 criterion_main!(benches);

@@ -13,13 +13,13 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
 use koopfast::data::BLOCK_PAIRS;
-use koopfast::dictionary::{AnyDictionary, Dictionary, Polynomial};
+use koopfast::dictionary::{AnyDictionary, Dictionary, Polynomial, RadialBasis, RbfKind};
 use koopfast::edmd;
 use koopfast::features::FeatureMap;
 use koopfast::linalg::Regularization;
 
 mod common;
-use common::{one_trajectory, vanderpol, Lcg};
+use common::{one_trajectory, random_walks, vanderpol, walks_data, Lcg};
 
 fn bench_dictionary(c: &mut Criterion) {
     let mut group = c.benchmark_group("dictionary_eval_per_snapshot");
@@ -132,5 +132,41 @@ fn bench_fit(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_dictionary, bench_fit);
+/// Large dictionaries (issue 16): Gaussian RBF (epsilon = 1) on 1000 random walks of 50 pairs in
+/// nz = 5 (M = 50,000), Q = 206 and 806: the whole fit, and its two halves (the streaming pass
+/// that forms the Grams, the `Q x Q` algebra from them). `benches/bench_python.py --large` sets
+/// the whole fit against numpy's two Gram GEMMs on the same features.
+fn bench_fit_large(c: &mut Criterion) {
+    let mut group = c.benchmark_group("fit_large_rbf");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(10));
+    let reg = Regularization::Pinv { rcond: 1e-12 };
+    for n_centers in [200, 800] {
+        let (trajs, centers) = random_walks(1000, 50, n_centers, 3);
+        let data = walks_data(&trajs);
+        let d: AnyDictionary = RadialBasis::new(5, centers, n_centers, RbfKind::Gaussian, 1.0)
+            .unwrap()
+            .into();
+        let (q, m) = (Dictionary::n_features(&d), data.n_pairs());
+        group.bench_function(format!("fit/M{m}_Q{q}"), |b| {
+            b.iter(|| black_box(edmd::fit(&d, black_box(&data), reg).unwrap()))
+        });
+        group.bench_function(format!("accumulate/M{m}_Q{q}"), |b| {
+            b.iter(|| {
+                let mut acc = edmd::GramAccumulator::new(q).unwrap();
+                acc.accumulate(&d, black_box(&data)).unwrap();
+                black_box(acc)
+            })
+        });
+        let mut acc = edmd::GramAccumulator::new(q).unwrap();
+        acc.accumulate(&d, &data).unwrap();
+        group.bench_function(format!("algebra_from_sums/Q{q}"), |b| {
+            b.iter(|| black_box(black_box(&acc).fit(reg).unwrap()))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_dictionary, bench_fit, bench_fit_large);
 criterion_main!(benches);

@@ -322,5 +322,39 @@ fn bench_modal_vs_paper(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_step, bench_modal_vs_paper);
+/// Bulk calls (issue 16): `OnlineEstimator::step_batch` of 10,000 rows (unicycle, Q = 56, S = 32)
+/// on rayon pools of 1 and 2 threads (target: 2 threads at least 1.6x one on 2 cores).
+fn bench_step_batch(c: &mut Criterion) {
+    let s = unicycle_setup();
+    let sel = s.dict.selection();
+    let f = select_columns(s.fit.k.as_ref(), &sel);
+    let d = select_columns(s.dk.as_ref(), &sel);
+    let est = OnlineEstimator::new(s.dict.clone(), &f, &d, &s.ensemble).unwrap();
+    let (n, nz, k) = (10_000, 5, 3);
+    let z: Vec<f64> = (0..n)
+        .flat_map(|r| s.z_test[r % s.z_test.len()].clone())
+        .collect();
+    assert_eq!(z.len(), n * nz);
+    let mut group = c.benchmark_group("bulk_step_batch");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(3));
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let (mut p, mut e, mut sd) = (vec![0.0; n * k], vec![0.0; n * k], vec![0.0; n * k]);
+        group.bench_function(format!("rows{n}_Q56_S32/threads{threads}"), |b| {
+            b.iter(|| {
+                pool.install(|| est.step_batch(black_box(&z), &mut p, &mut e, &mut sd, k))
+                    .unwrap();
+                black_box((&p, &e, &sd));
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_step, bench_modal_vs_paper, bench_step_batch);
 criterion_main!(benches);

@@ -75,3 +75,50 @@ pub fn paper_noise(seed: u64, c: f64) -> koopfast::noise::NoiseModel {
         high: vec![c * x0[0].abs(), c * x0[1].abs()],
     }
 }
+
+/// Large-dictionary data (issue 16): `n_traj` random walks of `len` pairs in nz = 5 (3 states,
+/// 2 inputs, steps U[-0.05, 0.05] per coordinate), concatenated row-major per trajectory, and
+/// `n_centers` Gaussian-RBF centres drawn from the snapshots (row-major, nz each).
+pub fn random_walks(
+    n_traj: usize,
+    len: usize,
+    n_centers: usize,
+    seed: u64,
+) -> (Vec<(Vec<f64>, Vec<f64>)>, Vec<f64>) {
+    let mut rng = Lcg(seed);
+    let trajs: Vec<(Vec<f64>, Vec<f64>)> = (0..n_traj)
+        .map(|_| {
+            let mut z = [0.0f64; 5];
+            let (mut xs, mut us) = (Vec::new(), Vec::new());
+            for _ in 0..=len {
+                for v in z.iter_mut() {
+                    *v += rng.uniform(-0.05, 0.05);
+                }
+                xs.extend_from_slice(&z[..3]);
+                us.extend_from_slice(&z[3..]);
+            }
+            (xs, us)
+        })
+        .collect();
+    let mut centers = Vec::with_capacity(5 * n_centers);
+    for _ in 0..n_centers {
+        let t = ((rng.next_f64() * n_traj as f64) as usize).min(n_traj - 1);
+        let r = ((rng.next_f64() * (len + 1) as f64) as usize).min(len);
+        centers.extend_from_slice(&trajs[t].0[3 * r..3 * r + 3]);
+        centers.extend_from_slice(&trajs[t].1[2 * r..2 * r + 2]);
+    }
+    (trajs, centers)
+}
+
+/// The [`koopfast::data::Data`] over trajectories of 3 states and 2 inputs.
+pub fn walks_data(trajs: &[(Vec<f64>, Vec<f64>)]) -> koopfast::data::Data<'_> {
+    let ts = trajs
+        .iter()
+        .map(|(x, u)| koopfast::data::Trajectory {
+            x,
+            u,
+            len: x.len() / 3,
+        })
+        .collect();
+    koopfast::data::Data::new(3, 2, ts).unwrap()
+}
