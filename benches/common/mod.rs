@@ -76,17 +76,15 @@ pub fn paper_noise(seed: u64, c: f64) -> koopfast::noise::NoiseModel {
     }
 }
 
+/// Trajectories as (states, inputs), each row-major.
+pub type Walks = Vec<(Vec<f64>, Vec<f64>)>;
+
 /// Large-dictionary data (issue 16): `n_traj` random walks of `len` pairs in nz = 5 (3 states,
 /// 2 inputs, steps U[-0.05, 0.05] per coordinate), concatenated row-major per trajectory, and
 /// `n_centers` Gaussian-RBF centres drawn from the snapshots (row-major, nz each).
-pub fn random_walks(
-    n_traj: usize,
-    len: usize,
-    n_centers: usize,
-    seed: u64,
-) -> (Vec<(Vec<f64>, Vec<f64>)>, Vec<f64>) {
+pub fn random_walks(n_traj: usize, len: usize, n_centers: usize, seed: u64) -> (Walks, Vec<f64>) {
     let mut rng = Lcg(seed);
-    let trajs: Vec<(Vec<f64>, Vec<f64>)> = (0..n_traj)
+    let trajs: Walks = (0..n_traj)
         .map(|_| {
             let mut z = [0.0f64; 5];
             let (mut xs, mut us) = (Vec::new(), Vec::new());
