@@ -22,8 +22,12 @@ def test_bulk_rows_equal_single_rows_and_the_reference(vdp_trajs):
     np.testing.assert_allclose(p, psi @ K[:, sel[:2]], rtol=1e-12, atol=1e-13)
     np.testing.assert_allclose(e, psi @ dK[:, sel[:2]], rtol=1e-12, atol=1e-15)
     core = m.model_  # the core model: its product on given (user) features
+    nz = len(sel)
     np.testing.assert_allclose(
-        core.apply_features(psi, K[:, sel]), psi @ K[:, sel], rtol=1e-12, atol=1e-13
+        core.apply_features(psi, nz), psi @ K[:, sel], rtol=1e-12, atol=1e-13
+    )
+    np.testing.assert_allclose(
+        core.apply_features(psi, nz, dK), psi @ dK[:, sel], rtol=1e-12, atol=1e-15
     )
     for r in (0, 255, 256, 511, 999):
         np.testing.assert_array_equal(p[r], m.predict(x[r], u[r]))
