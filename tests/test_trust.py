@@ -125,9 +125,10 @@ def _compare(ctrl, noisy, sens, data, statuses) -> int:
             np.testing.assert_array_equal(got.u, u_o)
             continue
         # One Newton step per member against the full solve: equal to first order in the
-        # members' deviation (within 6 % here; a wrong scaling of the jackknife spread would
-        # be off by sqrt(J - 1) = 4.4, a missing bias term by more where it matters).
-        np.testing.assert_allclose(got.std, std, rtol=0.1, atol=1e-6)
+        # members' deviation (up to 10.5 % here, with the core's noise stream; a wrong scaling
+        # of the jackknife spread would be off by sqrt(J - 1) = 4.4, a missing bias term by
+        # more where it matters).
+        np.testing.assert_allclose(got.std, std, rtol=0.15, atol=1e-6)
         d = u_star - u_o
         if got.status == "fallback":
             np.testing.assert_array_equal(got.u, u_o)
@@ -136,13 +137,13 @@ def _compare(ctrl, noisy, sens, data, statuses) -> int:
             keep = float((got.u - u_o) @ d / (d @ d))
             np.testing.assert_allclose(got.u, u_o + keep * d, atol=1e-12)
             assert 0 < keep <= 1
-        # Away from the radius (chi2 off by up to the std's 10 % squared), the same decision,
+        # Away from the radius (chi2 off by up to the std's 15 % squared), the same decision,
         # and the share kept within what that uncertainty of chi2 allows.
-        if chi2 > 1.25 * CRIT or chi2 < CRIT / 1.25:
+        if chi2 > 1.35 * CRIT or chi2 < CRIT / 1.35:
             assert (got.status, got.reason) == (status, reason), (got, status, chi2)
             if status == "shrunk":
-                lo_keep = 1 - np.sqrt(1.25 * CRIT / chi2)
-                hi_keep = 1 - np.sqrt(CRIT / (1.25 * chi2))
+                lo_keep = 1 - np.sqrt(1.35 * CRIT / chi2)
+                hi_keep = 1 - np.sqrt(CRIT / (1.35 * chi2))
                 assert max(lo_keep, 0) - 1e-12 <= keep <= hi_keep + 1e-12, (keep, chi2)
             compared += 1
         assert got.converged and got.iterations < 20
