@@ -192,7 +192,7 @@ def test_core_dictionary_pickles_and_fingerprints_through_its_spec(d):
     built = d.build(3)
     kind, params = built.spec
     again = pickle.loads(pickle.dumps(built))
-    rebuilt = kf._core.Dictionary.from_spec(kind, params)
+    rebuilt = kf._core.DictionaryCore.from_spec(kind, params)
     assert again.fingerprint == rebuilt.fingerprint == built.fingerprint
     assert again.spec[0] == kind and again.n_features == built.n_features
     z = np.random.default_rng(5).normal(size=(4, 3))
@@ -227,4 +227,4 @@ def test_fingerprints_tell_dictionaries_apart():
 )
 def test_core_dictionary_spec_errors_name_the_argument(kind, params, match):
     with pytest.raises(kf.KoopfastError, match=match):
-        kf._core.Dictionary.from_spec(kind, params)
+        kf._core.DictionaryCore.from_spec(kind, params)

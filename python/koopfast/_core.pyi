@@ -19,13 +19,13 @@ __all__ = [
     "NumericalError",
     "UnsupportedError",
     "ResourceLimitError",
-    "Dictionary",
+    "DictionaryCore",
     "PrecomputedFeatures",
     "Evaluation",
     "FittedModel",
     "DeltaKoopman",
     "GramAccumulatorCore",
-    "NoiseModel",
+    "NoiseModelCore",
     "NoiseSensitivityCore",
     "EigenSensitivity",
     "OnlineEstimator",
@@ -68,9 +68,9 @@ class Evaluation:
     def hessian(self) -> _F64 | None: ...
 
 @final
-class Dictionary:
+class DictionaryCore:
     @staticmethod
-    def from_spec(kind: str, params: dict[str, Any]) -> Dictionary: ...
+    def from_spec(kind: str, params: dict[str, Any]) -> DictionaryCore: ...
     @property
     def spec(self) -> tuple[str, dict[str, Any]]: ...
     @property
@@ -97,14 +97,14 @@ class PrecomputedFeatures:
     ) -> PrecomputedFeatures: ...
 
 @final
-class NoiseModel:
+class NoiseModelCore:
     @staticmethod
-    def from_spec(kind: str, params: dict[str, Any]) -> NoiseModel: ...
+    def from_spec(kind: str, params: dict[str, Any]) -> NoiseModelCore: ...
     @property
     def spec(self) -> tuple[str, dict[str, Any]]: ...
     @property
     def fingerprint(self) -> int: ...
-    def expand(self, n: int) -> NoiseModel: ...
+    def expand(self, n: int) -> NoiseModelCore: ...
     def sample(self, shape: list[int], seed: int) -> _F64: ...
     @property
     def n(self) -> int: ...
@@ -158,7 +158,7 @@ class NoiseSensitivityCore:
     @staticmethod
     def of_model(
         model: FittedModel,
-        noise: NoiseModel,
+        noise: NoiseModelCore,
         estimator: str,
         n_samples: int,
         seed: int,
@@ -167,7 +167,7 @@ class NoiseSensitivityCore:
     ) -> NoiseSensitivityCore: ...
     @staticmethod
     def of_deconvolution(
-        model: FittedModel, deconvolution: Deconvolution, noise: NoiseModel, gap_tol: float
+        model: FittedModel, deconvolution: Deconvolution, noise: NoiseModelCore, gap_tol: float
     ) -> NoiseSensitivityCore: ...
     @property
     def estimator(self) -> str: ...
@@ -213,7 +213,9 @@ class NoiseSensitivityCore:
     def prediction_std(self, x: ArrayLike, u: ArrayLike | None = None) -> _F64: ...
     def prediction_std_features(self, psi: ArrayLike) -> _F64: ...
     def corrected_model(self) -> FittedModel: ...
-    def with_noise_tolerance(self, noise: NoiseModel, tolerance: float) -> NoiseSensitivityCore: ...
+    def with_noise_tolerance(
+        self, noise: NoiseModelCore, tolerance: float
+    ) -> NoiseSensitivityCore: ...
     def online(
         self, outputs: str = "state", method: str = "direct", n_modes: int | None = None
     ) -> tuple[OnlineEstimator, str | None]: ...
@@ -222,7 +224,7 @@ class NoiseSensitivityCore:
 class FittedModel:
     @staticmethod
     def fit(
-        features: Dictionary | PrecomputedFeatures,
+        features: DictionaryCore | PrecomputedFeatures,
         xs: list[_F64],
         us: list[_F64],
         rcond: float | None = None,
@@ -254,7 +256,7 @@ class FittedModel:
     @property
     def has_training_data(self) -> bool: ...
     @property
-    def dictionary(self) -> Dictionary | None: ...
+    def dictionary(self) -> DictionaryCore | None: ...
     def training_data(self) -> tuple[list[_F64], list[_F64]]: ...
     @property
     def eigenvalues(self) -> _C128: ...
@@ -283,7 +285,7 @@ class FittedModel:
 class GramAccumulatorCore:
     """Mergeable sums of a fit; safe to share between threads; pickles."""
 
-    def __new__(cls, dictionary: Dictionary, nx: int, nu: int) -> GramAccumulatorCore: ...
+    def __new__(cls, dictionary: DictionaryCore, nx: int, nu: int) -> GramAccumulatorCore: ...
     def accumulate(self, xs: list[_F64], us: list[_F64]) -> None: ...
     def merge(self, other: GramAccumulatorCore) -> None: ...
     @property
@@ -318,10 +320,10 @@ class Deconvolution:
     def note(self) -> str | None: ...
 
 def fit_deconvolved(
-    dictionary: Dictionary,
+    dictionary: DictionaryCore,
     xs: list[_F64],
     us: list[_F64],
-    noise: NoiseModel,
+    noise: NoiseModelCore,
     n_blocks: int,
     rcond: float | None = None,
     alpha: float | None = None,
@@ -341,7 +343,7 @@ class DeconvolvedAccumulatorCore:
     """Mergeable sums of a deconvolved fit, per jackknife block; pickles."""
 
     def __new__(
-        cls, dictionary: Dictionary, noise: NoiseModel, nx: int, nu: int, n_blocks: int
+        cls, dictionary: DictionaryCore, noise: NoiseModelCore, nx: int, nu: int, n_blocks: int
     ) -> DeconvolvedAccumulatorCore: ...
     def accumulate(self, xs: list[_F64], us: list[_F64]) -> None: ...
     def merge(self, other: DeconvolvedAccumulatorCore) -> None: ...
@@ -366,7 +368,7 @@ class KoopmanRefiner:
 
     def __new__(
         cls,
-        dictionary: Dictionary,
+        dictionary: DictionaryCore,
         f: _F64,
         nx: int,
         weights: _F64,
@@ -394,7 +396,7 @@ class KoopmanRefiner:
 @final
 class NoiseEstimate:
     @property
-    def noise(self) -> NoiseModel: ...
+    def noise(self) -> NoiseModelCore: ...
     @property
     def shape(self) -> str: ...
     @property

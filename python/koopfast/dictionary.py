@@ -48,7 +48,7 @@ def coordinate_names(nx: int, nu: int) -> list[str]:
 class Dictionary(Params):
     """Base class: ``build(nz)`` returns the feature map used by the Rust core."""
 
-    def build(self, nz: int) -> _core.Dictionary:
+    def build(self, nz: int) -> _core.DictionaryCore:
         raise NotImplementedError
 
     def feature_names(self, names: Sequence[str]) -> list[str]:
@@ -72,9 +72,9 @@ class Polynomial(Dictionary):
     def __init__(self, degree: int = 3):
         self.degree = degree
 
-    def build(self, nz: int) -> _core.Dictionary:
+    def build(self, nz: int) -> _core.DictionaryCore:
         degree = _integer(self.degree, "degree")
-        return _core.Dictionary.from_spec("polynomial", {"nz": nz, "degree": degree})
+        return _core.DictionaryCore.from_spec("polynomial", {"nz": nz, "degree": degree})
 
 
 class Trigonometric(Dictionary):
@@ -88,11 +88,11 @@ class Trigonometric(Dictionary):
         self.angles = angles
         self.multipliers = multipliers
 
-    def build(self, nz: int) -> _core.Dictionary:
+    def build(self, nz: int) -> _core.DictionaryCore:
         angles = _indices(self.angles, "angles")
         multipliers = _indices(self.multipliers, "multipliers")
         params = {"nz": nz, "angles": angles, "multipliers": multipliers}
-        return _core.Dictionary.from_spec("trigonometric", params)
+        return _core.DictionaryCore.from_spec("trigonometric", params)
 
 
 class RadialBasis(Dictionary):
@@ -106,7 +106,7 @@ class RadialBasis(Dictionary):
         self.kind = kind
         self.epsilon = epsilon
 
-    def build(self, nz: int) -> _core.Dictionary:
+    def build(self, nz: int) -> _core.DictionaryCore:
         c = np.array(as_real_array(self.centers, "centers"), copy=True, ndmin=2, order="C")
         if c.ndim != 2 or c.shape[1] != nz:
             raise _core.ShapeError(f"centers must be (n_centers, {nz}), got shape {c.shape}")
@@ -116,7 +116,7 @@ class RadialBasis(Dictionary):
         if isinstance(eps, bool) or not isinstance(eps, (int, float, np.integer, np.floating)):
             raise TypeError(f"epsilon must be a real number, got {eps!r}")
         params = {"centers": c, "kind": self.kind, "epsilon": real(eps)}
-        return _core.Dictionary.from_spec("radial_basis", params)
+        return _core.DictionaryCore.from_spec("radial_basis", params)
 
 
 class Concat(Dictionary):
@@ -130,11 +130,11 @@ class Concat(Dictionary):
             raise TypeError("give the parts as arguments or as parts=..., not both")
         self.parts = args if parts is None else parts
 
-    def build(self, nz: int) -> _core.Dictionary:
+    def build(self, nz: int) -> _core.DictionaryCore:
         for p in self.parts:
             if not isinstance(p, Dictionary) or isinstance(p, CustomDictionary):
                 raise _core.KoopfastError(f"Concat takes built-in dictionaries, got {p!r}")
-        return _core.Dictionary.from_spec(
+        return _core.DictionaryCore.from_spec(
             "concat", {"parts": [p.build(nz).spec for p in self.parts]}
         )
 

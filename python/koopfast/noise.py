@@ -92,13 +92,13 @@ class _CoreNoise:
 
     __slots__ = ("core",)
     _kind: ClassVar[str]
-    core: _core.NoiseModel
+    core: _core.NoiseModelCore
 
     def _build(self, **params: np.ndarray) -> None:
-        object.__setattr__(self, "core", _core.NoiseModel.from_spec(self._kind, params))
+        object.__setattr__(self, "core", _core.NoiseModelCore.from_spec(self._kind, params))
 
     @classmethod
-    def _from_core(cls, core: _core.NoiseModel):
+    def _from_core(cls, core: _core.NoiseModelCore):
         out = object.__new__(cls)
         object.__setattr__(out, "core", core)
         return out
@@ -302,7 +302,7 @@ def paper_uniform(c: float, scale: ArrayLike) -> UniformNoise:
         ``(c scale)^2 / 12`` per state.
     """
     params = {"c": _coerced(c, "c"), "scale": _coerced(scale, "scale")}
-    return UniformNoise._from_core(_core.NoiseModel.from_spec("paper_uniform", params))
+    return UniformNoise._from_core(_core.NoiseModelCore.from_spec("paper_uniform", params))
 
 
 def _noise_for(X: np.ndarray, noise: NoiseModel, rng: np.random.Generator) -> np.ndarray:
@@ -377,7 +377,7 @@ def _finite_sum(x: np.ndarray, d: np.ndarray, name: str) -> np.ndarray:
     return out
 
 
-def core_noise(noise, n: int) -> _core.NoiseModel:
+def core_noise(noise, n: int) -> _core.NoiseModelCore:
     """The core noise model of a koopfast noise model on ``n`` noisy coordinates (a one-entry
     model is broadcast to all of them)."""
     from .noise_estimate import EstimatedNoise

@@ -146,7 +146,7 @@ class EstimatedNoise:
         return self.model.covariance
 
     @property
-    def core(self) -> _core.NoiseModel:
+    def core(self) -> _core.NoiseModelCore:
         return self.model.core
 
     def sample(

@@ -13,7 +13,7 @@ use crate::errors::{run, to_py, ShapeError};
 use crate::spec::{spec_from_py, spec_to_py};
 
 /// A built-in dictionary held in Rust (immutable).
-#[pyclass(module = "koopfast._core", name = "Dictionary", frozen, from_py_object)]
+#[pyclass(module = "koopfast._core", name = "DictionaryCore", frozen, from_py_object)]
 #[derive(Clone)]
 pub struct PyDictionary {
     pub inner: AnyDictionary,
@@ -209,6 +209,6 @@ pub fn features(obj: &Bound<'_, PyAny>) -> PyResult<Features> {
         return Ok(Features::Precomputed(p.get().inner.clone()));
     }
     Err(pyo3::exceptions::PyTypeError::new_err(
-        "features must be a koopfast._core.Dictionary or PrecomputedFeatures",
+        "features must be a koopfast._core.DictionaryCore or PrecomputedFeatures",
     ))
 }

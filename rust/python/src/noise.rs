@@ -12,7 +12,7 @@ use crate::spec::{spec_from_py, spec_to_py};
 
 /// The noise on the leading coordinates of `z` (the states, or states and inputs),
 /// independent across snapshots.
-#[pyclass(module = "koopfast._core", name = "NoiseModel", frozen)]
+#[pyclass(module = "koopfast._core", name = "NoiseModelCore", frozen)]
 pub struct PyNoiseModel {
     pub inner: NoiseModel,
 }
