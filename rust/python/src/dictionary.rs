@@ -13,7 +13,12 @@ use crate::errors::{run, to_py, ShapeError};
 use crate::spec::{spec_from_py, spec_to_py};
 
 /// A built-in dictionary held in Rust (immutable).
-#[pyclass(module = "koopfast._core", name = "DictionaryCore", frozen, from_py_object)]
+#[pyclass(
+    module = "koopfast._core",
+    name = "DictionaryCore",
+    frozen,
+    from_py_object
+)]
 #[derive(Clone)]
 pub struct PyDictionary {
     pub inner: AnyDictionary,
