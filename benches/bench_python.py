@@ -298,7 +298,8 @@ def rbf_fit_case(n_centers: int, eps: float, reps: int) -> None:
 
     xs, us, C = rbf_case(n_centers, eps)
     est = EDMDc(RadialBasis(C, kind="gaussian", epsilon=eps))
-    psis = [est.fit(xs, us).transform(x, u) for x, u in zip(xs, us, strict=True)]
+    fitted = est.fit(xs, us)  # once: the features of every trajectory come from one fit
+    psis = [fitted.transform(x, u) for x, u in zip(xs, us, strict=True)]
     px = np.concatenate([p[:-1] for p in psis])
     py = np.concatenate([p[1:] for p in psis])
     q, m = px.shape[1], px.shape[0]
