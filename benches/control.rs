@@ -60,9 +60,8 @@ fn training() -> Vec<(Vec<f64>, Vec<f64>)> {
         .collect()
 }
 
-/// The state columns of `K B` (row-major Q x 3) of the fitted model.
-fn fitted(dict: &AnyDictionary) -> Vec<f64> {
-    let trajs = training();
+/// The trajectories (x: len x 3, u: len x 2, row-major) as the core's training data.
+fn data_of(trajs: &[(Vec<f64>, Vec<f64>)]) -> Data<'_> {
     let ts = trajs
         .iter()
         .map(|(x, u)| Trajectory {
@@ -71,7 +70,13 @@ fn fitted(dict: &AnyDictionary) -> Vec<f64> {
             len: x.len() / 3,
         })
         .collect();
-    let data = Data::new(3, 2, ts).unwrap();
+    Data::new(3, 2, ts).unwrap()
+}
+
+/// The state columns of `K B` (row-major Q x 3) of the fitted model.
+fn fitted(dict: &AnyDictionary) -> Vec<f64> {
+    let trajs = training();
+    let data = data_of(&trajs);
     let fit = edmd::fit(dict, &data, Regularization::Pinv { rcond: 1e-12 }).unwrap();
     let sel = dict.selection();
     let q = dict.n_features();
@@ -145,15 +150,7 @@ fn bench_layer(c: &mut Criterion) {
             (x, u)
         })
         .collect();
-    let ts = noisy
-        .iter()
-        .map(|(x, u)| Trajectory {
-            x,
-            u,
-            len: x.len() / 3,
-        })
-        .collect();
-    let data = Data::new(3, 2, ts).unwrap();
+    let data = data_of(&noisy);
     let model = std::sync::Arc::new(
         FittedModel::fit(
             Features::Dictionary(dict),
