@@ -1,10 +1,57 @@
 //! The (pseudo-)inverse of the symmetric Gram matrix `G` and its first derivative.
 
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 
 use crate::error::{KoopError, Result};
 use crate::guard;
+
+/// Flops a task of [`matmul_columns`] should have at least (about a millisecond of one core),
+/// so that small products stay on the calling thread.
+const MIN_TASK_FLOPS: usize = 1 << 24;
+
+/// `dst = alpha lhs rhs` (or `dst += ...`), the columns of `dst` and `rhs` split over rayon's
+/// threads when the product is large enough. faer's own parallel GEMM is off (see Cargo.toml:
+/// its packing buffers); each task runs faer's sequential kernel on its own columns, reusing the
+/// thread's small packing buffer, so the Q x Q products of a fit use every core without more
+/// memory than the sequential product. Every entry is computed by the same kernel as with one
+/// task, so the result does not depend on the thread count beyond the kernel's own blocking.
+pub fn matmul_columns(
+    dst: MatMut<'_, f64>,
+    accum: Accum,
+    lhs: MatRef<'_, f64>,
+    rhs: MatRef<'_, f64>,
+    alpha: f64,
+) {
+    let flops = 2 * lhs.nrows() * lhs.ncols() * dst.ncols();
+    let tasks = rayon::current_num_threads()
+        .min(flops / MIN_TASK_FLOPS)
+        .min(dst.ncols())
+        .max(1);
+    split_columns(dst, accum, lhs, rhs, alpha, tasks);
+}
+
+fn split_columns(
+    dst: MatMut<'_, f64>,
+    accum: Accum,
+    lhs: MatRef<'_, f64>,
+    rhs: MatRef<'_, f64>,
+    alpha: f64,
+    tasks: usize,
+) {
+    if tasks <= 1 {
+        matmul(dst, accum, lhs, rhs, alpha, Par::Seq);
+        return;
+    }
+    let half = tasks / 2;
+    let j = dst.ncols() * half / tasks;
+    let (d0, d1) = dst.split_at_col_mut(j);
+    let (r0, r1) = rhs.split_at_col(j);
+    rayon::join(
+        || split_columns(d0, accum, lhs, r0, alpha, half),
+        || split_columns(d1, accum, lhs, r1, alpha, tasks - half),
+    );
+}
 
 /// How `G` is inverted.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -120,14 +167,7 @@ impl GramInverse {
             }
         }
         let mut h = guard::try_zeros(q, q, what)?;
-        matmul(
-            h.as_mut(),
-            Accum::Replace,
-            &us,
-            uk.transpose(),
-            1.0,
-            Par::Seq,
-        );
+        matmul_columns(h.as_mut(), Accum::Replace, us.as_ref(), uk.transpose(), 1.0);
         drop(us);
         let null_projector = match reg {
             Regularization::Pinv { .. } if r < q => {
@@ -135,7 +175,7 @@ impl GramInverse {
                 for i in 0..q {
                     n[(i, i)] = 1.0;
                 }
-                matmul(n.as_mut(), Accum::Add, &uk, uk.transpose(), -1.0, Par::Seq);
+                matmul_columns(n.as_mut(), Accum::Add, uk.as_ref(), uk.transpose(), -1.0);
                 Some(n)
             }
             _ => None,
@@ -266,4 +306,54 @@ pub fn symmetric_eigen(g: MatRef<'_, f64>, what: &str) -> Result<(Vec<f64>, Mat<
 /// [`symmetric_evd`], eigenvalues only.
 pub fn symmetric_eigenvalues(g: MatRef<'_, f64>, what: &str) -> Result<Vec<f64>> {
     symmetric_evd(g, false, what).map(|(s, _)| s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lcg_mat(seed: u64, r: usize, c: usize) -> Mat<f64> {
+        let mut s = seed;
+        Mat::from_fn(r, c, |_, _| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        })
+    }
+
+    #[test]
+    fn column_split_product_equals_the_sequential_one() {
+        // 3 threads, so that the split is uneven (tasks of 1 and 2 column ranges), and a
+        // product large enough for every thread; the sums of A += and A = are both checked.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        let (m, k, n) = (401, 257, 299);
+        let (l, r, d0) = (lcg_mat(1, m, k), lcg_mat(2, k, n), lcg_mat(3, m, n));
+        assert!(2 * m * k * n / MIN_TASK_FLOPS >= 3);
+        for accum in [Accum::Replace, Accum::Add] {
+            let mut want = d0.clone();
+            matmul(want.as_mut(), accum, l.as_ref(), r.as_ref(), -0.7, Par::Seq);
+            let mut got = d0.clone();
+            pool.install(|| matmul_columns(got.as_mut(), accum, l.as_ref(), r.as_ref(), -0.7));
+            let err = (&got - &want).norm_max() / want.norm_max();
+            assert!(err < 1e-14, "{accum:?}: {err:e}");
+            // A transposed right factor (the pseudo-inverse's U_k^T) splits the same way.
+            let rt = r.transpose().to_owned();
+            let mut got_t = d0.clone();
+            pool.install(|| {
+                matmul_columns(got_t.as_mut(), accum, l.as_ref(), rt.transpose(), -0.7)
+            });
+            assert!((&got_t - &want).norm_max() / want.norm_max() < 1e-14);
+        }
+        // A small product stays on one task (and still equals the sequential one).
+        let (ls, rs) = (lcg_mat(4, 5, 4), lcg_mat(5, 4, 6));
+        let mut got = Mat::zeros(5, 6);
+        pool.install(|| {
+            matmul_columns(got.as_mut(), Accum::Replace, ls.as_ref(), rs.as_ref(), 1.0)
+        });
+        assert!((&got - &ls * &rs).norm_max() < 1e-15);
+    }
 }

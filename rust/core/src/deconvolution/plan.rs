@@ -584,8 +584,10 @@ impl Plan {
                             out[r] -= b * d * d;
                         }
                     }
+                    // The core's exponential (inlined, so that it runs on the caller's lanes;
+                    // libm's scalar `exp` was a tenth of a deconvolved Gaussian-RBF fit).
                     for o in out.iter_mut() {
-                        *o = scale * o.exp();
+                        *o = scale * crate::vmath::exp(*o);
                     }
                 }
                 Kind::Mul(a, b) => {
