@@ -93,6 +93,11 @@ pub(crate) struct Rollout {
     chain2: Vec<f64>,
     /// `H(z_k) P_k` of one feature (nz x nu).
     hp: Vec<f64>,
+    /// For holds `k >= 1`: `Hbar_i = sum_r F[r, i] H_r(z_k)` (nx x nz x nz), the state columns of
+    /// `Jbar_i = sum_r F[r, i] J_r(z_k)` (nx x nx), and `T_k+1` before it replaces `sens2`.
+    hbar: Vec<f64>,
+    jbar: Vec<f64>,
+    sens2_next: Vec<f64>,
     pub(crate) state: Vec<f64>,
     next: Vec<f64>,
     pub(crate) sens: Vec<f64>,
@@ -118,6 +123,9 @@ impl Rollout {
             chain: vec![0.0; q * nu],
             chain2: vec![0.0; q * nu * nu],
             hp: vec![0.0; nz * nu],
+            hbar: vec![0.0; nx * nz * nz],
+            jbar: vec![0.0; nx * nx],
+            sens2_next: vec![0.0; nx * nu * nu],
             state: vec![0.0; nx],
             next: vec![0.0; nx],
             sens: vec![0.0; nx * nu],
@@ -186,16 +194,25 @@ impl Rollout {
                     self.chain.copy_from_slice(&self.first_chain);
                     self.chain2.copy_from_slice(&self.first_chain2);
                 } else {
-                    self.chain_rule(k, order == Order::Hessian);
+                    // The second-order chain per feature only at the first hold (the one members
+                    // reuse, where it is cheap: S_0 = 0); later holds contract with F first.
+                    self.chain_rule(k, order == Order::Hessian && k == 0);
                     if k == 0 && first == FirstHold::Store {
                         self.first_psi.copy_from_slice(&self.psi);
                         self.first_chain.copy_from_slice(&self.chain);
                         self.first_chain2.copy_from_slice(&self.chain2);
                     }
                 }
+                // T_k+1 for k >= 1 reads S_k and T_k: computed before S_k+1 overwrites S_k.
+                let contracted = order == Order::Hessian && k > 0 && !reuse;
+                if contracted {
+                    self.second_order_contracted(f);
+                    std::mem::swap(&mut self.sens2, &mut self.sens2_next);
+                }
                 // S_k+1 = F^T chain, T_k+1 = F^T chain2 (S_k, T_k are read by chain_rule only).
                 self.sens.fill(0.0);
-                if order == Order::Hessian {
+                let per_feature = order == Order::Hessian && !contracted;
+                if per_feature {
                     self.sens2.fill(0.0);
                 }
                 let nn = nu * nu;
@@ -210,7 +227,7 @@ impl Rollout {
                         for (s, c) in self.sens[i * nu..(i + 1) * nu].iter_mut().zip(crow) {
                             *s += fi * c;
                         }
-                        if order == Order::Hessian {
+                        if per_feature {
                             for (s, c) in self.sens2[i * nn..(i + 1) * nn].iter_mut().zip(c2) {
                                 *s += fi * c;
                             }
@@ -221,6 +238,65 @@ impl Rollout {
             std::mem::swap(&mut self.state, &mut self.next);
         }
         true
+    }
+
+    /// `T_k+1 = sum_r F[r, i] (P_k^T H_r P_k + J_r,x T_k)` for a hold `k >= 1` into `sens2_next`,
+    /// contracted with `F` first: `T_k+1[i] = P_k^T Hbar_i P_k + sum_j Jbar_i[j] T_k[j]`. The same
+    /// sum as the per-feature chain, in another order; a dictionary's Hessians are mostly zero
+    /// (each feature depends on few coordinates), and their zeros are skipped, as the chain rule
+    /// skips zero Jacobian entries.
+    fn second_order_contracted(&mut self, f: &[f64]) {
+        let (q, nx, nu) = (self.q, self.nx, self.nu);
+        let nz = nx + nu;
+        let (nzz, nn) = (nz * nz, nu * nu);
+        self.hbar.fill(0.0);
+        self.jbar.fill(0.0);
+        for r in 0..q {
+            let frow = &f[r * nx..(r + 1) * nx];
+            let h = &self.hess[r * nzz..(r + 1) * nzz];
+            for (e, &hv) in h.iter().enumerate() {
+                if hv != 0.0 {
+                    for (i, &fi) in frow.iter().enumerate() {
+                        self.hbar[i * nzz + e] += fi * hv;
+                    }
+                }
+            }
+            for (j, &jv) in self.jac[r * nz..r * nz + nx].iter().enumerate() {
+                if jv != 0.0 {
+                    for (i, &fi) in frow.iter().enumerate() {
+                        self.jbar[i * nx + j] += fi * jv;
+                    }
+                }
+            }
+        }
+        for i in 0..nx {
+            let hb = &self.hbar[i * nzz..(i + 1) * nzz];
+            // hp = Hbar_i P_k, P_k = [S_k; I].
+            for c in 0..nz {
+                let hrow = &hb[c * nz..(c + 1) * nz];
+                for a in 0..nu {
+                    let mut v = hrow[nx + a];
+                    for m in 0..nx {
+                        v += hrow[m] * self.sens[m * nu + a];
+                    }
+                    self.hp[c * nu + a] = v;
+                }
+            }
+            let out = &mut self.sens2_next[i * nn..(i + 1) * nn];
+            for a in 0..nu {
+                for b in 0..nu {
+                    let mut v = self.hp[(nx + a) * nu + b];
+                    for m in 0..nx {
+                        v += self.sens[m * nu + a] * self.hp[m * nu + b];
+                        let jv = self.jbar[i * nx + m];
+                        if jv != 0.0 {
+                            v += jv * self.sens2[(m * nu + a) * nu + b];
+                        }
+                    }
+                    out[a * nu + b] = v;
+                }
+            }
+        }
     }
 
     /// `chain = J P_k` and (with `second`) `chain2 = P_k^T H P_k + J_x T_k` at hold `k`.
