@@ -87,16 +87,17 @@ pub(crate) struct Rollout {
     jac: Vec<f64>,
     /// `Q x nz x nz` dictionary Hessians at `z_k`.
     hess: Vec<f64>,
-    /// Row-major `Q x nu`: `J(z_k) P_k`.
+    /// Row-major `Q x nu`: `J_u(z_0)` at the first hold (later holds contract with `F` first).
     chain: Vec<f64>,
-    /// `Q x nu x nu`: `P_k^T H(z_k) P_k + J_x(z_k) T_k`.
+    /// `Q x nu x nu`: `H_uu(z_0)` at the first hold.
     chain2: Vec<f64>,
-    /// `H(z_k) P_k` of one feature (nz x nu).
+    /// `Hbar_i P_k` of one state (nz x nu).
     hp: Vec<f64>,
-    /// For holds `k >= 1`: `Hbar_i = sum_r F[r, i] H_r(z_k)` (nx x nz x nz), the state columns of
-    /// `Jbar_i = sum_r F[r, i] J_r(z_k)` (nx x nx), and `T_k+1` before it replaces `sens2`.
-    hbar: Vec<f64>,
+    /// For holds `k >= 1`: `Jbar_i = sum_r F[r, i] J_r(z_k)` (nx x nz), `Hbar_i = sum_r F[r, i]
+    /// H_r(z_k)` (nx x nz x nz), and `S_k+1`, `T_k+1` before they replace `sens`, `sens2`.
     jbar: Vec<f64>,
+    hbar: Vec<f64>,
+    sens_next: Vec<f64>,
     sens2_next: Vec<f64>,
     pub(crate) state: Vec<f64>,
     next: Vec<f64>,
@@ -123,8 +124,9 @@ impl Rollout {
             chain: vec![0.0; q * nu],
             chain2: vec![0.0; q * nu * nu],
             hp: vec![0.0; nz * nu],
+            jbar: vec![0.0; nx * nz],
             hbar: vec![0.0; nx * nz * nz],
-            jbar: vec![0.0; nx * nx],
+            sens_next: vec![0.0; nx * nu],
             sens2_next: vec![0.0; nx * nu * nu],
             state: vec![0.0; nx],
             next: vec![0.0; nx],
@@ -190,46 +192,49 @@ impl Rollout {
                 }
             }
             if order >= Order::Jacobian {
-                if reuse {
-                    self.chain.copy_from_slice(&self.first_chain);
-                    self.chain2.copy_from_slice(&self.first_chain2);
-                } else {
-                    // The second-order chain per feature only at the first hold (the one members
-                    // reuse, where it is cheap: S_0 = 0); later holds contract with F first.
-                    self.chain_rule(k, order == Order::Hessian && k == 0);
-                    if k == 0 && first == FirstHold::Store {
-                        self.first_psi.copy_from_slice(&self.psi);
-                        self.first_chain.copy_from_slice(&self.chain);
-                        self.first_chain2.copy_from_slice(&self.chain2);
+                let second = order == Order::Hessian;
+                if k > 0 {
+                    // Holds after the first: contracted with F first (see `contracted`).
+                    self.contracted(f, second);
+                    std::mem::swap(&mut self.sens, &mut self.sens_next);
+                    if second {
+                        std::mem::swap(&mut self.sens2, &mut self.sens2_next);
                     }
-                }
-                // T_k+1 for k >= 1 reads S_k and T_k: computed before S_k+1 overwrites S_k.
-                let contracted = order == Order::Hessian && k > 0 && !reuse;
-                if contracted {
-                    self.second_order_contracted(f);
-                    std::mem::swap(&mut self.sens2, &mut self.sens2_next);
-                }
-                // S_k+1 = F^T chain, T_k+1 = F^T chain2 (S_k, T_k are read by chain_rule only).
-                self.sens.fill(0.0);
-                let per_feature = order == Order::Hessian && !contracted;
-                if per_feature {
-                    self.sens2.fill(0.0);
-                }
-                let nn = nu * nu;
-                for r in 0..q {
-                    let frow = &f[r * nx..(r + 1) * nx];
-                    let crow = &self.chain[r * nu..(r + 1) * nu];
-                    let c2 = &self.chain2[r * nn..(r + 1) * nn];
-                    for (i, &fi) in frow.iter().enumerate() {
-                        if fi == 0.0 {
-                            continue;
+                } else {
+                    // The first hold per feature: the form band members reuse (their rollouts
+                    // start at the same z_0), and a cheap one (S_0 = 0, T_0 = 0).
+                    if reuse {
+                        self.chain.copy_from_slice(&self.first_chain);
+                        self.chain2.copy_from_slice(&self.first_chain2);
+                    } else {
+                        self.first_chain_rule(second);
+                        if first == FirstHold::Store {
+                            self.first_psi.copy_from_slice(&self.psi);
+                            self.first_chain.copy_from_slice(&self.chain);
+                            self.first_chain2.copy_from_slice(&self.chain2);
                         }
-                        for (s, c) in self.sens[i * nu..(i + 1) * nu].iter_mut().zip(crow) {
-                            *s += fi * c;
-                        }
-                        if per_feature {
-                            for (s, c) in self.sens2[i * nn..(i + 1) * nn].iter_mut().zip(c2) {
+                    }
+                    // S_1 = F^T chain, T_1 = F^T chain2.
+                    self.sens.fill(0.0);
+                    if second {
+                        self.sens2.fill(0.0);
+                    }
+                    let nn = nu * nu;
+                    for r in 0..q {
+                        let frow = &f[r * nx..(r + 1) * nx];
+                        let crow = &self.chain[r * nu..(r + 1) * nu];
+                        let c2 = &self.chain2[r * nn..(r + 1) * nn];
+                        for (i, &fi) in frow.iter().enumerate() {
+                            if fi == 0.0 {
+                                continue;
+                            }
+                            for (s, c) in self.sens[i * nu..(i + 1) * nu].iter_mut().zip(crow) {
                                 *s += fi * c;
+                            }
+                            if second {
+                                for (s, c) in self.sens2[i * nn..(i + 1) * nn].iter_mut().zip(c2) {
+                                    *s += fi * c;
+                                }
                             }
                         }
                     }
@@ -240,19 +245,33 @@ impl Rollout {
         true
     }
 
-    /// `T_k+1 = sum_r F[r, i] (P_k^T H_r P_k + J_r,x T_k)` for a hold `k >= 1` into `sens2_next`,
-    /// contracted with `F` first: `T_k+1[i] = P_k^T Hbar_i P_k + sum_j Jbar_i[j] T_k[j]`. The same
-    /// sum as the per-feature chain, in another order; a dictionary's Hessians are mostly zero
-    /// (each feature depends on few coordinates), and their zeros are skipped, as the chain rule
-    /// skips zero Jacobian entries.
-    fn second_order_contracted(&mut self, f: &[f64]) {
+    /// `S_k+1` and (with `second`) `T_k+1` for a hold `k >= 1`, into `sens_next` and
+    /// `sens2_next`, contracted with `F` first: with `Jbar_i = sum_r F[r, i] J_r` and
+    /// `Hbar_i = sum_r F[r, i] H_r` at `z_k` and `P_k = [S_k; I]`,
+    /// `S_k+1[i] = Jbar_i P_k` and `T_k+1[i] = P_k^T Hbar_i P_k + sum_j Jbar_i[x_j] T_k[j]`.
+    /// The same sums as the chain rule feature by feature, in another order; a dictionary's
+    /// derivatives are mostly zero (each feature depends on few coordinates), and their zeros
+    /// are skipped.
+    fn contracted(&mut self, f: &[f64], second: bool) {
         let (q, nx, nu) = (self.q, self.nx, self.nu);
         let nz = nx + nu;
         let (nzz, nn) = (nz * nz, nu * nu);
-        self.hbar.fill(0.0);
         self.jbar.fill(0.0);
+        if second {
+            self.hbar.fill(0.0);
+        }
         for r in 0..q {
             let frow = &f[r * nx..(r + 1) * nx];
+            for (j, &jv) in self.jac[r * nz..(r + 1) * nz].iter().enumerate() {
+                if jv != 0.0 {
+                    for (i, &fi) in frow.iter().enumerate() {
+                        self.jbar[i * nz + j] += fi * jv;
+                    }
+                }
+            }
+            if !second {
+                continue;
+            }
             let h = &self.hess[r * nzz..(r + 1) * nzz];
             for (e, &hv) in h.iter().enumerate() {
                 if hv != 0.0 {
@@ -261,17 +280,21 @@ impl Rollout {
                     }
                 }
             }
-            for (j, &jv) in self.jac[r * nz..r * nz + nx].iter().enumerate() {
-                if jv != 0.0 {
-                    for (i, &fi) in frow.iter().enumerate() {
-                        self.jbar[i * nx + j] += fi * jv;
-                    }
-                }
-            }
         }
         for i in 0..nx {
+            let jb = &self.jbar[i * nz..(i + 1) * nz];
+            for a in 0..nu {
+                let mut v = jb[nx + a];
+                for m in 0..nx {
+                    v += jb[m] * self.sens[m * nu + a];
+                }
+                self.sens_next[i * nu + a] = v;
+            }
+            if !second {
+                continue;
+            }
             let hb = &self.hbar[i * nzz..(i + 1) * nzz];
-            // hp = Hbar_i P_k, P_k = [S_k; I].
+            // hp = Hbar_i P_k.
             for c in 0..nz {
                 let hrow = &hb[c * nz..(c + 1) * nz];
                 for a in 0..nu {
@@ -288,9 +311,8 @@ impl Rollout {
                     let mut v = self.hp[(nx + a) * nu + b];
                     for m in 0..nx {
                         v += self.sens[m * nu + a] * self.hp[m * nu + b];
-                        let jv = self.jbar[i * nx + m];
-                        if jv != 0.0 {
-                            v += jv * self.sens2[(m * nu + a) * nu + b];
+                        if jb[m] != 0.0 {
+                            v += jb[m] * self.sens2[(m * nu + a) * nu + b];
                         }
                     }
                     out[a * nu + b] = v;
@@ -299,56 +321,21 @@ impl Rollout {
         }
     }
 
-    /// `chain = J P_k` and (with `second`) `chain2 = P_k^T H P_k + J_x T_k` at hold `k`.
-    fn chain_rule(&mut self, k: usize, second: bool) {
+    /// At the first hold (`P_0 = [0; I]`): `chain = J_u` per feature and (with `second`)
+    /// `chain2 = H_uu`.
+    fn first_chain_rule(&mut self, second: bool) {
         let (q, nx, nu) = (self.q, self.nx, self.nu);
         let nz = nx + nu;
         let nn = nu * nu;
         for r in 0..q {
-            let jrow = &self.jac[r * nz..(r + 1) * nz];
-            let crow = &mut self.chain[r * nu..(r + 1) * nu];
-            crow.copy_from_slice(&jrow[nx..]);
-            if k > 0 {
-                for (i, &ji) in jrow[..nx].iter().enumerate() {
-                    if ji != 0.0 {
-                        for (c, s) in crow.iter_mut().zip(&self.sens[i * nu..(i + 1) * nu]) {
-                            *c += ji * s;
-                        }
-                    }
-                }
-            }
+            self.chain[r * nu..(r + 1) * nu].copy_from_slice(&self.jac[r * nz + nx..(r + 1) * nz]);
             if !second {
                 continue;
             }
-            // hp = H_r P_k, P_k = [S_k; I] (S_0 = 0).
             let h = &self.hess[r * nz * nz..(r + 1) * nz * nz];
-            for c in 0..nz {
-                let hrow = &h[c * nz..(c + 1) * nz];
-                for a in 0..nu {
-                    let mut v = hrow[nx + a];
-                    if k > 0 {
-                        for i in 0..nx {
-                            v += hrow[i] * self.sens[i * nu + a];
-                        }
-                    }
-                    self.hp[c * nu + a] = v;
-                }
-            }
             let c2 = &mut self.chain2[r * nn..(r + 1) * nn];
             for a in 0..nu {
-                for b in 0..nu {
-                    // (P^T hp)[a, b] = sum_c P[c, a] hp[c, b]
-                    let mut v = self.hp[(nx + a) * nu + b];
-                    if k > 0 {
-                        for i in 0..nx {
-                            v += self.sens[i * nu + a] * self.hp[i * nu + b];
-                            if jrow[i] != 0.0 {
-                                v += jrow[i] * self.sens2[(i * nu + a) * nu + b];
-                            }
-                        }
-                    }
-                    c2[a * nu + b] = v;
-                }
+                c2[a * nu..(a + 1) * nu].copy_from_slice(&h[(nx + a) * nz + nx..(nx + a + 1) * nz]);
             }
         }
     }
