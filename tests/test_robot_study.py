@@ -8,6 +8,7 @@ import csv
 import json
 import math
 import warnings
+from dataclasses import replace
 
 import koopfast as kf
 import numpy as np
@@ -197,6 +198,13 @@ def test_workers_do_not_change_the_results():
         np.testing.assert_array_equal(a["true"], b["true"])
         for est in a["estimated"]:
             np.testing.assert_array_equal(a["estimated"][est], b["estimated"][est])
+        # The closed loops too, trust layer included: the expansions' ensemble band is seeded
+        # from the root seed (it was drawn unseeded, so that the second-order rows changed from
+        # run to run).
+        assert a["trajectory_mse"].keys() == b["trajectory_mse"].keys()
+        for name in a["trajectory_mse"]:
+            np.testing.assert_array_equal(a["trajectory_mse"][name], b["trajectory_mse"][name])
+            assert a["decisions"][name]["counts"] == b["decisions"][name]["counts"]
 
 
 def test_plants_and_arguments(tmp_path):
@@ -232,3 +240,22 @@ def test_plants_and_arguments(tmp_path):
 def test_main_runs_the_cli(tmp_path):
     assert robot.main(_args(tmp_path, "--trials", "1", "--no-figures", "--noise", "1.0")) == 0
     assert (tmp_path / "report.md").exists() and not (tmp_path / "paths.png").exists()
+
+
+def test_the_ensemble_band_is_seeded_by_the_root_seed():
+    # The second-order estimator's trust layer uses its ensemble band (noise draws); at a small
+    # noise level the band shrinks the refinement, so an unseeded ensemble changes the closed loop
+    # from run to run.
+    cfg = robot.RobotStudyConfig.quick(
+        noise_levels=(0.25,), n_draws=1, n_test_trials=1, estimators=("second_order",)
+    )
+    one, two = robot.run_study(cfg), robot.run_study(cfg)
+    a, b = one["draws"][0], two["draws"][0]
+    assert a["decisions"]["second_order"]["counts"]["shrunk"] > 0
+    np.testing.assert_array_equal(
+        a["trajectory_mse"]["second_order"], b["trajectory_mse"]["second_order"]
+    )
+    other = robot.run_study(replace(cfg, seed=cfg.seed + 1))["draws"][0]
+    assert not np.array_equal(
+        other["trajectory_mse"]["second_order"], a["trajectory_mse"]["second_order"]
+    )

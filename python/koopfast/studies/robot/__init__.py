@@ -150,10 +150,27 @@ def run_study(cfg: RobotStudyConfig, progress=None, workers: int = 1) -> dict:
         }
         u_clean = refine_all(c_nom, points)
         noise_seeds = ss["noise"].spawn(len(cfg.noise_levels))
+        band_seeds = ss["band"].spawn(len(cfg.noise_levels))
         tasks = [
-            DrawTask(cfg, float(c), d, ss, X, U, scale, points, u_clean, clean.koopman_operator_)
-            for c, level_ss in zip(cfg.noise_levels, noise_seeds, strict=True)
-            for d, ss in enumerate(level_ss.spawn(cfg.n_draws))
+            DrawTask(
+                cfg,
+                float(c),
+                d,
+                nss,
+                X,
+                U,
+                scale,
+                points,
+                u_clean,
+                clean.koopman_operator_,
+                band_seed=bss,
+            )
+            for c, level_ss, level_band in zip(
+                cfg.noise_levels, noise_seeds, band_seeds, strict=True
+            )
+            for d, (nss, bss) in enumerate(
+                zip(level_ss.spawn(cfg.n_draws), level_band.spawn(cfg.n_draws), strict=True)
+            )
         ]
         draws = run_tasks(
             run_draw, tasks, workers=workers, on_done=bar.update, threads_per_worker=1

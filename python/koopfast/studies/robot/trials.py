@@ -55,17 +55,21 @@ DECISIONS = (
 INPUTS = ("v", "omega")
 
 
-def sensitivity(model: EDMDc, noise, estimator: str) -> tuple[NoiseSensitivity, str]:
+def sensitivity(
+    model: EDMDc, noise, estimator: str, random_state=None
+) -> tuple[NoiseSensitivity, str]:
     """``NoiseSensitivity`` with ``estimator`` ("default" = the library's default) and the
-    library's default band (the trust layer uses it), and the name of the estimator used."""
+    library's default band (the trust layer uses it), and the name of the estimator used.
+    ``random_state`` seeds the expansions' ensemble band (the study passes one per draw, so that
+    its results depend on the root seed alone)."""
     if estimator == ESTIMATED:
         # The noise estimated from the training data; its own standard error is the tolerance.
-        sens = NoiseSensitivity(model, "estimate")
+        sens = NoiseSensitivity(model, "estimate", random_state=random_state)
         return sens, ESTIMATED
     if estimator == "default":
-        sens = NoiseSensitivity(model, noise)
+        sens = NoiseSensitivity(model, noise, random_state=random_state)
     else:
-        sens = NoiseSensitivity(model, noise, estimator=estimator)
+        sens = NoiseSensitivity(model, noise, estimator=estimator, random_state=random_state)
     return sens, str(sens.estimator_)
 
 
@@ -73,8 +77,9 @@ def sensitivity(model: EDMDc, noise, estimator: str) -> tuple[NoiseSensitivity, 
 # trials
 # =================================================================================================
 def seeds(seed: int) -> dict[str, np.random.SeedSequence]:
-    train, noise, test, ideal = np.random.SeedSequence([int(seed), 2021]).spawn(4)
-    return {"train": train, "noise": noise, "test": test, "ideal": ideal}
+    # A fifth child for the ensemble bands: the first four streams are those of spawn(4).
+    train, noise, test, ideal, band = np.random.SeedSequence([int(seed), 2021]).spawn(5)
+    return {"train": train, "noise": noise, "test": test, "ideal": ideal, "band": band}
 
 
 def test_cases(
@@ -169,6 +174,8 @@ class DrawTask:
     points: dict
     u_clean: np.ndarray
     k_clean: np.ndarray
+    #: Seed of the expansions' ensemble band of this draw (None: unseeded).
+    band_seed: np.random.SeedSequence | None = None
 
 
 def run_draw(task: DrawTask) -> dict:
@@ -186,7 +193,7 @@ def run_draw(task: DrawTask) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for est in cfg.estimators:
-            s, used = sensitivity(noisy, noise, est)
+            s, used = sensitivity(noisy, noise, est, random_state=task.band_seed)
             requested[est] = used
             sens.setdefault(used, s)
     estimated = sens.get(ESTIMATED)
