@@ -478,14 +478,7 @@ impl EdmdFit {
             }
         }
         let inverse = GramInverse::new(g.as_ref(), reg)?;
-        let mut k = guard::try_zeros(q, q, "K = pinv(G) A")?;
-        crate::linalg::matmul_columns(
-            k.as_mut(),
-            Accum::Replace,
-            inverse.h.as_ref(),
-            a.as_ref(),
-            1.0,
-        );
+        let k = inverse.times(a.as_ref(), "K = pinv(G) A")?;
         if k.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
             return Err(KoopError::Numerical(format!(
                 "K = pinv(G) A has NaN or infinite entries: G is too ill-conditioned for {reg:?} (its smallest kept singular value is {:.3e}); use a larger rcond or alpha",

@@ -618,13 +618,7 @@ mod tests {
     }
 
     fn lcg_mat(seed: u64, q: usize, scale: f64) -> Mat<f64> {
-        let mut s = seed;
-        Mat::from_fn(q, q, |_, _| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * scale
-        })
+        crate::testing::lcg_mat(seed, q, q, scale)
     }
 
     #[test]

@@ -26,6 +26,8 @@ pub mod online;
 pub mod schedule;
 pub mod sensitivity;
 pub mod spectrum;
+#[cfg(test)]
+mod testing;
 pub mod trust;
 pub mod vmath;
 

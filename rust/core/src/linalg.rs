@@ -197,6 +197,14 @@ impl GramInverse {
         ))
     }
 
+    /// `H A` (`K = pinv(G) A` of a fit), on every core ([`matmul_columns`]), its buffer
+    /// allocated fallibly.
+    pub fn times(&self, a: MatRef<'_, f64>, what: &str) -> Result<Mat<f64>> {
+        let mut k = guard::try_zeros(self.h.nrows(), a.ncols(), what)?;
+        matmul_columns(k.as_mut(), Accum::Replace, self.h.as_ref(), a, 1.0);
+        Ok(k)
+    }
+
     /// `d(pinv G)` for a symmetric `dG` (Golub-Pereyra, with `G` and `dG` symmetric):
     /// `-H dG H + H H dG N + N dG H H`, `N = I - G G+`.
     pub fn derivative(&self, dg: MatRef<'_, f64>) -> Mat<f64> {
@@ -313,13 +321,7 @@ mod tests {
     use super::*;
 
     fn lcg_mat(seed: u64, r: usize, c: usize) -> Mat<f64> {
-        let mut s = seed;
-        Mat::from_fn(r, c, |_, _| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        })
+        crate::testing::lcg_mat(seed, r, c, 1.0)
     }
 
     #[test]

@@ -641,14 +641,7 @@ impl DeconvolvedAccumulator {
         let g = self.plan.gather_gram(&s.gram_terms, inv_n);
         let a = &s.a_sum * faer::Scale(inv_n);
         let (inverse, n_dropped) = GramInverse::of_positive_part(g.as_ref(), reg)?;
-        let mut k = Mat::zeros(inverse.h.nrows(), a.ncols());
-        crate::linalg::matmul_columns(
-            k.as_mut(),
-            Accum::Replace,
-            inverse.h.as_ref(),
-            a.as_ref(),
-            1.0,
-        );
+        let k = inverse.times(a.as_ref(), "K_deconvolved = pinv(G_dec) A_dec")?;
         Ok((g, a, inverse, n_dropped, k))
     }
 
