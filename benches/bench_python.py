@@ -26,7 +26,9 @@ Cases (targets from the project brief):
 the unicycle data (nz = 5, 1000 trajectories, M = 50,000), Q = 26, 206, 806:
 
 6. the whole fit against numpy's two Gram GEMMs alone (``PsiX^T PsiX``, ``PsiX^T PsiY`` on the
-   precomputed features), target within 1.25x at Q = 806;
+   precomputed features), target within 1.25x at Q = 806: the median of paired rounds' ratios
+   (one fit right after one pair of GEMMs) with their range, since the load of this shared
+   machine moves single readings by 20 % and more;
 7. the deconvolved fit (Gaussian noise, J = 20) against the plain fit, target within 3x at Q = 206;
 8. ``est.step_batch`` of 10,000 rows with 1 and 2 rayon threads (fresh subprocesses,
    ``RAYON_NUM_THREADS``), and from 2 Python threads at once on the 2-thread pool (the GIL is
@@ -39,6 +41,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import math
 import os
 import platform
 import subprocess
@@ -112,6 +115,26 @@ def median_time(fn, repeats: int, number: int = 1) -> float:
             fn()
         times.append((time.perf_counter() - t0) / number)
     return float(np.median(times))
+
+
+def paired_times(fa, fb, pairs: int, min_round: float = 0.2) -> tuple[float, float, list[float]]:
+    """``pairs`` rounds of ``fa`` timed right after ``fb`` (each repeated to fill ``min_round``
+    seconds, its mean per call), after a warm-up call of each: the medians of both per-call
+    times and the per-round ratios ``fa / fb`` (a load change on this shared machine hits both
+    halves of a round alike)."""
+    counts = []
+    for f in (fa, fb):
+        t0 = time.perf_counter()
+        f()
+        counts.append(max(1, math.ceil(min_round / max(time.perf_counter() - t0, 1e-9))))
+    ta, tb = [], []
+    for _ in range(pairs):
+        for f, n, ts in ((fa, counts[0], ta), (fb, counts[1], tb)):
+            t0 = time.perf_counter()
+            for _ in range(n):
+                f()
+            ts.append((time.perf_counter() - t0) / n)
+    return float(np.median(ta)), float(np.median(tb)), [a / b for a, b in zip(ta, tb, strict=True)]
 
 
 def rel(a, b) -> float:
@@ -303,14 +326,17 @@ def rbf_fit_case(n_centers: int, eps: float, reps: int) -> None:
     px = np.concatenate([p[:-1] for p in psis])
     py = np.concatenate([p[1:] for p in psis])
     q, m = px.shape[1], px.shape[0]
-    for _ in range(2):  # alternate, so that a load change hits both
-        t_fit = median_time(lambda: est.fit(xs, us), reps)
-        t_np = median_time(lambda: (px.T @ px, px.T @ py), reps)
+    # Paired rounds: the ratio is the median of the rounds' ratios, with their range.
+    t_fit, t_np, ratios = paired_times(
+        lambda: est.fit(xs, us), lambda: (px.T @ px, px.T @ py), 2 * reps + 1
+    )
     d = rel(est.gram_, px.T @ px / m)
     target = "<= 1.25x" if q > 800 else "-"
     print(
-        f"| 6. fit, Gaussian RBF Q={q}, M={m} vs numpy's 2 Gram GEMMs alone | "
-        f"{fmt_time(t_fit)} | {fmt_time(t_np)} | {t_fit / t_np:.2f}x | {target} (G: {d:.1e}) |"
+        f"| 6. fit, Gaussian RBF Q={q}, M={m} vs numpy's 2 Gram GEMMs alone "
+        f"({len(ratios)} paired rounds: median ratio [min, max]) | {fmt_time(t_fit)} | "
+        f"{fmt_time(t_np)} | {np.median(ratios):.2f}x [{min(ratios):.2f}, {max(ratios):.2f}] | "
+        f"{target} (G: {d:.1e}) |"
     )
     if n_centers != 200:
         return

@@ -197,6 +197,7 @@ fn bench_layer(c: &mut Criterion) {
             horizon: 3,
             iters: 20,
             trust,
+            trust_level: 0.95,
         };
         let mut layer = KoopmanLayer::new(&model, Some(&sens), &opts).unwrap();
         let (mut u, mut refined, mut std) = ([0.0; 2], [0.0; 2], [0.0; 2]);

@@ -222,6 +222,14 @@ def test_plants_and_arguments(tmp_path):
     assert robot.config_from_args(_args(tmp_path, "--reference", "figure_eight")).reference == (
         "figure_eight"
     )
+    assert robot.config_from_args(_args(tmp_path, "--trust-level", "0.8")).trust_level == 0.8
+    # the study hands its level to the core's layer (which owns the rule: an invalid one raises)
+    from koopfast.systems.rosbot import collect_rosbot
+
+    cfg = robot.RobotStudyConfig.quick()
+    model = kf.EDMDc(robot.dictionary(cfg)).fit(*collect_rosbot(2, 100, rng=0))
+    with pytest.raises(ValueError, match="trust_level must be a confidence level in"):
+        robot.trials.controller(model, replace(cfg, trust_level=1.5))
     for bad in (
         ("--noise", "0.5,abc"),
         ("--noise", "-1"),
@@ -229,6 +237,8 @@ def test_plants_and_arguments(tmp_path):
         ("--draws", "1"),
         ("--train-steps", "1"),
         ("--horizon", "0"),
+        ("--trust-level", "1"),
+        ("--trust-level", "0"),
         ("--workers", "0"),
     ):
         with pytest.raises(StudyUsageError):

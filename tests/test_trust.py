@@ -150,6 +150,37 @@ def _compare(ctrl, noisy, sens, data, statuses) -> int:
     return compared
 
 
+def test_the_trust_level_sets_the_radius(data):
+    # Same model, members and chi2 at every step; only the radius differs: where both layers
+    # shrink, 1 - keep scales with sqrt(chi2_2(level)) = sqrt(-2 ln(1 - level)) exactly, and a
+    # step one level shrinks the other does at least as strongly.
+    noisy, sens = _case(data, 0.1)
+    kw = {"weights": W, "rho": RHO, "bounds": BOUNDS}
+    layers = {lv: KoopmanController(noisy, sens, trust_level=lv, **kw) for lv in (0.5, 0.95, 0.99)}
+    radius = {lv: np.sqrt(-2.0 * np.log(1.0 - lv)) for lv in layers}
+    both = 0
+    for x, u_o, t in _points(noisy, sens):
+        steps = {lv: c.layer_step(x, u_o, t) for lv, c in layers.items()}
+        s95 = steps[0.95]
+        d = s95.refined - u_o
+        keep = {}
+        for lv, s in steps.items():
+            np.testing.assert_array_equal(s.refined, s95.refined)
+            np.testing.assert_array_equal(s.std, s95.std)
+            keep[lv] = 0.0 if s.status == "fallback" else float((s.u - u_o) @ d / (d @ d))
+        assert keep[0.5] >= keep[0.95] >= keep[0.99]
+        for lo, hi in ((0.5, 0.95), (0.95, 0.99)):
+            if 0 < keep[lo] < 1 and 0 < keep[hi] < 1 and s95.reason == "band":
+                np.testing.assert_allclose(
+                    (1 - keep[hi]) / (1 - keep[lo]), radius[hi] / radius[lo], rtol=1e-12
+                )
+                both += 1
+    assert both >= 5
+    for bad in (0.0, 1.0, -0.2, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="trust_level must be a confidence level in"):
+            KoopmanController(noisy, sens, trust_level=bad)
+
+
 def test_support_and_numerical_fallbacks_apply_u_o_exactly(noisy_case):
     noisy, sens = noisy_case
     ctrl = KoopmanController(noisy, sens)

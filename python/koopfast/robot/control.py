@@ -19,9 +19,10 @@ Two layers, one command per hold (0.1 s):
 3. the trust layer (``trust="band"``, the default with a ``NoiseSensitivity``) decides how much
    of the refinement to apply: the refinement ``d = u_hat - u_o`` is measured against its error
    from the band (the jackknife's variance plus its squared bias, from the leave-one-block-out
-   models' own refinements), ``chi2 = d^T M^+ d``, and shortened by the 95 % radius of the
-   chi-square distribution (``u = u_o + max(0, 1 - sqrt(chi2_nu(0.95) / chi2)) d``: what its own
-   error explains is not applied); the layer falls back to ``u_o`` where the rollout leaves the
+   models' own refinements), ``chi2 = d^T M^+ d``, and shortened by the radius of the
+   chi-square distribution at ``trust_level`` (95 % by default):
+   ``u = u_o + max(0, 1 - sqrt(chi2_nu(level) / chi2)) d`` (what its own error explains at that
+   level is not applied); the layer falls back to ``u_o`` where the rollout leaves the
    training data's feature range, or for a deconvolved estimate whose Gram matrix lost
    directions. Each step reports what it applied and why
    (:class:`koopfast._core.LayerStep`; :class:`Trajectory` records it).
@@ -99,11 +100,18 @@ class KoopmanController:
         Command hold [s] (the sampling period of the references the controller accepts).
     trust : "band" or None, default "band"
         With a ``NoiseSensitivity`` correction: ``"band"`` applies the refinement only as far as
-        the correction's uncertainty allows (the refinement shortened by the 95 % radius of its
-        error, from the band members' refinements; fallback to ``u_o`` where the rollout leaves
-        the training data's feature range or where the deconvolved Gram matrix lost directions; see
+        the correction's uncertainty allows (the refinement shortened by the radius of its
+        error at ``trust_level``, from the band members' refinements; fallback to ``u_o`` where
+        the rollout leaves the training data's feature range or where the deconvolved Gram
+        matrix lost directions; see
         :mod:`koopfast` ``trust`` in the core); ``None`` is the paper's plain correction. Without
         a correction (or with an ``OnlineEstimator``) there is nothing to gate: the plain layer.
+    trust_level : float, default 0.95
+        Confidence level of the band's radius, in ``(0, 1)``: the refinement is shortened by the
+        radius of the ``trust_level`` quantile of the chi-square distribution with ``nu``
+        degrees of freedom. Lower keeps more of each refinement (more of the benefit where the
+        band is right, more harm where it underestimates the error, as at large noise); higher
+        keeps less.
     name : str, optional
         Label in reports.
 
@@ -128,6 +136,7 @@ class KoopmanController:
         iters: int = 20,
         hold: float = 0.1,
         trust: str | None = "band",
+        trust_level: float = 0.95,
         name: str | None = None,
     ):
         model._check_fitted()
@@ -161,6 +170,7 @@ class KoopmanController:
             operator.index(horizon),
             operator.index(iters),
             trust,
+            float(trust_level),
         )
         self.horizon, self.trust = self.layer.horizon, self.layer.trust
         if name is None:

@@ -20,12 +20,14 @@
 //!    squared error: a refinement the estimator's bias explains is no more trusted than one its
 //!    variance explains). For the expansions' ensemble (first-order responses to noise draws)
 //!    `M = mean_s Delta_s Delta_s^T`. The refinement `d = u* - u_o` is measured in the metric of
-//!    its error, `chi2 = d^T M^+ d`, and soft-thresholded at the radius of the `LEVEL = 95 %`
-//!    quantile of the chi-square distribution with `nu` degrees of freedom, `r^2 = chi2_nu(0.95)`:
-//!    `u = u_o + max(0, 1 - r / sqrt(chi2)) d`. What its own error explains at 95 % is not
-//!    applied, the rest is (the multivariate form of soft-thresholding each input at two
-//!    standard deviations, with the inputs' correlations and the exact quantile); a refinement
-//!    within the radius falls back to `u_o`.
+//!    its error, `chi2 = d^T M^+ d`, and soft-thresholded at the radius of the `trust_level`
+//!    quantile of the chi-square distribution with `nu` degrees of freedom, `r^2 = chi2_nu(level)`
+//!    (95 % by default, in the Python signature): `u = u_o + max(0, 1 - r / sqrt(chi2)) d`. What
+//!    its own error explains at that level is not applied, the rest is (at 95 %, the multivariate
+//!    form of soft-thresholding each input at two standard deviations, with the inputs'
+//!    correlations and the exact quantile); a refinement within the radius falls back to `u_o`.
+//!    A lower level keeps more of every refinement (more benefit where the band is right, more
+//!    harm where it underestimates the error); a higher one keeps less.
 //!
 //! Every step reports what it applied and why ([`Status`], [`Reason`]), the Newton iterations and
 //! whether they converged. One call per control step; no allocation.
@@ -126,6 +128,8 @@ pub struct LayerOptions<'a> {
     pub horizon: usize,
     pub iters: usize,
     pub trust: Trust,
+    /// Confidence level of the band's radius, in `(0, 1)` (used with `Trust::Band`).
+    pub trust_level: f64,
 }
 
 /// One step's report.
@@ -164,7 +168,7 @@ pub struct KoopmanLayer {
     mse: Vec<f64>,
     ldl: Vec<f64>,
     refinement: Vec<f64>,
-    /// The chi-square quantile of the significance test (nu degrees of freedom).
+    /// The chi-square quantile at the trust level (nu degrees of freedom): the squared radius.
     critical: f64,
     xbuf: Vec<f64>,
     zbuf: Vec<f64>,
@@ -196,6 +200,12 @@ impl KoopmanLayer {
             return Err(KoopError::Shape(format!(
                 "weights must have 1..{nx} entries (the first states; the rest weigh 0), got {}",
                 opts.weights.len()
+            )));
+        }
+        if !(opts.trust_level > 0.0 && opts.trust_level < 1.0) {
+            return Err(KoopError::InvalidArgument(format!(
+                "trust_level must be a confidence level in (0, 1), got {}",
+                opts.trust_level
             )));
         }
         let mut weights = vec![0.0; nx];
@@ -278,12 +288,14 @@ impl KoopmanLayer {
             opts.hi,
             opts.iters,
         )?;
+        let critical = chi_square_quantile(opts.trust_level, refiner.nu() as f64);
         Ok(KoopmanLayer {
             trust,
             members,
             jackknife,
             support,
             model_fallback,
+            critical,
             ..Self::plain(refiner)
         })
     }
@@ -307,7 +319,8 @@ impl KoopmanLayer {
             mse: vec![0.0; nu * nu],
             ldl: vec![0.0; nu * nu],
             refinement: vec![0.0; nu],
-            critical: chi_square_quantile(LEVEL, nu as f64),
+            // No band test without a band (set by `new` for `Trust::Band`).
+            critical: f64::NAN,
             xbuf: vec![0.0; nx],
             zbuf: vec![0.0; nx + nu],
         }
@@ -633,9 +646,6 @@ fn kept_share(chi2: f64, crit: f64) -> f64 {
     }
     (1.0 - (crit / chi2).sqrt()).max(0.0)
 }
-
-/// The significance level of the test whether a refinement is within its own error.
-pub const LEVEL: f64 = 0.95;
 
 /// The `level` quantile of the chi-square distribution with `p` degrees of freedom (bisection
 /// on the regularized lower incomplete gamma function `P(p / 2, x / 2)`, series expansion).

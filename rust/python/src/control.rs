@@ -327,7 +327,7 @@ pub(crate) struct PyKoopmanLayer {
 #[pymethods]
 impl PyKoopmanLayer {
     #[new]
-    #[pyo3(signature = (model, correction, weights, rho, bounds, horizon, iters, trust))]
+    #[pyo3(signature = (model, correction, weights, rho, bounds, horizon, iters, trust, trust_level))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -339,6 +339,7 @@ impl PyKoopmanLayer {
         horizon: i64,
         iters: i64,
         trust: Option<&str>,
+        trust_level: f64,
     ) -> PyResult<Self> {
         let (lo, hi) = bound_columns(&bounds)?;
         let (w, r) = (vec1(&weights, "weights")?, vec1(&rho, "rho")?);
@@ -353,6 +354,7 @@ impl PyKoopmanLayer {
                 horizon: positive_count("horizon", horizon)?,
                 iters: positive_count("iters", iters)?,
                 trust: Trust::parse(trust)?,
+                trust_level,
             };
             KoopmanLayer::new(&m, corr, &opts)
         })?;

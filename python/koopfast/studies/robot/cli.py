@@ -41,6 +41,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "training positions, which shrinks the noise-induced bias against the random part",
     )
     parser.add_argument("--horizon", type=integer, help="holds H of the Koopman layer (default 3)")
+    parser.add_argument(
+        "--trust-level",
+        type=float,
+        help="confidence level of the trust layer's band radius, in (0, 1) (default 0.95)",
+    )
     parser.add_argument("--seed", type=integer, default=0, help="root seed (default 0)")
     parser.add_argument(
         "--workers", type=integer, default=1, help="local worker processes for the noise draws"
@@ -80,6 +85,8 @@ def config_from_args(args: argparse.Namespace) -> RobotStudyConfig:
             proto[key] = int(val)
     if proto:
         changes["protocol"] = replace(cfg.protocol, **proto)
+    if getattr(args, "trust_level", None) is not None:
+        changes["trust_level"] = float(args.trust_level)
     check_range(getattr(args, "workers", 1), "--workers", *L["workers"])
     if not getattr(args, "no_figures", False):
         require_matplotlib()

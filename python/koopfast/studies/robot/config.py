@@ -73,7 +73,8 @@ class RobotStudyConfig:
     offset : (float, float)
         Test initial pose: the reference's start pose plus x, y ~ U[+-offset[0]],
         theta ~ U[+-offset[1]].
-    weights, rho, bounds, horizon, iters : the Koopman layer (see ``KoopmanController``).
+    weights, rho, bounds, horizon, iters, trust_level : the Koopman layer (see
+        ``KoopmanController``).
     estimators : tuple of str
         Estimators of the Proposed controller: ``"default"`` (NoiseSensitivity's default),
         named ones, and ``"estimated_noise"`` (deconvolved with the noise estimated from the
@@ -98,6 +99,7 @@ class RobotStudyConfig:
     bounds: tuple[tuple[float, float], ...] = ((-1.0, 1.0), (-3.0, 3.0))
     horizon: int = 3
     iters: int = 20
+    trust_level: float = 0.95
     estimators: tuple[str, ...] = ("default", "second_order", "estimated_noise")
     multipliers: tuple[int, ...] = (3, 4)
 
@@ -153,6 +155,8 @@ class RobotStudyConfig:
                 f"--train-trials x --train-steps: {show(pr.n_trials * pr.n_holds)} training "
                 f"pairs, at most {show(L['train_pairs'])} are allowed"
             )
+        if not (0.0 < self.trust_level < 1.0):
+            raise StudyUsageError(f"trust_level must be in (0, 1), got {self.trust_level}")
         if not self.estimators:
             raise StudyUsageError("estimators must name at least one estimator")
 

@@ -114,6 +114,7 @@ def controller(
         horizon=cfg.horizon,
         iters=cfg.iters,
         trust=trust,
+        trust_level=cfg.trust_level,
         name=name,
     )
 
