@@ -29,7 +29,8 @@ the unicycle data (nz = 5, 1000 trajectories, M = 50,000), Q = 26, 206, 806:
    precomputed features), target within 1.25x at Q = 806: the median of paired rounds' ratios
    (one fit right after one pair of GEMMs) with their range, since the load of this shared
    machine moves single readings by 20 % and more;
-7. the deconvolved fit (Gaussian noise, J = 20) against the plain fit, target within 3x at Q = 206;
+7. the deconvolved fit (Gaussian noise, J = 20) against the plain fit, target within 3x at Q = 206
+   (paired rounds as in 6);
 8. ``est.step_batch`` of 10,000 rows with 1 and 2 rayon threads (fresh subprocesses,
    ``RAYON_NUM_THREADS``), and from 2 Python threads at once on the 2-thread pool (the GIL is
    released; with a 1-thread pool both callers would queue on its one thread), target 2 threads
@@ -345,12 +346,13 @@ def rbf_fit_case(n_centers: int, eps: float, reps: int) -> None:
     xn = [x + noise.sample(len(x), rng) for x in xs]
     plain = EDMDc(RadialBasis(C, kind="gaussian", epsilon=eps))
     dec = DeconvolvedEDMDc(RadialBasis(C, kind="gaussian", epsilon=eps), noise)
-    for _ in range(2):
-        t_plain = median_time(lambda: plain.fit(xn, us), reps)
-        t_dec = median_time(lambda: dec.fit(xn, us), reps)
+    t_dec, t_plain, ratios = paired_times(
+        lambda: dec.fit(xn, us), lambda: plain.fit(xn, us), 2 * reps + 1
+    )
     print(
-        f"| 7. deconvolved fit (J = 20, Gaussian noise), Q={q}, M={m} vs the plain fit | "
-        f"{fmt_time(t_dec)} | {fmt_time(t_plain)} | {t_dec / t_plain:.2f}x | <= 3x |"
+        f"| 7. deconvolved fit (J = 20, Gaussian noise), Q={q}, M={m} vs the plain fit "
+        f"({len(ratios)} paired rounds) | {fmt_time(t_dec)} | {fmt_time(t_plain)} | "
+        f"{np.median(ratios):.2f}x [{min(ratios):.2f}, {max(ratios):.2f}] | <= 3x |"
     )
 
 
