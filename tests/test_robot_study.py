@@ -37,6 +37,7 @@ def test_quick_study_writes_its_outputs(tmp_path, quick):
         "input_error.csv",
         "trajectory.csv",
         "decomposition.csv",
+        "calibration.csv",
         "report.md",
         "fig6_input_error.png",
         "fig7_trajectory_mse.png",
@@ -60,6 +61,11 @@ def test_quick_study_writes_its_outputs(tmp_path, quick):
     assert res["plant"]["yaw_gain"] == pytest.approx(1 / 1.106)
     md = (tmp_path / "report.md").read_text()
     assert "Robot study" in md and "fig6_input_error.png" in md and "degraded" in md
+    assert "band against the refinement's true error" in md
+    with open(tmp_path / "calibration.csv") as fh:
+        cal = list(csv.DictReader(fh))
+    assert len(cal) == len(cfg.noise_levels) * len(quick["estimators"])
+    assert {"rms_z_v", "rms_z_omega", "beyond_2_v", "refinement_in_std_omega"} <= set(cal[0])
 
 
 def test_tables_are_the_means_of_the_stored_numbers(quick):
@@ -130,6 +136,43 @@ def test_input_errors_match_a_direct_recomputation(quick):
         np.testing.assert_allclose(
             d["estimated"][est][idx], u_noisy - u_of(d["k_noisy"] - dk), atol=1e-9
         )
+
+
+def test_the_band_calibration_against_a_direct_recomputation(quick):
+    """The calibration table from the stored u* and band, recomputed point by point; the stored
+    u* is the plain correction's refinement (true - estimated = u*(K - dK) - u*(K_clean))."""
+    summary = robot.summarize(quick)
+    u_clean, u_o = quick["u_clean"], quick["points"]["u_o"]
+    for d in quick["draws"]:
+        for e in quick["estimators"]:
+            np.testing.assert_allclose(
+                d["refined"][e] - u_clean, d["true"] - d["estimated"][e], atol=1e-12
+            )
+    checked = 0
+    for c, e in [(c, e) for c in quick["config"].noise_levels for e in quick["estimators"]]:
+        z, size, per = [], [], []
+        for d in (d for d in quick["draws"] if d["c"] == c):
+            zd = []
+            for i in range(len(u_clean)):
+                s = d["band_std"][e][i]
+                if s[0] > 0 and s[1] > 0:
+                    zd.append([(d["refined"][e][i][j] - u_clean[i][j]) / s[j] for j in (0, 1)])
+                    size.append([abs(u_clean[i][j] - u_o[i][j]) / s[j] for j in (0, 1)])
+            z += zd
+            if zd:  # a draw whose model fell back has no band anywhere
+                per.append(math.sqrt(sum(v[1] ** 2 for v in zd) / len(zd)))
+        row = next(r for r in summary["calibration"] if r["c"] == c and r["estimator"] == e)
+        if not z:
+            assert math.isnan(row["rms_z_v"]) and row["with_band"] == 0
+            continue
+        checked += 1
+        z, size = np.array(z), np.array(size)
+        np.testing.assert_allclose(row["rms_z_v"], math.sqrt(np.mean(z[:, 0] ** 2)), rtol=1e-12)
+        np.testing.assert_allclose(row["rms_z_omega_min"], min(per), rtol=1e-12)
+        np.testing.assert_allclose(row["rms_z_omega_max"], max(per), rtol=1e-12)
+        np.testing.assert_allclose(row["beyond_2_omega"], np.mean(np.abs(z[:, 1]) > 2))
+        np.testing.assert_allclose(row["refinement_in_std_v"], np.median(size[:, 0]))
+    assert checked >= 2
 
 
 def test_decompose_is_unbiased_on_a_known_split():

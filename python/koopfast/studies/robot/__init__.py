@@ -187,6 +187,7 @@ def run_study(cfg: RobotStudyConfig, progress=None, workers: int = 1) -> dict:
         "k_clean": clean.koopman_operator_,
         "k_ideal": ideal.koopman_operator_,
         "points": points,
+        "u_clean": u_clean,
         "draws": draws,
         "estimators": used,
         "requested": draws[0]["requested"] if draws else {},
@@ -206,7 +207,8 @@ def write_outputs(
 ) -> dict:
     """Writes ``results.json``, ``input_error.csv``, ``trajectory.csv``, ``decomposition.csv``,
     ``relative.csv`` (each noisy controller against Kanayama, per draw, and the trust layer's
-    decisions), ``report.md`` and the PNG figures into ``out``; returns the summary."""
+    decisions), ``calibration.csv`` (the trust layer's band against the refinement's true error),
+    ``report.md`` and the PNG figures into ``out``; returns the summary."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # The index files go first and come back last: an interrupted rerun never leaves new
@@ -252,6 +254,7 @@ def write_outputs(
     rp.write_csv(out / "trajectory.csv", summary["trajectory"])
     rp.write_csv(out / "decomposition.csv", summary["decomposition"])
     rp.write_csv(out / "relative.csv", summary["relative"])
+    rp.write_csv(out / "calibration.csv", summary["calibration"])
     figs = {}
     if figures:
         for fname, fn in (

@@ -10,7 +10,15 @@ import numpy as np
 from .config import RobotStudyConfig
 from .trials import DECISIONS, ESTIMATED, INPUTS, NOISE_FREE, PLAIN, PROPOSED
 
-__all__ = ["checks", "decompose", "explained", "find_row", "relative", "summarize"]
+__all__ = [
+    "calibration",
+    "checks",
+    "decompose",
+    "explained",
+    "find_row",
+    "relative",
+    "summarize",
+]
 
 #: Issue 15's guarantee: no draw worse than this multiple of Kanayama's trajectory MSE.
 WORST_VS_KANAYAMA = 1.25
@@ -124,6 +132,7 @@ def summarize(results: dict) -> dict:
         "trajectory": traj_rows,
         "decomposition": dec_rows,
         "relative": relative(results),
+        "calibration": calibration(results),
     }
 
 
@@ -165,6 +174,51 @@ def relative(results: dict) -> list[dict]:
             row["iterations_mean"] = float(np.mean([x["iterations_mean"] for x in dec]))
             row["iterations_max"] = int(max(x["iterations_max"] for x in dec))
             row["converged"] = float(np.mean([x["converged"] for x in dec]))
+            rows.append(row)
+    return rows
+
+
+def calibration(results: dict) -> list[dict]:
+    """The trust layer's band against the true error of its refinement, per noise level and
+    estimator, at the evaluation points.
+
+    At each point the layer gives ``u*`` (the corrected model's refinement) and its band
+    standard deviation ``s`` (per input); the truth is ``u*_clean``, the refinement of the model
+    fitted on the noise-free training data. Per input: ``z = (u* - u*_clean) / s`` over the
+    points where ``s > 0`` for both inputs, pooled over the draws: ``rms_z`` (about 1 for a
+    calibrated band; below 1 the band overstates the error, above 1 it understates it), its
+    range over the draws, the share of ``|z| > 2`` (4.6 % for Gaussian errors), and
+    ``refinement_in_std``, the median of ``|u*_clean - u_o| / s``: the true refinement in units
+    of its band. A rule that applies a refinement only as far as it exceeds its error keeps
+    little where that is about 1 or below, however well the band is calibrated.
+    """
+    cfg: RobotStudyConfig = results["config"]
+    u_clean, u_o = results["u_clean"], results["points"]["u_o"]
+    rows = []
+    for c in cfg.noise_levels:
+        lv = [d for d in results["draws"] if d["c"] == float(c)]
+        for e in results["estimators"]:
+            zs, sizes, shares = [], [], []
+            for d in lv:
+                s = d["band_std"][e]
+                ok = np.all(s > 0, axis=1)
+                shares.append(float(ok.mean()))
+                zs.append((d["refined"][e][ok] - u_clean[ok]) / s[ok])
+                sizes.append(np.abs(u_clean[ok] - u_o[ok]) / s[ok])
+            z, size = np.concatenate(zs), np.concatenate(sizes)
+            row = {"c": float(c), "estimator": e, "plant": cfg.plant}
+            for j, name in enumerate(INPUTS):
+                # A draw whose whole model fell back has no band anywhere: left out.
+                per = [float(np.sqrt(np.mean(x[:, j] ** 2))) for x in zs if len(x)]
+                empty = not per
+                row[f"rms_z_{name}"] = math.nan if empty else float(np.sqrt(np.mean(z[:, j] ** 2)))
+                row[f"rms_z_{name}_min"] = math.nan if empty else min(per)
+                row[f"rms_z_{name}_max"] = math.nan if empty else max(per)
+                row[f"beyond_2_{name}"] = math.nan if empty else float(np.mean(np.abs(z[:, j]) > 2))
+                row[f"refinement_in_std_{name}"] = (
+                    math.nan if empty else float(np.median(size[:, j]))
+                )
+            row["with_band"] = float(np.mean(shares))
             rows.append(row)
     return rows
 

@@ -160,6 +160,46 @@ def report_markdown(results, summary, chk, figs, command) -> str:
             ],
         )
     )
+    lines.append("\n### The trust layer's band against the refinement's true error\n")
+    lines.append(
+        "At the evaluation points: z = (u* - u*_clean) / std per input, u* the corrected "
+        "model's refinement, std its band (the square root of the diagonal of M), u*_clean the "
+        "refinement of the model fitted on the noise-free training data; pooled over the draws "
+        "(`[min, max]`: the range of the per-draw values). A calibrated band has RMS z near 1 "
+        "and about 5 % of |z| > 2 (4.6 % for Gaussian errors). `refinement / std` is the median "
+        "of |u*_clean - u_o| / std, the true refinement in units of its band: where it is about "
+        "1 or less, a rule that applies a refinement only as far as it exceeds its error keeps "
+        "little of it, however well the band is calibrated. `with band`: the share of points "
+        "where both inputs have a band (std > 0).\n"
+    )
+    cal = [
+        {
+            **r,
+            **{
+                f"range_{n}": f"[{r[f'rms_z_{n}_min']:.2f}, {r[f'rms_z_{n}_max']:.2f}]"
+                for n in ("v", "omega")
+            },
+        }
+        for r in summary["calibration"]
+    ]
+    lines.append(
+        rp.markdown_table(
+            cal,
+            [
+                "c",
+                "estimator",
+                ("rms_z_v", "RMS z v"),
+                ("range_v", "v over draws"),
+                ("rms_z_omega", "RMS z omega"),
+                ("range_omega", "omega over draws"),
+                ("beyond_2_v", "|z| > 2 v"),
+                ("beyond_2_omega", "|z| > 2 omega"),
+                ("refinement_in_std_v", "refinement / std v"),
+                ("refinement_in_std_omega", "refinement / std omega"),
+                ("with_band", "with band"),
+            ],
+        )
+    )
     lines.append("\n### Checks (issue 10 and issue 15 targets)\n")
     lines.append(rp.markdown_table(chk, ["criterion", "value", "pass", "detail"]))
     misses = [r for r in chk if not r["pass"]]

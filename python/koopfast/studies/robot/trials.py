@@ -31,6 +31,7 @@ __all__ = [
     "refine_all",
     "run_draw",
     "run_trials",
+    "band_at",
     "seeds",
     "test_cases",
 ]
@@ -155,6 +156,16 @@ def refine_all(ctrl: KoopmanController, points: dict) -> np.ndarray:
     )
 
 
+def band_at(ctrl: KoopmanController, points: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The trust layer's refinement ``u*`` and its band standard deviation (both (N, 2)) at
+    every evaluation point (one layer step each)."""
+    steps = [
+        ctrl.layer_step(x, uo, t)
+        for x, uo, t in zip(points["x"], points["u_o"], points["target"], strict=True)
+    ]
+    return np.array([s.refined for s in steps]), np.array([s.std for s in steps])
+
+
 def fit(X, U, cfg: RobotStudyConfig) -> EDMDc:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # rank warnings show up in the numbers
@@ -218,6 +229,9 @@ def run_draw(task: DrawTask) -> dict:
         "noise_std_true": np.sqrt(np.diag(noise.covariance)).tolist(),
         "decisions": {},
         "plain": {},
+        # The trust layer's u* and band std at the evaluation points (the band's calibration).
+        "refined": {},
+        "band_std": {},
     }
     noisy_runs = run_trials(c_noisy, params, ref, cases)
     out["trajectory_mse"]["Noisy"] = [t.mse() for t in noisy_runs]
@@ -235,6 +249,7 @@ def run_draw(task: DrawTask) -> dict:
         out["plain"][used] = [t.mse() for t in plain_runs]
         out["decisions"][f"{PLAIN} [{used}]"] = decisions(plain_runs)
         out["estimated"][used] = u_noisy - refine_all(plain, task.points)
+        out["refined"][used], out["band_std"][used] = band_at(ctrl, task.points)
         out["delta_koopman"][used] = s.delta_koopman_
         out["dF_relative_error"][used] = float(
             np.linalg.norm(s.delta_koopman_[:, sel] - dk_true[:, sel])
