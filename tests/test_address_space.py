@@ -3,9 +3,9 @@
 faer's x86 GEMM backend gave every thread that ran a matrix product a thread-local packing
 buffer of 2 x (machine L3 from /sys), 960 MiB per thread on a VM reporting a 480 MiB L3, so
 under ``ulimit -v`` a tiny fit aborted the interpreter (SIGABRT, which Python cannot catch).
-koopfast builds faer without the feature that enables that sizing (see Cargo.toml); the buffer
-is then 4 MiB per thread. The fit runs in a subprocess whose RLIMIT_AS is 1.5 GB, with several
-worker threads, and must give the same operator as an unlimited fit.
+koopfast patches the backend to cap that L3 at 16 MiB (rust/vendor/private-gemm-x86, see
+Cargo.toml): at most 32 MiB per thread. The fit runs in a subprocess whose RLIMIT_AS is 1.5 GB,
+with several worker threads, and must give the same operator as an unlimited fit.
 """
 
 from __future__ import annotations

@@ -100,6 +100,13 @@ impl<'a> Data<'a> {
     /// The fixed list of spans, grouped in order into tasks of at most [`TASK_PAIRS`] pairs (a
     /// task closes when the next span would not fit).
     pub fn tasks(&self) -> Vec<Vec<Span>> {
+        self.groups(TASK_PAIRS)
+    }
+
+    /// The fixed list of spans, grouped in order into groups of at most `max_pairs` pairs
+    /// (`>= SPAN_PAIRS`; a group closes when the next span would not fit).
+    pub fn groups(&self, max_pairs: usize) -> Vec<Vec<Span>> {
+        debug_assert!(max_pairs >= SPAN_PAIRS);
         let mut spans = Vec::new();
         for (k, t) in self.trajectories.iter().enumerate() {
             let pairs = t.len.saturating_sub(1);
@@ -118,7 +125,7 @@ impl<'a> Data<'a> {
         let mut pairs = 0;
         for b in spans {
             match tasks.last_mut() {
-                Some(t) if pairs + b.pairs <= TASK_PAIRS => t.push(b),
+                Some(t) if pairs + b.pairs <= max_pairs => t.push(b),
                 _ => {
                     pairs = 0;
                     tasks.push(vec![b]);

@@ -140,7 +140,7 @@ pub(crate) fn add_stacked_at_b(
 
 /// `g += x^T x` on the lower triangle only (diagonal included): half the flops of the full
 /// product; [`mirror_lower`] completes the symmetric matrix once, after the pass.
-pub(crate) fn add_gram_lower(g: faer::MatMut<'_, f64>, x: MatRef<'_, f64>) {
+pub(crate) fn add_gram_lower(g: faer::MatMut<'_, f64>, x: MatRef<'_, f64>, par: Par) {
     use faer::linalg::matmul::triangular::{matmul as tri_matmul, BlockStructure};
     tri_matmul(
         g,
@@ -151,7 +151,7 @@ pub(crate) fn add_gram_lower(g: faer::MatMut<'_, f64>, x: MatRef<'_, f64>) {
         x,
         BlockStructure::Rectangular,
         1.0,
-        Par::Seq,
+        par,
     );
 }
 
@@ -185,33 +185,161 @@ pub(crate) fn mirror_lower(mut g: faer::MatMut<'_, f64>) {
 /// twice, `pinv(G)`, the null-space projector and `K`), plus the accumulator's two sums.
 const FIT_MATRICES: usize = 12;
 
-/// Bytes of one task accumulator of [`GramSums::accumulate`]: `[G | A]` (Q x 2Q) and
-/// the column-major span features and `z`.
+/// From this many features on, the pass shares one `[G | A]` sum between the threads: each
+/// thread evaluates the features of its own stack of rows, and the stacks are added by faer's
+/// parallel GEMM, whose threads share the packed panels (at large `Q` the two cores then run
+/// at the rate of one two-core GEMM, not of two one-core GEMMs that each pack their own; and
+/// one `Q x 2Q` sum replaces one per task). Below it, one sum per task, each added by one
+/// thread's GEMM (small products do not pay for the threads' hand-offs).
+const SHARED_SUM_MIN_Q: usize = 256;
+/// Pairs per stack of the shared pass: a tall panel for the GEMM (its depth).
+const SHARED_STACK_PAIRS: usize = 4 * SPAN_PAIRS;
+
+/// Bytes of one stack of `pairs` rows: the column-major X- and Y-role features and `z`.
+fn stack_bytes(pairs: usize, q: usize, nz: usize) -> usize {
+    let ld = pairs + 1;
+    guard::total(&[guard::f64_bytes(&[ld, nz]), guard::f64_bytes(&[2, ld, q])])
+}
+
+/// Bytes of one task accumulator of the per-task pass: `[G | A]` (Q x 2Q) and its stack.
 fn accumulate_task_bytes(q: usize, nz: usize) -> usize {
-    let ld = SPAN_PAIRS + 1;
     guard::total(&[
         guard::f64_bytes(&[q, 2 * q]),
-        guard::f64_bytes(&[ld, nz]),
-        guard::f64_bytes(&[2, ld, q]),
+        stack_bytes(SPAN_PAIRS, q, nz),
     ])
 }
 
-/// Refuses a fit whose buffers exceed the memory limit: the accumulation pass (the per-task
-/// `[G | A]` sums of the tasks in flight, next to the accumulator's own) and the `Q x Q` algebra
-/// after it.
+/// The accumulation pass's buffers for `q` features: bytes, and what they are (for messages).
+fn accumulate_pass(q: usize, data: &Data) -> (usize, String) {
+    let nz = data.nz();
+    if q >= SHARED_SUM_MIN_Q {
+        let stacks = rayon::current_num_threads().min(data.groups(SHARED_STACK_PAIRS).len());
+        let bytes = guard::total(&[
+            guard::f64_bytes(&[q, 2 * q]),
+            stack_bytes(SHARED_STACK_PAIRS, q, nz).saturating_mul(stacks),
+        ]);
+        (
+            bytes,
+            format!("one Q x 2Q sum and {stacks} stacks of {SHARED_STACK_PAIRS} rows"),
+        )
+    } else {
+        let task = accumulate_task_bytes(q, nz);
+        let n = tasks_in_flight(data, task);
+        (
+            task.saturating_mul(n),
+            format!("Q x 2Q task accumulators in flight: {n}"),
+        )
+    }
+}
+
+/// Refuses a fit whose buffers exceed the memory limit: the accumulation pass (its sums and
+/// stacks, next to the accumulator's own) and the `Q x Q` algebra after it.
 pub fn check_fit_memory(q: usize, data: &Data) -> Result<()> {
-    let task = accumulate_task_bytes(q, data.nz());
-    let n = tasks_in_flight(data, task);
-    let pass = guard::total(&[task.saturating_mul(n), guard::f64_bytes(&[2, q, q])]);
+    let (bytes, what) = accumulate_pass(q, data);
+    let pass = guard::total(&[bytes, guard::f64_bytes(&[2, q, q])]);
     let algebra = guard::f64_bytes(&[FIT_MATRICES, q, q]);
     guard::check(
         "the fit",
         pass.max(algebra),
         &format!("Q = {q}"),
-        &format!(
-            "Q x 2Q task accumulators in flight: {n}, then about {FIT_MATRICES} Q x Q matrices"
-        ),
+        &format!("{what}, then about {FIT_MATRICES} Q x Q matrices"),
     )
+}
+
+/// Column-major features of consecutive spans, stacked: `x` holds the X-role rows, `y` their
+/// successors (both `ld = capacity + 1` rows per column), so that short trajectories (spans of
+/// a few pairs) still feed the GEMMs tall panels.
+struct Stack {
+    ld: usize,
+    rows: usize,
+    z: Vec<f64>,
+    x: Vec<f64>,
+    y: Vec<f64>,
+}
+
+impl Stack {
+    fn new(pairs: usize, q: usize, nz: usize, what: &str) -> Result<Self> {
+        let ld = pairs + 1;
+        Ok(Stack {
+            ld,
+            rows: 0,
+            z: guard::try_vec(ld * nz, 0.0, what)?,
+            x: guard::try_vec(ld * q, 0.0, what)?,
+            y: guard::try_vec(ld * q, 0.0, what)?,
+        })
+    }
+
+    /// Whether `pairs` more rows fit.
+    fn fits(&self, pairs: usize) -> bool {
+        self.rows + pairs < self.ld
+    }
+
+    /// Appends the span's pairs (the caller checked [`Stack::fits`]). Features are evaluated
+    /// column-major, feature by feature down the rows: rows `at ..= at + p` of `x`, where row
+    /// `at + p` (the span's last snapshot, a Y-role row only) is overwritten by the next span's
+    /// first; `y` gets rows `at + 1 ..= at + p` of `x`.
+    fn push(&mut self, fm: &dyn FeatureMap, data: &Data, b: &Span) {
+        let (p, at, ld) = (b.pairs, self.rows, self.ld);
+        data.gather_z(b, &mut self.z);
+        fm.eval_span_columns(b, &self.z, &mut self.x[at..], ld);
+        for f in 0..fm.n_features() {
+            let src = f * ld + at + 1;
+            self.y[f * ld + at..f * ld + at + p].copy_from_slice(&self.x[src..src + p]);
+        }
+        self.rows += p;
+    }
+
+    /// `[G | A] += [X^T X (lower triangle) | X^T Y]` of the stacked rows, then empties the stack;
+    /// returns the number of rows added.
+    fn flush(&mut self, ga: &mut Mat<f64>, par: Par) -> usize {
+        let (r, q) = (self.rows, ga.nrows());
+        if r == 0 {
+            return 0;
+        }
+        let x = MatRef::from_column_major_slice_with_stride(&self.x, r, q, self.ld);
+        let y = MatRef::from_column_major_slice_with_stride(&self.y, r, q, self.ld);
+        let (g, mut a) = ga.as_mut().split_at_col_mut(q);
+        add_gram_lower(g, x, par);
+        matmul(a.rb_mut(), Accum::Add, x.transpose(), y, 1.0, par);
+        self.rows = 0;
+        r
+    }
+}
+
+/// The shared pass (see [`SHARED_SUM_MIN_Q`]): the span groups of [`SHARED_STACK_PAIRS`] pairs
+/// in waves of one group per stack, each wave's stacks filled in parallel and then added in
+/// group order by the parallel GEMM. The groups and the order of the additions do not depend
+/// on the thread count, nor do the GEMM's entries (faer splits a product by output blocks).
+fn accumulate_shared(fm: &dyn FeatureMap, data: &Data) -> Result<(Mat<f64>, usize)> {
+    use rayon::prelude::*;
+    let (q, nz) = (fm.n_features(), data.nz());
+    let groups = data.groups(SHARED_STACK_PAIRS);
+    let threads = rayon::current_num_threads();
+    let what = "the fit's shared [G | A] sum and stacks";
+    let mut ga = guard::try_zeros(q, 2 * q, what)?;
+    let mut stacks = (0..threads.min(groups.len()))
+        .map(|_| Stack::new(SHARED_STACK_PAIRS, q, nz, what))
+        .collect::<Result<Vec<_>>>()?;
+    let par = if threads > 1 {
+        Par::rayon(threads)
+    } else {
+        Par::Seq
+    };
+    let mut n = 0;
+    for wave in groups.chunks(stacks.len().max(1)) {
+        stacks[..wave.len()]
+            .par_iter_mut()
+            .zip(wave.par_iter())
+            .for_each(|(st, spans)| {
+                for b in spans {
+                    st.push(fm, data, b);
+                }
+            });
+        for st in &mut stacks[..wave.len()] {
+            n += st.flush(&mut ga, par);
+        }
+    }
+    Ok((ga, n))
 }
 
 impl GramSums {
@@ -264,83 +392,53 @@ impl GramSums {
             None => {}
         }
         let nz = data.nz();
-        let task_bytes = accumulate_task_bytes(q, nz);
-        let in_flight = tasks_in_flight(data, task_bytes);
+        let (pass_bytes, pass_what) = accumulate_pass(q, data);
         guard::check(
-            "the fit's per-task [G | A] sums",
-            task_bytes.saturating_mul(in_flight),
+            "the fit's accumulation pass",
+            pass_bytes,
             &format!("Q = {q}"),
-            &format!("Q x 2Q task accumulators in flight: {in_flight}"),
+            &pass_what,
         )?;
-        // Per task: [G | A] sums (Q x 2Q). Features are evaluated column-major, feature by
-        // feature down the rows of a span, into a stack of up to SPAN_PAIRS rows: `x` holds
-        // the X-role rows of consecutive spans, `y` their successors, so that short
-        // trajectories (spans of a few pairs) still feed the GEMMs tall panels. The stack is
-        // flushed (G += X^T X on the lower triangle, A += X^T Y) when the next span would not
-        // fit, and at the end of the task.
-        let ld = SPAN_PAIRS + 1;
-        struct Acc {
-            ga: Mat<f64>,
-            n: usize,
-            rows: usize,
-            z: Vec<f64>,
-            x: Vec<f64>,
-            y: Vec<f64>,
-        }
-        fn flush(acc: &mut Acc, q: usize, ld: usize) {
-            let r = acc.rows;
-            if r == 0 {
-                return;
+        let part = if q >= SHARED_SUM_MIN_Q {
+            Some(accumulate_shared(fm, data)?)
+        } else {
+            // Per task: its own [G | A] sums (Q x 2Q) and stack, flushed (one thread's GEMMs)
+            // when the next span would not fit, and at the end of the task.
+            struct Acc {
+                ga: Mat<f64>,
+                n: usize,
+                stack: Stack,
             }
-            let x = MatRef::from_column_major_slice_with_stride(&acc.x, r, q, ld);
-            let y = MatRef::from_column_major_slice_with_stride(&acc.y, r, q, ld);
-            let (g, mut a) = acc.ga.as_mut().split_at_col_mut(q);
-            add_gram_lower(g, x);
-            matmul(a.rb_mut(), Accum::Add, x.transpose(), y, 1.0, Par::Seq);
-            acc.n += r;
-            acc.rows = 0;
-        }
-        let what = "a task's [G | A] sums";
-        let part = try_map_tasks(
-            data,
-            task_bytes,
-            || {
-                Ok(Acc {
-                    ga: guard::try_zeros(q, 2 * q, what)?,
-                    n: 0,
-                    rows: 0,
-                    z: guard::try_vec(ld * nz, 0.0, what)?,
-                    x: guard::try_vec(ld * q, 0.0, what)?,
-                    y: guard::try_vec(ld * q, 0.0, what)?,
-                })
-            },
-            |acc, b| {
-                let p = b.pairs;
-                if acc.rows + p > SPAN_PAIRS {
-                    flush(acc, q, ld);
-                }
-                let at = acc.rows;
-                data.gather_z(b, &mut acc.z);
-                // Rows at..=at + p of the stack; row at + p (the span's last snapshot, a
-                // Y-role row only) is overwritten by the next span's first.
-                fm.eval_span_columns(b, &acc.z, &mut acc.x[at..], ld);
-                for f in 0..q {
-                    let src = f * ld + at + 1;
-                    acc.y[f * ld + at..f * ld + at + p].copy_from_slice(&acc.x[src..src + p]);
-                }
-                acc.rows += p;
-            },
-            |acc| flush(acc, q, ld),
-            |a, b| {
-                a.ga += &b.ga;
-                a.n += b.n;
-            },
-        )?;
-        if let Some(mut p) = part {
-            mirror_lower(p.ga.as_mut().subcols_mut(0, q));
-            self.g_sum += p.ga.as_ref().subcols(0, q);
-            self.a_sum += p.ga.as_ref().subcols(q, q);
-            self.n_pairs += p.n;
+            let what = "a task's [G | A] sums";
+            try_map_tasks(
+                data,
+                accumulate_task_bytes(q, nz),
+                || {
+                    Ok(Acc {
+                        ga: guard::try_zeros(q, 2 * q, what)?,
+                        n: 0,
+                        stack: Stack::new(SPAN_PAIRS, q, nz, what)?,
+                    })
+                },
+                |acc, b| {
+                    if !acc.stack.fits(b.pairs) {
+                        acc.n += acc.stack.flush(&mut acc.ga, Par::Seq);
+                    }
+                    acc.stack.push(fm, data, b);
+                },
+                |acc| acc.n += acc.stack.flush(&mut acc.ga, Par::Seq),
+                |a, b| {
+                    a.ga += &b.ga;
+                    a.n += b.n;
+                },
+            )?
+            .map(|acc| (acc.ga, acc.n))
+        };
+        if let Some((mut ga, n)) = part {
+            mirror_lower(ga.as_mut().subcols_mut(0, q));
+            self.g_sum += ga.as_ref().subcols(0, q);
+            self.a_sum += ga.as_ref().subcols(q, q);
+            self.n_pairs += n;
         }
         self.identity = Some(id);
         let bad = self

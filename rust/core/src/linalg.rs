@@ -247,6 +247,20 @@ impl GramInverse {
     }
 }
 
+/// Matrices from this size on are decomposed on rayon's threads (smaller ones stay on the calling
+/// thread, where the threads' hand-offs would cost more than they save).
+const PARALLEL_EVD_MIN: usize = 192;
+
+/// faer's parallelism for the symmetric eigensolver of an `n x n` matrix.
+fn evd_par(n: usize) -> Par {
+    let threads = rayon::current_num_threads();
+    if n >= PARALLEL_EVD_MIN && threads > 1 {
+        Par::rayon(threads)
+    } else {
+        Par::Seq
+    }
+}
+
 /// faer's workspace for the symmetric eigensolver of an `n x n` matrix, in bytes.
 pub fn eigen_workspace_bytes(n: usize, vectors: bool) -> usize {
     use faer::linalg::evd::{self_adjoint_evd_scratch, ComputeEigenvectors};
@@ -255,7 +269,7 @@ pub fn eigen_workspace_bytes(n: usize, vectors: bool) -> usize {
     } else {
         ComputeEigenvectors::No
     };
-    self_adjoint_evd_scratch::<f64>(n, v, Par::Seq, Default::default()).size_bytes()
+    self_adjoint_evd_scratch::<f64>(n, v, evd_par(n), Default::default()).size_bytes()
 }
 
 /// The eigenvalues (ascending) and, if `vectors`, the eigenvectors of a symmetric `g` (its lower
@@ -271,7 +285,8 @@ fn symmetric_evd(g: MatRef<'_, f64>, vectors: bool, what: &str) -> Result<(Vec<f
     } else {
         ComputeEigenvectors::No
     };
-    let req: StackReq = self_adjoint_evd_scratch::<f64>(n, cv, Par::Seq, Default::default());
+    let par = evd_par(n);
+    let req: StackReq = self_adjoint_evd_scratch::<f64>(n, cv, par, Default::default());
     let bytes = guard::total(&[
         req.size_bytes(),
         if vectors {
@@ -297,7 +312,7 @@ fn symmetric_evd(g: MatRef<'_, f64>, vectors: bool, what: &str) -> Result<(Vec<f
         g,
         s.as_mut(),
         if vectors { Some(u.as_mut()) } else { None },
-        Par::Seq,
+        par,
         MemStack::new(&mut buf),
         Default::default(),
     )
@@ -322,6 +337,53 @@ mod tests {
 
     fn lcg_mat(seed: u64, r: usize, c: usize) -> Mat<f64> {
         crate::testing::lcg_mat(seed, r, c, 1.0)
+    }
+
+    #[test]
+    fn parallel_eigendecomposition_equals_the_sequential_one() {
+        // Above PARALLEL_EVD_MIN the eigensolver runs on rayon's threads: the eigenpairs must
+        // agree with one thread's to rounding (and reconstruct G).
+        let n = PARALLEL_EVD_MIN + 57;
+        let x = lcg_mat(11, 2 * n, n);
+        let g = x.transpose() * &x;
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| symmetric_eigen(g.as_ref(), "test").unwrap())
+        };
+        let (s1, u1) = run(1);
+        for threads in [2, 3] {
+            let (s, u) = run(threads);
+            let smax = s1.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            for (a, b) in s.iter().zip(&s1) {
+                assert!(
+                    (a - b).abs() <= 1e-12 * smax,
+                    "{threads} threads: {a} vs {b}"
+                );
+            }
+            // Eigenvectors up to sign: |u_i . u1_i| = 1 for the well-separated pairs.
+            let mut rec = Mat::<f64>::zeros(n, n);
+            for k in 0..n {
+                let dot: f64 = (0..n).map(|i| u[(i, k)] * u1[(i, k)]).sum();
+                assert!(
+                    (dot.abs() - 1.0).abs() < 1e-8,
+                    "{threads} threads: pair {k}: {dot}"
+                );
+                for j in 0..n {
+                    for i in 0..n {
+                        rec[(i, j)] += u[(i, k)] * s[k] * u[(j, k)];
+                    }
+                }
+            }
+            assert!((&rec - &g).norm_max() <= 1e-11 * smax);
+            eprintln!(
+                "{threads} threads: bitwise equal to one thread's: eigenvalues {}, vectors {}",
+                s == s1,
+                (0..n).all(|j| (0..n).all(|i| u[(i, j)].to_bits() == u1[(i, j)].to_bits()))
+            );
+        }
     }
 
     #[test]

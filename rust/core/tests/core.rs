@@ -6,7 +6,9 @@
 
 use faer::{c64, Mat, MatRef};
 use koopfast::data::{Data, Trajectory, SPAN_PAIRS};
-use koopfast::dictionary::{AnyDictionary, Concat, Dictionary, Polynomial, Trigonometric};
+use koopfast::dictionary::{
+    AnyDictionary, Concat, Dictionary, Polynomial, RadialBasis, RbfKind, Trigonometric,
+};
 use koopfast::edmd::{fit, select_columns, EdmdFit, GramSums};
 use koopfast::eigen_sensitivity::{paper_tensors, power_delta, EigenSensitivity};
 use koopfast::linalg::Regularization;
@@ -392,6 +394,63 @@ fn chunked_accumulation_merges_to_one_shot() {
         GramSums::new(q).unwrap().fit(PINV),
         Err(KoopError::NotEnoughData(_))
     ));
+}
+
+#[test]
+fn large_dictionary_sums_match_the_dense_products_on_any_thread_count() {
+    // Q >= 256: the pass shares one [G | A] sum between the threads (stacks of features added
+    // by faer's parallel GEMM). Trajectories of several lengths (one shorter than a span, one
+    // spanning several stacks), so that stacks mix spans of different trajectories.
+    let mut rng = Lcg(21);
+    let trajs = vec![
+        vdp_traj(5100, &mut rng),
+        vdp_traj(37, &mut rng),
+        vdp_traj(2300, &mut rng),
+        vdp_traj(900, &mut rng),
+    ];
+    let n_centers = 300;
+    let dict: AnyDictionary = RadialBasis::new(
+        3,
+        rng.vec(3 * n_centers, -1.5, 1.5),
+        n_centers,
+        RbfKind::Gaussian,
+        0.8,
+    )
+    .unwrap()
+    .into();
+    let q = dict.n_features();
+    assert!(q >= 256, "Q = {q} must take the shared pass");
+    let data = data_of(2, 1, &trajs);
+    let run = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| {
+                let mut s = GramSums::new(q).unwrap();
+                s.accumulate(&dict, &data).unwrap();
+                s
+            })
+    };
+    let one = run(1);
+    let (g, a, m) = naive_gram(&dict, &trajs, 2, 1);
+    assert_eq!(one.n_pairs, m);
+    let inv = 1.0 / m as f64;
+    let eg = rel((&one.g_sum * faer::Scale(inv)).as_ref(), g.as_ref());
+    let ea = rel((&one.a_sum * faer::Scale(inv)).as_ref(), a.as_ref());
+    assert!(
+        eg < 1e-13 && ea < 1e-13,
+        "against the dense products: G {eg:e}, A {ea:e}"
+    );
+    for threads in [2, 3] {
+        let s = run(threads);
+        assert!(
+            same_bits(s.g_sum.as_ref(), one.g_sum.as_ref())
+                && same_bits(s.a_sum.as_ref(), one.a_sum.as_ref()),
+            "the sums differ with {threads} threads"
+        );
+        assert_eq!(s.n_pairs, m);
+    }
 }
 
 #[test]

@@ -450,9 +450,9 @@ fn power_delta_memory_does_not_grow_with_the_horizon() {
 #[test]
 fn the_gemm_buffer_of_a_fresh_thread_is_small() {
     // faer's x86 GEMM backend allocates a thread-local packing buffer at a thread's first GEMM:
-    // 2 x L3, with L3 read from /sys when its "std" feature is on (960 MiB per thread on a VM
-    // reporting a 480 MiB L3, fatal under an address-space limit); without it (koopfast builds
-    // faer without "rayon", which would turn it on) 2 x 2 MiB.
+    // 2 x L3, with L3 read from /sys (its "std" feature, which faer's "rayon" turns on): 960 MiB
+    // per thread on a VM reporting a 480 MiB L3, fatal under an address-space limit. koopfast's
+    // patch (rust/vendor/private-gemm-x86) caps that L3 at 16 MiB: at most 2 x 16 MiB.
     let peak = std::thread::spawn(|| {
         let a = Mat::from_fn(64, 64, |i, j| (i + 2 * j) as f64);
         let (p, peak) = peak_bytes(|| &a * &a);
@@ -462,7 +462,7 @@ fn the_gemm_buffer_of_a_fresh_thread_is_small() {
     .join()
     .unwrap();
     eprintln!("first 64 x 64 GEMM on a fresh thread: {peak} bytes allocated");
-    assert!(peak < 16 << 20, "{peak} bytes");
+    assert!(peak <= (32 << 20) + (1 << 20), "{peak} bytes");
 }
 
 #[test]
