@@ -396,6 +396,15 @@ fn chunked_accumulation_merges_to_one_shot() {
     ));
 }
 
+/// `f` run on a fresh rayon pool of `threads` threads.
+fn on_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+        .install(f)
+}
+
 #[test]
 fn large_dictionary_sums_match_the_dense_products_on_any_thread_count() {
     // Q >= 256: the pass shares one [G | A] sum between the threads (stacks of features added
@@ -422,15 +431,11 @@ fn large_dictionary_sums_match_the_dense_products_on_any_thread_count() {
     assert!(q >= 256, "Q = {q} must take the shared pass");
     let data = data_of(2, 1, &trajs);
     let run = |threads: usize| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap()
-            .install(|| {
-                let mut s = GramSums::new(q).unwrap();
-                s.accumulate(&dict, &data).unwrap();
-                s
-            })
+        on_threads(threads, || {
+            let mut s = GramSums::new(q).unwrap();
+            s.accumulate(&dict, &data).unwrap();
+            s
+        })
     };
     let one = run(1);
     let (g, a, m) = naive_gram(&dict, &trajs, 2, 1);
@@ -475,17 +480,13 @@ fn results_independent_of_thread_count() {
         std: vec![0.05, 0.03],
     };
     let run = |threads: usize| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap()
-            .install(|| {
-                let f = fit(&dict, &data, PINV).unwrap();
-                let d = delta_koopman(&dict, &data, &f, &refs(&dx)).unwrap();
-                let o2 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::Second).unwrap();
-                let ens = noise_ensemble(&dict, &data, &f, &noise, 2, 7).unwrap();
-                (f, d, o2, ens)
-            })
+        on_threads(threads, || {
+            let f = fit(&dict, &data, PINV).unwrap();
+            let d = delta_koopman(&dict, &data, &f, &refs(&dx)).unwrap();
+            let o2 = noise_mean_delta_koopman(&dict, &data, &f, &noise, Order::Second).unwrap();
+            let ens = noise_ensemble(&dict, &data, &f, &noise, 2, 7).unwrap();
+            (f, d, o2, ens)
+        })
     };
     let (f1, d1, o1, e1) = run(1);
     for threads in [2, 4] {
