@@ -28,7 +28,8 @@ the unicycle data (nz = 5, 1000 trajectories, M = 50,000), Q = 26, 206, 806:
 6. the whole fit against numpy's two Gram GEMMs alone (``PsiX^T PsiX``, ``PsiX^T PsiY`` on the
    precomputed features), target within 1.25x at Q = 806: the median of paired rounds' ratios
    (one fit right after one pair of GEMMs) with their range, since the load of this shared
-   machine moves single readings by 20 % and more;
+   machine moves single readings by 20 % and more; 6b at Q = 806: the fit's two parts (the
+   accumulation pass, features and sums; the ``Q x Q`` algebra) each against the same GEMMs;
 7. the deconvolved fit (Gaussian noise, J = 20) against the plain fit, target within 3x at Q = 206
    (paired rounds as in 6);
 8. ``est.step_batch`` of 10,000 rows with 1 and 2 rayon threads (fresh subprocesses,
@@ -339,6 +340,8 @@ def rbf_fit_case(n_centers: int, eps: float, reps: int) -> None:
         f"{fmt_time(t_np)} | {np.median(ratios):.2f}x [{min(ratios):.2f}, {max(ratios):.2f}] | "
         f"{target} (G: {d:.1e}) |"
     )
+    if q > 800:
+        fit_parts(est, xs, us, px, py, 2 * reps + 1)
     if n_centers != 200:
         return
     noise = GaussianNoise(np.zeros(3), np.array([0.05, 0.05, 0.02]))
@@ -353,6 +356,32 @@ def rbf_fit_case(n_centers: int, eps: float, reps: int) -> None:
         f"| 7. deconvolved fit (J = 20, Gaussian noise), Q={q}, M={m} vs the plain fit "
         f"({len(ratios)} paired rounds) | {fmt_time(t_dec)} | {fmt_time(t_plain)} | "
         f"{np.median(ratios):.2f}x [{min(ratios):.2f}, {max(ratios):.2f}] | <= 3x |"
+    )
+
+
+def fit_parts(est: EDMDc, xs, us, px, py, rounds: int) -> None:
+    """Case 6b: where the fit's time goes, each part in paired rounds against numpy's GEMMs: the
+    accumulation pass (features and the ``[G | A]`` sums) and the ``Q x Q`` algebra after it."""
+    from koopfast.edmd import GramAccumulator
+
+    nx, nu = xs[0].shape[1], us[0].shape[1]
+
+    def accumulate() -> GramAccumulator:
+        return GramAccumulator(est, nx, nu).add(xs, us)
+
+    def gemms():
+        return px.T @ px, px.T @ py
+
+    acc = accumulate()
+    t_acc, t_np, r_acc = paired_times(accumulate, gemms, rounds)
+    t_alg, _, r_alg = paired_times(acc.to_model, gemms, rounds)
+    k = acc.to_model().koopman_operator_
+    agree = rel(k, est.koopman_operator_)
+    print(
+        f"| 6b. the Q={px.shape[1]} fit's parts vs numpy's 2 Gram GEMMs ({rounds} paired rounds "
+        f"each): accumulation pass; Q x Q algebra | {fmt_time(t_acc)}; {fmt_time(t_alg)} | "
+        f"{fmt_time(t_np)} | {np.median(r_acc):.2f}x [{min(r_acc):.2f}, {max(r_acc):.2f}]; "
+        f"{np.median(r_alg):.2f}x [{min(r_alg):.2f}, {max(r_alg):.2f}] | - (K: {agree:.1e}) |"
     )
 
 

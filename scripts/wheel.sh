@@ -6,6 +6,9 @@
 # `cargo test --release -p koopfast -p koopfast-python` uses: in CI the Rust code is compiled
 # once, here, and the tests only add their harnesses. maturin and patchelf (which maturin's
 # auditwheel repair needs to graft any external shared library) come from PyPI when missing.
+# The sdist is checked for what a build from it needs (without building it a second time): every
+# tracked file of the Rust workspace and the package, and a workspace that resolves offline to
+# Cargo.lock's crate versions.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -58,5 +61,35 @@ need = {"pyproject.toml", "Cargo.toml", "Cargo.lock", "rust/python/Cargo.toml",
         "README.md", "LICENSE"}
 missing = need - members
 assert not missing, f"{sdist} lacks {sorted(missing)}"
+# Every tracked file of the Rust workspace and the package (the vendored GEMM patch included)
+# is in the sdist: a build from it (pip on a platform without a wheel) has nothing else.
+import subprocess
+tracked = subprocess.run(
+    ["git", "ls-files", "Cargo.toml", "Cargo.lock", "pyproject.toml", "rust", "python"],
+    capture_output=True, text=True,
+)
+if tracked.returncode == 0:
+    missing = set(tracked.stdout.split()) - members
+    assert not missing, f"{sdist} lacks tracked files {sorted(missing)}"
 print(f"wheel.sh: {wheel} ({len(names)} files), {sdist} ({len(members)} files)")
+PY
+
+# The sdist's Cargo workspace resolves (members, the [patch] path) to the crate versions of
+# Cargo.lock: maturin drops the benches member, so its lock loses packages but must not gain or
+# change any. Offline: the build above fetched every crate.
+sdist_dir=$(mktemp -d "${TMPDIR:-/tmp}/koopfast-sdist.XXXXXX")
+trap 'rm -rf "$sdist_dir"' EXIT
+tar xzf "${sdists[0]}" -C "$sdist_dir"
+(cd "$sdist_dir"/koopfast-* && cargo metadata --offline --format-version 1 >/dev/null)
+python3 - Cargo.lock "$sdist_dir"/koopfast-*/Cargo.lock <<'PY'
+import re, sys
+
+def packages(path):
+    text = open(path).read()
+    return set(re.findall(r'^name = "([^"]+)"\nversion = "([^"]+)"', text, flags=re.M))
+
+ours, theirs = (packages(p) for p in sys.argv[1:])
+extra = theirs - ours
+assert not extra, f"the sdist resolves crates that Cargo.lock does not pin: {sorted(extra)}"
+print(f"wheel.sh: the sdist's workspace resolves to {len(theirs)} of Cargo.lock's {len(ours)} crates")
 PY
