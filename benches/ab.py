@@ -33,10 +33,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_python import rbf_case, rel  # noqa: E402
+from bench_python import RBF_CASES, lifted_pairs, rbf_case, rel  # noqa: E402
 
-#: Gaussian RBF centers and width of each Q, as in ``bench_python.py --large``.
-CASES = {26: (20, 1.0), 206: (200, 3.0), 806: (800, 1.0)}
+#: Gaussian RBF centers and width of each Q (the centers plus ``[1, z]``, nz = 5).
+CASES = {n + 6: (n, eps) for n, eps in RBF_CASES}
 
 
 def package_dir(where: Path, tmp: Path) -> Path:
@@ -67,9 +67,7 @@ def compare(this, other, q: int, rounds: int) -> None:
         warnings.simplefilter("ignore")  # rank warnings at Q = 806
         for e in est.values():
             e.fit(xs, us)
-        psis = [est["this"].transform(x, u) for x, u in zip(xs, us, strict=True)]
-        px = np.concatenate([p[:-1] for p in psis])
-        py = np.concatenate([p[1:] for p in psis])
+        px, py = lifted_pairs(est["this"], xs, us)
         runs = {
             "numpy": lambda: (px.T @ px, px.T @ py),
             "this": lambda: est["this"].fit(xs, us),

@@ -275,6 +275,17 @@ def rbf_case(n_centers: int, epsilon: float, seed: int = SEED):
     return xs, us, z[rng.choice(len(z), n_centers, replace=False)]
 
 
+#: (Gaussian RBF centers, width) of the large-dictionary cases: Q = 26, 206, 806.
+RBF_CASES = ((20, 1.0), (200, 3.0), (800, 1.0))
+
+
+def lifted_pairs(fitted: EDMDc, xs, us) -> tuple[np.ndarray, np.ndarray]:
+    """The features ``PsiX``, ``PsiY`` (M x Q) of every snapshot pair of a fitted model (one
+    ``transform`` per trajectory): numpy's GEMMs work on these."""
+    psis = [fitted.transform(x, u) for x, u in zip(xs, us, strict=True)]
+    return np.concatenate([p[:-1] for p in psis]), np.concatenate([p[1:] for p in psis])
+
+
 STEP_CHILD = """
 import os, sys, time, threading
 import numpy as np
@@ -323,10 +334,7 @@ def rbf_fit_case(n_centers: int, eps: float, reps: int) -> None:
 
     xs, us, C = rbf_case(n_centers, eps)
     est = EDMDc(RadialBasis(C, kind="gaussian", epsilon=eps))
-    fitted = est.fit(xs, us)  # once: the features of every trajectory come from one fit
-    psis = [fitted.transform(x, u) for x, u in zip(xs, us, strict=True)]
-    px = np.concatenate([p[:-1] for p in psis])
-    py = np.concatenate([p[1:] for p in psis])
+    px, py = lifted_pairs(est.fit(xs, us), xs, us)
     q, m = px.shape[1], px.shape[0]
     # Paired rounds: the ratio is the median of the rounds' ratios, with their range.
     t_fit, t_np, ratios = paired_times(
@@ -390,7 +398,7 @@ def large_dictionaries(reps: int) -> None:
     print(f"load average at start: {os.getloadavg()}; rayon threads: {config()['rayon_threads']}")
     print("\n| case | koopfast | baseline | ratio | target |")
     print("|---|---|---|---|---|")
-    for n_centers, eps in ((20, 1.0), (200, 3.0), (800, 1.0)):
+    for n_centers, eps in RBF_CASES:
         rbf_fit_case(n_centers, eps, reps)
     r1 = step_batch_rate(1, 1)
     r2 = step_batch_rate(2, 1)
