@@ -1,12 +1,12 @@
 """Two koopfast builds side by side in one process: the fit of the large-dictionary cases
-(``bench_python.py --large``, case 6) timed for both builds and numpy's two Gram GEMMs in
-alternating order, round by round.
+(``bench_python.py --large``, case 6) timed for both builds and numpy's two Gram GEMMs, round by
+round, the rounds cycling through every order of the three, each call after an idle pause.
 
 On a shared machine the GEMM rate moves by 20-40 % within minutes, so a change of a few percent
 only shows as the median of per-round ratios measured in one process. Run from the repository
 root::
 
-    python benches/ab.py OTHER [--q 206,806] [--rounds 15]
+    python benches/ab.py OTHER [--q 206,806] [--rounds 18] [--pause 0.3]
 
 ``OTHER`` is the build to compare with: a wheel (``.whl``) or a directory holding a ``koopfast``
 package with its extension (another checkout's ``python/`` after ``scripts/dev-build.sh``, or a
@@ -15,12 +15,18 @@ copied into a temporary directory under the names ``kf_this`` and ``kf_other`` (
 imports are relative, and each extension keeps its own thread pool; only one runs at a time).
 Prints, per ``Q``, the medians of the per-round ratios this / other, this / numpy and
 other / numpy with their ranges, and how far the two builds' ``K`` differ.
+
+Before round 7 the order only alternated (numpy, this, other, then reversed) without a pause, so
+"this" alone came right after numpy's GEMMs, whose OpenBLAS threads keep spinning for a while:
+the same build in both places read 1.10-1.15x at Q = 206. With every order and the pause it
+reads 0.99.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import itertools
 import shutil
 import sys
 import tempfile
@@ -56,7 +62,7 @@ def load(src: Path, name: str, tmp: Path):
     return importlib.import_module(name)
 
 
-def compare(this, other, q: int, rounds: int) -> None:
+def compare(this, other, q: int, rounds: int, pause: float) -> None:
     n_centers, eps = CASES[q]
     xs, us, centers = rbf_case(n_centers, eps)
     builds = {"this": this, "other": other}
@@ -74,8 +80,13 @@ def compare(this, other, q: int, rounds: int) -> None:
             "other": lambda: est["other"].fit(xs, us),
         }
         times: dict[str, list[float]] = {k: [] for k in runs}
+        # Every order of the three in turn, so that each follows each other equally often, and a
+        # pause before each call: OpenBLAS's threads keep spinning for a while after numpy's
+        # GEMMs and would slow whichever fit comes right after them.
+        orders = list(itertools.permutations(runs))
         for r in range(rounds):
-            for k in list(runs) if r % 2 == 0 else list(runs)[::-1]:
+            for k in orders[r % len(orders)]:
+                time.sleep(pause)
                 t0 = time.perf_counter()
                 runs[k]()
                 times[k].append(time.perf_counter() - t0)
@@ -97,7 +108,12 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("other", type=Path, help="a wheel or a directory with a koopfast package")
     p.add_argument("--q", default="206,806", help="comma-separated Q among 26, 206, 806")
-    p.add_argument("--rounds", type=int, default=15, help="alternated rounds per Q (default 15)")
+    p.add_argument(
+        "--rounds", type=int, default=18, help="rounds per Q (default 18: each order 3 times)"
+    )
+    p.add_argument(
+        "--pause", type=float, default=0.3, help="seconds of idle before each call (default 0.3)"
+    )
     args = p.parse_args(argv)
     qs = [int(s) for s in args.q.split(",")]
     if bad := [q for q in qs if q not in CASES]:
@@ -117,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
         )
         print("|---|---|---|---|---|---|---|---|---|")
         for q in qs:
-            compare(this, other, q, args.rounds)
+            compare(this, other, q, args.rounds, args.pause)
 
 
 if __name__ == "__main__":

@@ -27,9 +27,10 @@ the unicycle data (nz = 5, 1000 trajectories, M = 50,000), Q = 26, 206, 806:
 
 6. the whole fit against numpy's two Gram GEMMs alone (``PsiX^T PsiX``, ``PsiX^T PsiY`` on the
    precomputed features), target within 1.25x at Q = 806: the median of paired rounds' ratios
-   (one fit right after one pair of GEMMs) with their range, since the load of this shared
-   machine moves single readings by 20 % and more; 6b at Q = 806: the fit's two parts (the
-   accumulation pass, features and sums; the ``Q x Q`` algebra) each against the same GEMMs;
+   (one fit and one pair of GEMMs, alternating which goes first, each after 0.3 s of idle) with
+   their range, since the load of this shared machine moves single readings by 20 % and more;
+   6b at Q = 806: the fit's two parts (the accumulation pass, features and sums; the ``Q x Q``
+   algebra) each against the same GEMMs;
 7. the deconvolved fit (Gaussian noise, J = 20) against the plain fit, target within 3x at Q = 206
    (paired rounds as in 6);
 8. ``est.step_batch`` of 10,000 rows with 1 and 2 rayon threads (fresh subprocesses,
@@ -119,19 +120,27 @@ def median_time(fn, repeats: int, number: int = 1) -> float:
     return float(np.median(times))
 
 
-def paired_times(fa, fb, pairs: int, min_round: float = 0.2) -> tuple[float, float, list[float]]:
-    """``pairs`` rounds of ``fa`` timed right after ``fb`` (each repeated to fill ``min_round``
-    seconds, its mean per call), after a warm-up call of each: the medians of both per-call
-    times and the per-round ratios ``fa / fb`` (a load change on this shared machine hits both
-    halves of a round alike)."""
+def paired_times(
+    fa, fb, pairs: int, min_round: float = 0.2, pause: float = 0.3
+) -> tuple[float, float, list[float]]:
+    """``pairs`` rounds of ``fa`` and ``fb`` (each repeated to fill ``min_round`` seconds, its mean
+    per call), after a warm-up call of each: the medians of both per-call times and the per-round
+    ratios ``fa / fb`` (a load change on this shared machine hits both halves of a round alike).
+    The two alternate in which goes first, and each starts after ``pause`` seconds of idle:
+    OpenBLAS's threads spin for a while after numpy's GEMMs return (about 2^28 cycles, its
+    default thread timeout), and a fit timed right after them paid for it (Q = 206: 0.168 s
+    against 0.146 s after an idle pause, medians of 15 calls; Q = 806: 1.70 s against 1.65 s)."""
     counts = []
     for f in (fa, fb):
         t0 = time.perf_counter()
         f()
         counts.append(max(1, math.ceil(min_round / max(time.perf_counter() - t0, 1e-9))))
-    ta, tb = [], []
-    for _ in range(pairs):
-        for f, n, ts in ((fa, counts[0], ta), (fb, counts[1], tb)):
+    ta: list[float] = []
+    tb: list[float] = []
+    halves = [(fa, counts[0], ta), (fb, counts[1], tb)]
+    for r in range(pairs):
+        for f, n, ts in halves if r % 2 == 0 else halves[::-1]:
+            time.sleep(pause)
             t0 = time.perf_counter()
             for _ in range(n):
                 f()

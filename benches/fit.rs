@@ -149,6 +149,28 @@ fn bench_fit_large(c: &mut Criterion) {
             .unwrap()
             .into();
         let (q, m) = (Dictionary::n_features(&d), data.n_pairs());
+        // The features alone, as the fit evaluates them: column-major blocks of one trajectory
+        // (51 rows) stacked into a panel of 2,049 rows, every trajectory once.
+        let (rows, ld) = (51, 4 * SPAN_PAIRS + 1);
+        let z: Vec<Vec<f64>> = trajs
+            .iter()
+            .map(|(xs, us)| {
+                (0..rows)
+                    .flat_map(|r| xs[3 * r..3 * r + 3].iter().chain(&us[2 * r..2 * r + 2]))
+                    .copied()
+                    .collect()
+            })
+            .collect();
+        let mut panel = vec![0.0; ld * q];
+        group.bench_function(format!("gaussian_features/M{m}_Q{q}"), |b| {
+            b.iter(|| {
+                for (i, zi) in z.iter().enumerate() {
+                    let at = (i % 40) * (rows - 1);
+                    d.eval_columns(black_box(zi), rows, &mut panel[at..], ld);
+                }
+                black_box(&panel);
+            })
+        });
         group.bench_function(format!("fit/M{m}_Q{q}"), |b| {
             b.iter(|| black_box(edmd::fit(&d, black_box(&data), reg).unwrap()))
         });

@@ -584,10 +584,11 @@ impl Plan {
                             out[r] -= b * d * d;
                         }
                     }
-                    // The core's exponential (inlined, so that it runs on the caller's lanes;
-                    // libm's scalar `exp` was a tenth of a deconvolved Gaussian-RBF fit).
+                    // The core's block exponential (libm's scalar `exp` was a tenth of a
+                    // deconvolved Gaussian-RBF fit).
+                    crate::vmath::exp_in_place(out);
                     for o in out.iter_mut() {
-                        *o = scale * crate::vmath::exp(*o);
+                        *o *= scale;
                     }
                 }
                 Kind::Mul(a, b) => {
@@ -641,9 +642,7 @@ impl Plan {
                         *o -= hb * d * d;
                     }
                 }
-                for o in col.iter_mut() {
-                    *o = crate::vmath::exp(*o);
-                }
+                crate::vmath::exp_in_place(col);
             }
             let phi = faer::MatRef::from_column_major_slice_with_stride(&ws.phi, rows, n, ld);
             for (&(r0, r1), sum) in segs.iter().zip(sums.iter_mut()) {

@@ -671,6 +671,11 @@ mod tests {
             RadialBasis::new(3, rng.vec(6, -1.0, 1.0), 2, RbfKind::Gaussian, 1.3)
                 .unwrap()
                 .into(),
+            // Narrow bumps: values from 1 down through the subnormals to 0, in the blocks of
+            // the vectorized exponential and in its remainder rows.
+            RadialBasis::new(3, rng.vec(15, -1.0, 1.0), 5, RbfKind::Gaussian, 16.0)
+                .unwrap()
+                .into(),
         ];
         for d in &dicts {
             let (q, nz) = (d.n_features(), d.dim_z());

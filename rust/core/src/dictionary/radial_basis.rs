@@ -2,6 +2,7 @@
 
 use super::{check_nz, Atom, Dictionary, Extras, Term};
 use crate::error::{KoopError, Result};
+use crate::vmath;
 
 /// The radial profile of a [`RadialBasis`] dictionary, `r = ||z - c||_2`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -202,7 +203,7 @@ impl Extras for RadialBasis {
             let (phi, gc, ha, hb, us) = match self.kind {
                 RbfKind::Gaussian => {
                     let s: f64 = z.iter().zip(c).map(|(a, b)| (a - b) * (a - b)).sum();
-                    let phi = crate::vmath::exp(-self.eps2 * s);
+                    let phi = vmath::exp(-self.eps2 * s);
                     if phi == 0.0 {
                         (0.0, 0.0, 0.0, 0.0, 0.0)
                     } else {
@@ -247,11 +248,12 @@ impl Extras for RadialBasis {
 }
 
 /// The fit's column-major evaluation of a Gaussian RBF dictionary: `[1, z]` copied down the
-/// rows, then per center the squared distance accumulated coordinate by coordinate and one
-/// vectorized exponential per column; the same operations in the same order as `eval`, so the
-/// values are equal bit for bit.
+/// rows, then per center blocks of [`vmath::LANES`] rows, whose squared distances are accumulated
+/// coordinate by coordinate in registers and go through one block exponential; the same
+/// operations in the same order as `eval`, so the values are equal bit for bit.
 #[inline(always)]
 fn gaussian_columns(d: &RadialBasis, z: &[f64], rows: usize, psi: &mut [f64], ld: usize) {
+    const L: usize = vmath::LANES;
     let nz = d.nz;
     psi[..rows].fill(1.0);
     for c in 0..nz {
@@ -261,18 +263,31 @@ fn gaussian_columns(d: &RadialBasis, z: &[f64], rows: usize, psi: &mut [f64], ld
         }
     }
     let (head, tail) = psi.split_at_mut((1 + nz) * ld);
+    let full = rows - rows % L;
     for (k, center) in d.centers.chunks_exact(nz).enumerate() {
         let col = &mut tail[k * ld..k * ld + rows];
-        col.fill(0.0);
-        for (c, &cc) in center.iter().enumerate() {
-            let zc = &head[(1 + c) * ld..(1 + c) * ld + rows];
-            for (s, &x) in col.iter_mut().zip(zc) {
-                let t = x - cc;
-                *s += t * t;
+        for r0 in (0..full).step_by(L) {
+            let mut s = [0.0; L];
+            for (c, &cc) in center.iter().enumerate() {
+                let zc = &head[(1 + c) * ld + r0..(1 + c) * ld + r0 + L];
+                for l in 0..L {
+                    let t = zc[l] - cc;
+                    s[l] += t * t;
+                }
             }
+            for v in s.iter_mut() {
+                *v *= -d.eps2;
+            }
+            vmath::exp_lanes(&mut s);
+            col[r0..r0 + L].copy_from_slice(&s);
         }
-        for v in col.iter_mut() {
-            *v = crate::vmath::exp(-d.eps2 * *v);
+        for (r, v) in col.iter_mut().enumerate().skip(full) {
+            let mut s = 0.0;
+            for (c, &cc) in center.iter().enumerate() {
+                let t = head[(1 + c) * ld + r] - cc;
+                s += t * t;
+            }
+            *v = vmath::exp(-d.eps2 * s);
         }
     }
 }
