@@ -9,7 +9,8 @@
 //! `e^x = 2^e 2^(j / 128) e^r` with `k = 128 e + j = round(128 x / ln 2)` and `|r| <= ln 2 / 256`:
 //! the table holds `2^(j / 128)`, and `e^r - 1` needs only a degree-5 Taylor polynomial. It
 //! replaced a degree-13 polynomial on `|r| <= ln 2 / 2`, whose long chain of dependent operations
-//! kept too few lanes in flight: the Gaussian features of a large-Q fit cost half as much.
+//! kept too few lanes in flight (with blocks of [`LANES`], the Gaussian features of a large-Q fit
+//! cost 0.64x as much).
 
 /// `1.5 * 2^52`: adding it rounds a double of magnitude below `2^51` to an integer held in the
 /// low bits of the sum's representation.
