@@ -180,9 +180,11 @@ pub(crate) fn mirror_lower(mut g: faer::MatMut<'_, f64>) {
     }
 }
 
-/// Matrices of `Q x Q` the fit from normalized sums allocates at its peak (normalized `G`, `A`,
-/// the symmetrized `G`, the eigenvectors of `G` and faer's workspace, the kept eigenvectors
-/// twice, `pinv(G)`, the null-space projector and `K`), plus the accumulator's two sums.
+/// Matrices of `Q x Q` the fit from normalized sums allocates at its peak, an upper bound: the
+/// normalized `G` (symmetrized in place) and `A`, the eigenvectors of `G` and faer's workspace,
+/// the kept eigenvectors, `U_k^T A`, the weighted kept eigenvectors and `K`, plus the
+/// accumulator's two sums. (`pinv(G)` and the null-space projector are formed when a
+/// derivative first needs them, under their own check.)
 const FIT_MATRICES: usize = 12;
 
 /// From this many features on, the pass shares one `[G | A]` sum between the threads: each

@@ -1,5 +1,7 @@
 //! The (pseudo-)inverse of the symmetric Gram matrix `G` and its first derivative.
 
+use std::sync::OnceLock;
+
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 
@@ -81,16 +83,31 @@ impl Regularization {
     }
 }
 
-/// `H = pinv(G)` (or the Tikhonov inverse) with what its derivative needs.
+/// `H = pinv(G)` (or the Tikhonov inverse) with what its derivative needs, held as the kept
+/// eigenvectors `U_k` (Q x r) and the inverted values `w_k` (`1 / s_k`, or `1 / (s_k + alpha)`), so
+/// `H = U_k diag(w) U_k^T`. A fit needs only `K = H A`, which [`GramInverse::times`] forms as
+/// `(U_k diag(w)) (U_k^T A)`: at `Q = 806` with rank 281 that is 0.7 GFLOP against 1.8 for `H`,
+/// `N` and `H A`. `H` and `N` themselves (for the derivatives) are formed on first use.
 #[derive(Clone, Debug)]
 pub struct GramInverse {
-    pub h: Mat<f64>,
-    /// `I - G G+`, the projector on the null space of `G` (`None` when `G` is inverted in full).
-    pub null_projector: Option<Mat<f64>>,
+    kept: Mat<f64>,
+    weights: Vec<f64>,
+    h: OnceLock<Mat<f64>>,
+    null_projector: OnceLock<Mat<f64>>,
     /// Eigenvalues of `G` (its singular values), in nonincreasing order.
     pub singular_values: Vec<f64>,
     pub rank: usize,
     pub regularization: Regularization,
+}
+
+/// The value of `cell`, formed by `make` on first use (a failed `make` leaves it empty). Two
+/// threads racing here both form it; the bits are the same and one copy is kept.
+fn formed(cell: &OnceLock<Mat<f64>>, make: impl FnOnce() -> Result<Mat<f64>>) -> Result<&Mat<f64>> {
+    if let Some(m) = cell.get() {
+        return Ok(m);
+    }
+    let m = make()?;
+    Ok(cell.get_or_init(|| m))
 }
 
 impl GramInverse {
@@ -120,7 +137,8 @@ impl GramInverse {
                 g.ncols()
             )));
         }
-        // The eigenvectors and faer's workspace, the kept eigenvectors twice, H and N.
+        // The eigenvectors and faer's workspace and the kept eigenvectors (an upper bound; `H`
+        // and `N` are checked when they are formed).
         guard::check(
             "the pseudo-inverse of G",
             guard::f64_bytes(&[7, q, q]),
@@ -141,7 +159,7 @@ impl GramInverse {
                 "the eigenvalues of G are not finite".into(),
             ));
         }
-        // H = U_k diag(1 / s_k) U_k^T over the kept eigenpairs, N = I - U_k U_k^T: two GEMMs.
+        // The kept eigenpairs and their weights: H = U_k diag(w) U_k^T, N = I - U_k U_k^T.
         let (keep, inv): (Vec<usize>, Vec<f64>) = match reg {
             Regularization::Pinv { rcond } => {
                 let tol = rcond * smax;
@@ -155,31 +173,13 @@ impl GramInverse {
                 .map(|i| (i, 1.0 / (s[i].max(0.0) + alpha)))
                 .unzip(),
         };
-        // Every Q x Q buffer is allocated fallibly: an address-space limit gives ResourceLimit.
+        // Every buffer is allocated fallibly: an address-space limit gives ResourceLimit.
         let what = "the pseudo-inverse of G";
         let r = keep.len();
-        let mut uk = guard::try_zeros(q, r, what)?;
-        let mut us = guard::try_zeros(q, r, what)?;
-        for c in 0..r {
-            for i in 0..q {
-                uk[(i, c)] = u[(i, keep[c])];
-                us[(i, c)] = u[(i, keep[c])] * inv[c];
-            }
+        let mut kept = guard::try_zeros(q, r, what)?;
+        for (c, &k) in keep.iter().enumerate() {
+            kept.col_mut(c).copy_from(u.col(k));
         }
-        let mut h = guard::try_zeros(q, q, what)?;
-        matmul_columns(h.as_mut(), Accum::Replace, us.as_ref(), uk.transpose(), 1.0);
-        drop(us);
-        let null_projector = match reg {
-            Regularization::Pinv { .. } if r < q => {
-                let mut n = guard::try_zeros(q, q, what)?;
-                for i in 0..q {
-                    n[(i, i)] = 1.0;
-                }
-                matmul_columns(n.as_mut(), Accum::Add, uk.as_ref(), uk.transpose(), -1.0);
-                Some(n)
-            }
-            _ => None,
-        };
         let rank = match reg {
             Regularization::Pinv { .. } => r,
             Regularization::Tikhonov { .. } if drop_nonpositive => r,
@@ -187,8 +187,10 @@ impl GramInverse {
         };
         Ok((
             GramInverse {
-                h,
-                null_projector,
+                kept,
+                weights: inv,
+                h: OnceLock::new(),
+                null_projector: OnceLock::new(),
                 singular_values: sv,
                 rank,
                 regularization: reg,
@@ -197,26 +199,93 @@ impl GramInverse {
         ))
     }
 
-    /// `H A` (`K = pinv(G) A` of a fit), on every core ([`matmul_columns`]), its buffer
-    /// allocated fallibly.
+    fn n_features(&self) -> usize {
+        self.kept.nrows()
+    }
+
+    /// `U_k diag(w)` (Q x r).
+    fn scaled_kept(&self, what: &str) -> Result<Mat<f64>> {
+        let (q, r) = (self.kept.nrows(), self.kept.ncols());
+        let mut us = guard::try_zeros(q, r, what)?;
+        for c in 0..r {
+            let w = self.weights[c];
+            for (d, s) in us.col_mut(c).iter_mut().zip(self.kept.col(c).iter()) {
+                *d = s * w;
+            }
+        }
+        Ok(us)
+    }
+
+    /// `H = pinv(G)` (Q x Q; or the Tikhonov inverse), formed on first use.
+    pub fn h(&self) -> Result<&Mat<f64>> {
+        formed(&self.h, || {
+            let what = "the pseudo-inverse H of G";
+            let q = self.n_features();
+            guard::check(what, guard::f64_bytes(&[2, q, q]), &format!("Q = {q}"), "")?;
+            let us = self.scaled_kept(what)?;
+            let mut h = guard::try_zeros(q, q, what)?;
+            matmul_columns(
+                h.as_mut(),
+                Accum::Replace,
+                us.as_ref(),
+                self.kept.transpose(),
+                1.0,
+            );
+            Ok(h)
+        })
+    }
+
+    /// Whether `pinv(G)` truncates (a `Pinv` with rank below `Q`): then the derivative has the
+    /// null-space terms and [`GramInverse::null_projector`] is `Some`.
+    pub fn has_null_space(&self) -> bool {
+        matches!(self.regularization, Regularization::Pinv { .. })
+            && self.kept.ncols() < self.n_features()
+    }
+
+    /// `N = I - G G+ = I - U_k U_k^T`, the projector on the null space of `G` (Q x Q), formed on
+    /// first use; `None` when `G` is inverted in full.
+    pub fn null_projector(&self) -> Result<Option<&Mat<f64>>> {
+        if !self.has_null_space() {
+            return Ok(None);
+        }
+        formed(&self.null_projector, || {
+            let what = "the null-space projector of G";
+            let q = self.n_features();
+            let mut n = guard::try_zeros(q, q, what)?;
+            for i in 0..q {
+                n[(i, i)] = 1.0;
+            }
+            let uk = self.kept.as_ref();
+            matmul_columns(n.as_mut(), Accum::Add, uk, uk.transpose(), -1.0);
+            Ok(n)
+        })
+        .map(Some)
+    }
+
+    /// `H A` (`K = pinv(G) A` of a fit) as `(U_k diag(w)) (U_k^T A)`, on every core
+    /// ([`matmul_columns`]), its buffers allocated fallibly.
     pub fn times(&self, a: MatRef<'_, f64>, what: &str) -> Result<Mat<f64>> {
-        let mut k = guard::try_zeros(self.h.nrows(), a.ncols(), what)?;
-        matmul_columns(k.as_mut(), Accum::Replace, self.h.as_ref(), a, 1.0);
+        let (q, r) = (self.kept.nrows(), self.kept.ncols());
+        let mut ka = guard::try_zeros(r, a.ncols(), what)?;
+        matmul_columns(ka.as_mut(), Accum::Replace, self.kept.transpose(), a, 1.0);
+        let us = self.scaled_kept(what)?;
+        let mut k = guard::try_zeros(q, a.ncols(), what)?;
+        matmul_columns(k.as_mut(), Accum::Replace, us.as_ref(), ka.as_ref(), 1.0);
         Ok(k)
     }
 
     /// `d(pinv G)` for a symmetric `dG` (Golub-Pereyra, with `G` and `dG` symmetric):
     /// `-H dG H + H H dG N + N dG H H`, `N = I - G G+`.
-    pub fn derivative(&self, dg: MatRef<'_, f64>) -> Mat<f64> {
-        let h = self.h.as_ref();
+    pub fn derivative(&self, dg: MatRef<'_, f64>) -> Result<Mat<f64>> {
+        let h = self.h()?.as_ref();
         // Callers check the memory of their Q x Q temporaries (see `delta_koopman_from_gram`).
         let mut d = -(h * dg * h);
-        if let Some(n) = &self.null_projector {
+        if let Some(n) = self.null_projector()? {
             let hh = h * h;
             let t = &hh * dg * n;
             d += &t + t.transpose();
         }
-        d
+        Ok(d)
     }
 
     /// Numerical rank of a symmetric `g` (e.g. `G + dG`, which need not stay positive
@@ -419,5 +488,108 @@ mod tests {
             matmul_columns(got.as_mut(), Accum::Replace, ls.as_ref(), rs.as_ref(), 1.0)
         });
         assert!((&got - &ls * &rs).norm_max() < 1e-15);
+    }
+
+    #[test]
+    fn the_inverse_from_its_factors_is_the_pseudo_inverse() {
+        // G = X^T X of rank 23 < 40: K = H A formed from the factors, H and N formed on first
+        // use, against nalgebra's SVD pseudo-inverse (an independent algorithm).
+        let (m, n, r) = (90, 40, 23);
+        let x = lcg_mat(21, m, r) * lcg_mat(22, r, n);
+        let g = x.transpose() * &x;
+        let a = lcg_mat(23, n, n);
+        let inv = GramInverse::new(g.as_ref(), Regularization::Pinv { rcond: 1e-10 }).unwrap();
+        assert_eq!(inv.rank, r);
+        assert!(inv.has_null_space());
+        let gn = nalgebra::DMatrix::from_fn(n, n, |i, j| g[(i, j)]);
+        let eps = 1e-10 * gn.norm();
+        let want = gn.pseudo_inverse(eps).unwrap();
+        let want = Mat::from_fn(n, n, |i, j| want[(i, j)]);
+        let h = inv.h().unwrap();
+        assert!((h - &want).norm_max() <= 1e-9 * want.norm_max());
+        // The same H on the second call (formed once), and K = H A from the factors.
+        assert!(std::ptr::eq(h, inv.h().unwrap()));
+        let k = inv.times(a.as_ref(), "K").unwrap();
+        assert!((&k - &want * &a).norm_max() <= 1e-9 * (&want * &a).norm_max());
+        // N = I - G G+: the projector on the null space of G.
+        let nproj = inv.null_projector().unwrap().unwrap();
+        let ggp = &g * &want;
+        let id = Mat::<f64>::identity(n, n);
+        assert!((nproj - (&id - &ggp)).norm_max() <= 1e-9);
+        assert!((nproj * &g).norm_max() <= 1e-9 * g.norm_max());
+        // A clone taken before either was formed forms the same bits.
+        let fresh = GramInverse::new(g.as_ref(), Regularization::Pinv { rcond: 1e-10 }).unwrap();
+        let copy = fresh.clone();
+        assert_eq!(copy.h().unwrap(), inv.h().unwrap());
+        // Tikhonov inverts in full: no null space, (G + alpha I) H = I.
+        let alpha = 0.3;
+        let tik = GramInverse::new(g.as_ref(), Regularization::Tikhonov { alpha }).unwrap();
+        assert!(!tik.has_null_space() && tik.null_projector().unwrap().is_none());
+        let shifted = &g + &id * faer::Scale(alpha);
+        assert!((&shifted * tik.h().unwrap() - &id).norm_max() <= 1e-10);
+        let kt = tik.times(a.as_ref(), "K").unwrap();
+        assert!((&shifted * &kt - &a).norm_max() <= 1e-10 * a.norm_max());
+    }
+
+    #[test]
+    fn the_patched_gemm_agrees_with_a_plain_sum_across_depth_blocks() {
+        // The vendored GEMM backend runs its AVX2 f64 kernel in depth blocks of 1024 (see
+        // rust/vendor/private-gemm-x86/KOOPFAST.md): depths just below, at and above one and two
+        // blocks, rows not a multiple of the 12-row kernel, full and lower-triangle products
+        // (the fit's `G`), on one thread and on a pool of 2, against a plain sum.
+        use faer::linalg::matmul::triangular::{matmul as tri, BlockStructure};
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let n = 61;
+        for depth in [511, 1023, 1024, 1025, 2049] {
+            let x = lcg_mat(31 + depth as u64, depth, n);
+            let y = lcg_mat(32 + depth as u64, depth, n);
+            let plain = |l: &Mat<f64>, r: &Mat<f64>, i: usize, j: usize| -> f64 {
+                (0..depth).map(|k| l[(k, i)] * r[(k, j)]).sum()
+            };
+            for par in [Par::Seq, Par::rayon(2)] {
+                let mut a = Mat::<f64>::zeros(n, n);
+                let mut g = Mat::<f64>::zeros(n, n);
+                pool.install(|| {
+                    matmul(
+                        a.as_mut(),
+                        Accum::Replace,
+                        x.transpose(),
+                        y.as_ref(),
+                        1.0,
+                        par,
+                    );
+                    tri(
+                        g.as_mut(),
+                        BlockStructure::TriangularLower,
+                        Accum::Replace,
+                        x.transpose(),
+                        BlockStructure::Rectangular,
+                        x.as_ref(),
+                        BlockStructure::Rectangular,
+                        1.0,
+                        par,
+                    );
+                });
+                for j in 0..n {
+                    for i in 0..n {
+                        let want = plain(&x, &y, i, j);
+                        assert!(
+                            (a[(i, j)] - want).abs() <= 1e-12 * depth as f64,
+                            "A {depth}"
+                        );
+                        if i >= j {
+                            let want = plain(&x, &x, i, j);
+                            assert!(
+                                (g[(i, j)] - want).abs() <= 1e-12 * depth as f64,
+                                "G {depth}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
     }
 }

@@ -215,7 +215,7 @@ pub fn delta_koopman_from_gram(fit: &EdmdFit, d: DeltaGram) -> Result<DeltaKoopm
         &format!("Q = {q}"),
         "",
     )?;
-    let dk = fit.inverse.derivative(d.dg.as_ref()) * &fit.a + &fit.inverse.h * &d.da;
+    let dk = fit.inverse.derivative(d.dg.as_ref())? * &fit.a + fit.inverse.h()? * &d.da;
     if dk.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
         return Err(KoopError::NonFinite(
             "dK has NaN or infinite entries (dG or dA overflowed: the perturbation or noise, or the features, are too large)".into(),
@@ -434,10 +434,10 @@ pub fn noise_ensemble(
     )?;
     let mu = noise.mean();
     let sel = fm.selection();
-    let h = fit.inverse.h.as_ref();
+    let h = fit.inverse.h()?.as_ref();
     let f = select_columns(fit.k.as_ref(), &sel);
     // Extra right factors of dG for the null-space terms (empty when G is inverted in full).
-    let vx: Option<Mat<f64>> = fit.inverse.null_projector.as_ref().map(|n| {
+    let vx: Option<Mat<f64>> = fit.inverse.null_projector()?.map(|n| {
         let p = n * select_columns(fit.a.as_ref(), &sel);
         let r = h * &f;
         let mut v = Mat::zeros(q, 2 * nz);
@@ -562,7 +562,7 @@ pub fn noise_ensemble(
     for s in 0..n_samples {
         let ts = Mat::from_fn(q, width, |a, c| total.t[(s, a * width + c)] * inv);
         let mut d = h * ts.as_ref().subcols(0, nz);
-        if let Some(n) = &fit.inverse.null_projector {
+        if let Some(n) = fit.inverse.null_projector()? {
             d += h * h * ts.as_ref().subcols(nz, nz) + n * ts.as_ref().subcols(2 * nz, nz);
         }
         if d.col_iter().any(|c| c.iter().any(|v| !v.is_finite())) {
@@ -579,7 +579,7 @@ pub fn noise_ensemble(
 /// counted when `G` is rank-deficient).
 fn ensemble_task_bytes(data: &Data, fit: &EdmdFit, q: usize, nx: usize, s: usize) -> usize {
     let (nz, bp) = (data.nz(), crate::data::SPAN_PAIRS);
-    let width = if fit.inverse.null_projector.is_some() {
+    let width = if fit.inverse.has_null_space() {
         3 * nz
     } else {
         nz

@@ -601,7 +601,7 @@ fn delta_koopman_rank_deficient_zero_input() {
     let reg = Regularization::Pinv { rcond: 1e-10 };
     let f = fit(&dict, &data_of(2, 1, &trajs), reg).unwrap();
     assert_eq!(f.inverse.rank, 6);
-    assert!(f.inverse.null_projector.is_some());
+    assert!(f.inverse.has_null_space());
     check_delta_fd(&dict, &trajs, reg, 61, "poly(3,2) u=0");
 }
 
@@ -621,7 +621,7 @@ fn delta_koopman_rank_deficient_fewer_pairs_than_features() {
     // exercises them).
     let dx = random_dx(&trajs, 2, &mut Lcg(71));
     let d = delta_koopman(&dict, &data, &f, &refs(&dx)).unwrap();
-    let h = f.inverse.h.as_ref();
+    let h = f.inverse.h().unwrap().as_ref();
     let no_null = -(h * &d.dg * h) * &f.a + h * &d.da;
     let fd = fd_k(&dict, &trajs, &dx, 1e-4, reg);
     let wrong = rel(no_null.as_ref(), fd.as_ref());
@@ -976,7 +976,7 @@ fn noise_ensemble_matches_explicit_draws_rank_deficient() {
     // M < Q: rotating null space.
     let trajs = vec![random_traj(13, 1.0, &mut rng)];
     let f = fit(&poly(3, 3), &data_of(2, 1, &trajs), reg).unwrap();
-    assert!(f.inverse.null_projector.is_some() && f.inverse.rank == 12);
+    assert!(f.inverse.has_null_space() && f.inverse.rank == 12);
     let gau = NoiseModel::Gaussian {
         mean: vec![0.0, 0.0],
         std: vec![0.05, 0.1],

@@ -1251,9 +1251,9 @@ fn indefinite_gram_is_handled() {
         let (u, s) = (evd.U(), evd.S().column_vector());
         for i in 0..s.nrows() {
             if s[i] <= 0.0 {
-                let hu = &f.inverse.h * u.col(i);
+                let hu = f.inverse.h().unwrap() * u.col(i);
                 assert!(
-                    hu.norm_l2() < 1e-8 * f.inverse.h.norm_l2(),
+                    hu.norm_l2() < 1e-8 * f.inverse.h().unwrap().norm_l2(),
                     "dropped direction kept"
                 );
             }
@@ -1399,7 +1399,7 @@ fn noisy_data_form(
         dg += &dk * g * dk.transpose();
     }
     let da = &de * a + a * de.transpose() - &dm * a * dm.transpose();
-    let dk = f.inverse.derivative(dg.as_ref()) * a + &f.inverse.h * &da;
+    let dk = f.inverse.derivative(dg.as_ref()).unwrap() * a + f.inverse.h().unwrap() * &da;
     koopfast::sensitivity::DeltaKoopman {
         dk,
         dg,
