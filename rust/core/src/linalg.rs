@@ -251,6 +251,7 @@ impl GramInverse {
         formed(&self.null_projector, || {
             let what = "the null-space projector of G";
             let q = self.n_features();
+            guard::check(what, guard::f64_bytes(&[q, q]), &format!("Q = {q}"), "")?;
             let mut n = guard::try_zeros(q, q, what)?;
             for i in 0..q {
                 n[(i, i)] = 1.0;
