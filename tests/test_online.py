@@ -57,6 +57,27 @@ def test_step_batch_equals_repeated_step(sens, test_points):
     _close(pred, sens.model.predict(x, u))
 
 
+def test_short_inputs_are_copied_long_ones_borrowed_with_equal_results(sens):
+    """Arrays of at most 64 values are copied in (and a step's outputs made numpy-owned), longer
+    ones borrowed: on either side of that size the batch equals the steps one by one, and
+    writing into the inputs afterwards changes nothing returned."""
+    est = sens.online()
+    rng = np.random.default_rng(5)
+    x, u = rng.uniform(-0.9, 0.9, (40, 2)), rng.uniform(-0.9, 0.9, (40, 1))
+    for n in (21, 32, 33, 40):  # x holds 42, 64, 66 and 80 values
+        xb, ub = x[:n].copy(), u[:n].copy()
+        pred, err, std = est.step_batch(xb, ub)
+        want = [est.step(xb[i], ub[i]) for i in range(n)]
+        xb[:] = 7.0
+        ub[:] = 7.0
+        for got, k in ((pred, 0), (err, 1), (std, 2)):
+            np.testing.assert_array_equal(got, np.stack([w[k] for w in want]))
+    outs = est.step(x[0], u[0])
+    for a in outs:
+        assert a.flags.owndata and a.base is None and a.flags.writeable
+    np.testing.assert_array_equal(est.corrected(x[0], u[0]), est.corrected(list(x[0]), [u[0, 0]]))
+
+
 def test_corrected(sens, test_points):
     est = sens.online()
     x, u = test_points

@@ -13,6 +13,7 @@ use numpy::PyUntypedArrayMethods;
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 
+use crate::convert::array1;
 use crate::model::PyFittedModel;
 use crate::sensitivity::PyNoiseSensitivity;
 use crate::{run, slice2, PyDictionary};
@@ -183,7 +184,7 @@ impl PyRefiner {
         target: PyReadonlyArray1<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let s = self.shared.step(py, &x, &u_o, &target)?;
-        Ok(PyArray1::from_vec(py, s.u))
+        Ok(array1(py, s.u))
     }
 
     /// The model's state after holding `u` (nu,) for `horizon` holds from `x` (nx,): (nx,).
@@ -194,7 +195,7 @@ impl PyRefiner {
         u: PyReadonlyArray1<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let (out, _) = self.shared.rollout(py, &x, &u, false)?;
-        Ok(PyArray1::from_vec(py, out))
+        Ok(array1(py, out))
     }
 
     /// The rollout `x^(H)` (nx,) and its Jacobian `d x^(H) / d u` (nx, nu).
@@ -205,8 +206,8 @@ impl PyRefiner {
         u: PyReadonlyArray1<'py, f64>,
     ) -> PyResult<StateAndJacobian<'py>> {
         let (out, jac) = self.shared.rollout(py, &x, &u, true)?;
-        let jac = PyArray1::from_vec(py, jac).reshape([self.shared.nx, self.shared.nu])?;
-        Ok((PyArray1::from_vec(py, out), jac))
+        let jac = array1(py, jac).reshape([self.shared.nx, self.shared.nu])?;
+        Ok((array1(py, out), jac))
     }
 
     /// Whether the last `refine` (by any thread) converged (not stopped by the iteration cap or
@@ -387,7 +388,7 @@ impl PyKoopmanLayer {
         u: PyReadonlyArray1<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let (out, _) = self.shared.rollout(py, &x, &u, false)?;
-        Ok(PyArray1::from_vec(py, out))
+        Ok(array1(py, out))
     }
 
     /// 'band' or None.

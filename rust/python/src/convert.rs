@@ -13,6 +13,20 @@ use pyo3::prelude::*;
 
 use crate::errors::ShapeError;
 
+/// Arrays of at most this many values are copied in and out instead of borrowed and handed over:
+/// for a control step's few values the copy costs less than numpy's borrow tracker, and a fresh
+/// numpy-owned array less than one that keeps a Rust `Vec` alive.
+const SMALL: usize = 64;
+
+/// A (n,) array of `v`: numpy-owned (a copy) when short, else `v`'s buffer handed over.
+pub fn array1(py: Python<'_>, v: Vec<f64>) -> Bound<'_, PyArray1<f64>> {
+    if v.len() <= SMALL {
+        PyArray1::from_slice(py, &v)
+    } else {
+        PyArray1::from_vec(py, v)
+    }
+}
+
 /// A float64 array-like (an array or nesting of real numbers: bool, integer or float, in any
 /// layout or byte order), as contiguous row-major values with its shape. Borrowed from the
 /// caller's array when it already is aligned float64; complex numbers (whose imaginary part a
@@ -26,7 +40,19 @@ pub struct Values<'py> {
 impl<'py> Values<'py> {
     pub fn extract(obj: &Bound<'py, PyAny>, name: &str) -> PyResult<Self> {
         let array = match obj.cast::<PyArrayDyn<f64>>() {
-            // The common case, at no cost beyond the type check (the online step's path).
+            // A short contiguous array (a control step's state): copied under the GIL, which
+            // costs less than registering and releasing a borrow with numpy's borrow tracker.
+            Ok(a) if a.is_aligned() && a.is_c_contiguous() && a.len() <= SMALL => {
+                if let Ok(v) = a.to_vec() {
+                    return Ok(Values {
+                        array: None,
+                        shape: a.shape().to_vec(),
+                        copy: Some(v),
+                    });
+                }
+                readonly_borrow(a, name)?
+            }
+            // The common case, at no cost beyond the type check (the bulk calls' path).
             Ok(a) if a.is_aligned() => readonly_borrow(a, name)?,
             _ => {
                 // A flat list of Python floats and ints (a state given by hand) skips numpy.
@@ -223,7 +249,7 @@ impl Points {
     /// `values` (rows x k, row-major) as a read-only (k,) or (rows, k) array.
     pub fn output<'py>(&self, py: Python<'py>, values: Vec<f64>, k: usize) -> Bound<'py, PyAny> {
         if self.single {
-            readonly(PyArray1::from_vec(py, values)).into_any()
+            readonly(array1(py, values)).into_any()
         } else {
             readonly(
                 Array2::from_shape_vec((self.rows, k), values)

@@ -8,7 +8,7 @@ use koopfast::online::OnlineEstimator;
 use numpy::{PyArray1, PyArray2};
 use pyo3::prelude::*;
 
-use crate::convert::{np1, np2, np2c, np3, Points};
+use crate::convert::{array1, np1, np2, np2c, np3, Points};
 use crate::deconvolution::PyDeconvolution;
 use crate::errors::{run, run_held, to_py, ShapeError};
 use crate::model::PyFittedModel;
@@ -400,11 +400,7 @@ impl PyOnline {
         let n = self.n_out;
         let (mut a, mut b, mut c) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
         run_held(|| self.inner.step(&p.z, &mut a, &mut b, &mut c))?;
-        Ok((
-            PyArray1::from_vec(py, a),
-            PyArray1::from_vec(py, b),
-            PyArray1::from_vec(py, c),
-        ))
+        Ok((array1(py, a), array1(py, b), array1(py, c)))
     }
 
     /// The corrected one-step prediction `Psi (K - dK) B` (n_out,).
@@ -417,7 +413,7 @@ impl PyOnline {
         let p = self.z(x, u)?;
         let mut out = vec![0.0; self.n_out];
         run_held(|| self.inner.corrected(&p.z, &mut out))?;
-        Ok(PyArray1::from_vec(py, out))
+        Ok(array1(py, out))
     }
 
     /// `X` (n, nx), `U` (n, nu) -> `(prediction, error, std)`, each (n, n_out).
