@@ -75,6 +75,22 @@ def test_short_inputs_are_copied_long_ones_borrowed_with_equal_results(sens):
     outs = est.step(x[0], u[0])
     for a in outs:
         assert a.flags.owndata and a.base is None and a.flags.writeable
+    # A control step's fast path (both arrays aligned contiguous float64 of the right length)
+    # and the general one (read-only, byte-swapped, strided, lists) agree bit for bit.
+    ro = x[0].copy()
+    ro.setflags(write=False)
+    for xi, ui in (
+        (ro, u[0]),
+        (x[0].astype(">f8"), u[0]),
+        (np.repeat(x[0], 2)[::2], u[0]),
+        (list(x[0]), list(u[0])),
+    ):
+        for got, want in zip(est.step(xi, ui), outs, strict=True):
+            np.testing.assert_array_equal(got, want)
+    with pytest.raises(kf.ShapeError, match="x must be"):
+        est.step(np.zeros(3), u[0])
+    with pytest.raises(kf.ShapeError, match="u must be"):
+        est.step(x[0], np.zeros(2))
     np.testing.assert_array_equal(est.corrected(x[0], u[0]), est.corrected(list(x[0]), [u[0, 0]]))
 
 

@@ -27,6 +27,11 @@ pub fn array1(py: Python<'_>, v: Vec<f64>) -> Bound<'_, PyArray1<f64>> {
     }
 }
 
+/// A fresh zero-filled (n,) numpy array, for a call to write its outputs into.
+pub fn fresh1(py: Python<'_>, n: usize) -> Bound<'_, PyArray1<f64>> {
+    PyArray1::zeros(py, n, false)
+}
+
 /// A float64 array-like (an array or nesting of real numbers: bool, integer or float, in any
 /// layout or byte order), as contiguous row-major values with its shape. Borrowed from the
 /// caller's array when it already is aligned float64; complex numbers (whose imaginary part a
@@ -184,6 +189,9 @@ impl Points {
         nx: usize,
         nu: usize,
     ) -> PyResult<Self> {
+        if let Some(p) = Self::one_point(x, u, nx, nu) {
+            return Ok(p);
+        }
         let xv = Values::extract(x, "x")?;
         let single = xv.ndim() == 1;
         let (rows, xcols) = match xv.shape() {
@@ -244,6 +252,35 @@ impl Points {
             z.extend_from_slice(&us[r * nu..(r + 1) * nu]);
         }
         Ok(Points { z, rows, single })
+    }
+
+    /// A control step's point: `x` (nx,) and `u` (nu,) both aligned contiguous float64 arrays,
+    /// copied straight into `z` (anything else, errors included, takes the general path).
+    fn one_point(
+        x: &Bound<'_, PyAny>,
+        u: Option<&Bound<'_, PyAny>>,
+        nx: usize,
+        nu: usize,
+    ) -> Option<Self> {
+        fn ok<'py>(a: &Bound<'py, PyAny>, n: usize) -> Option<Bound<'py, PyArray1<f64>>> {
+            a.cast::<PyArray1<f64>>()
+                .ok()
+                .filter(|a| a.len() == n && a.is_aligned() && a.is_c_contiguous())
+                .cloned()
+        }
+        let (xa, ua) = (ok(x, nx)?, ok(u?, nu)?);
+        let mut z = Vec::with_capacity(nx + nu);
+        // SAFETY: read and copied at once while the GIL is held (as `to_vec` does); no reference
+        // to the arrays' data outlives this statement.
+        unsafe {
+            z.extend_from_slice(xa.as_slice().ok()?);
+            z.extend_from_slice(ua.as_slice().ok()?);
+        }
+        Some(Points {
+            z,
+            rows: 1,
+            single: true,
+        })
     }
 
     /// `values` (rows x k, row-major) as a read-only (k,) or (rows, k) array.

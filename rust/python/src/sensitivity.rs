@@ -5,10 +5,10 @@ use std::sync::Arc;
 use koopfast::model::{ErrorMethod, Outputs};
 use koopfast::noise_sensitivity::{NoiseSensitivity, Points as At};
 use koopfast::online::OnlineEstimator;
-use numpy::{PyArray1, PyArray2};
+use numpy::{PyArray1, PyArray2, PyArrayMethods};
 use pyo3::prelude::*;
 
-use crate::convert::{array1, np1, np2, np2c, np3, Points};
+use crate::convert::{array1, fresh1, np1, np2, np2c, np3, Points};
 use crate::deconvolution::PyDeconvolution;
 use crate::errors::{run, run_held, to_py, ShapeError};
 use crate::model::PyFittedModel;
@@ -398,9 +398,23 @@ impl PyOnline {
     )> {
         let p = self.z(x, u)?;
         let n = self.n_out;
-        let (mut a, mut b, mut c) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-        run_held(|| self.inner.step(&p.z, &mut a, &mut b, &mut c))?;
-        Ok((array1(py, a), array1(py, b), array1(py, c)))
+        // The step writes straight into three fresh numpy arrays (no buffers to copy out of).
+        let (a, b, c) = (fresh1(py, n), fresh1(py, n), fresh1(py, n));
+        {
+            let contiguous = |e: numpy::AsSliceError| {
+                pyo3::exceptions::PyRuntimeError::new_err(format!("internal: {e}"))
+            };
+            // SAFETY: the three arrays were just created here and are distinct, not yet visible
+            // to any other code: these are the only references to their data.
+            let (sa, sb, sc) = unsafe { (a.as_slice_mut(), b.as_slice_mut(), c.as_slice_mut()) };
+            let (sa, sb, sc) = (
+                sa.map_err(contiguous)?,
+                sb.map_err(contiguous)?,
+                sc.map_err(contiguous)?,
+            );
+            run_held(|| self.inner.step(&p.z, sa, sb, sc))?;
+        }
+        Ok((a, b, c))
     }
 
     /// The corrected one-step prediction `Psi (K - dK) B` (n_out,).
